@@ -1,0 +1,196 @@
+"""The per-agent learning rule of SPEC section 2, as pure functions over a small state.
+
+One round t of agent n reads top to bottom as the paper's algorithm does:
+``local_update`` does steps 1 and 4-10 (everything agent n can do alone), ``consensus_update``
+does step 11 once the neighbours' vectors of round t have arrived. Nothing here does I/O, reads a
+clock or keeps globals; the agent role (agent/role.py) only moves bytes to and from them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class AgentState:
+    """What agent n owns and nobody else sees whole: theta_n, w_n, lambda_n, G_n, L_n."""
+
+    theta: np.ndarray  # actor parameters (actor_dim,)
+    critic: np.ndarray  # w_n (critic_dim,)
+    multiplier: np.ndarray  # lambda_n (K,)
+    constraint_avg: np.ndarray  # G_n, running estimate of its constraint costs (K,)
+    lagrangian_avg: float  # L_n, running estimate of its Lagrangian cost
+
+    @staticmethod
+    def initial(actor_dim: int, critic_dim: int, n_constraints: int, lambda_init: float):
+        return AgentState(
+            theta=np.zeros(actor_dim),
+            critic=np.zeros(critic_dim),
+            multiplier=np.full(n_constraints, float(lambda_init)),
+            constraint_avg=np.zeros(n_constraints),
+            lagrangian_avg=0.0,
+        )
+
+
+@dataclass(frozen=True)
+class StepSizes:
+    """alpha_t = alpha0 (t + t0)^-a etc. (SPEC 2); three timescales, critic fastest."""
+
+    alpha0: float = 1.0
+    alpha_exp: float = 0.6
+    alpha_t0: float = 1.0
+    beta0: float = 1.0
+    beta_exp: float = 0.75
+    beta_t0: float = 1.0
+    gamma0: float = 1.0
+    gamma_exp: float = 0.9
+    gamma_t0: float = 1.0
+
+    def at(self, t: int) -> tuple[float, float, float]:
+        return (
+            self.alpha0 * (t + self.alpha_t0) ** -self.alpha_exp,
+            self.beta0 * (t + self.beta_t0) ** -self.beta_exp,
+            self.gamma0 * (t + self.gamma_t0) ** -self.gamma_exp,
+        )
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One round's inputs, as features: agent n's view of (s^t, a^t) -> (s^{t+1}, a^{t+1})."""
+
+    cost: float  # c_n^{t+1}
+    constraint_costs: np.ndarray  # g_n^{t+1} (K,)
+    phi_now: np.ndarray  # phi(s^t, a^t) (critic_dim,)
+    phi_next: np.ndarray  # phi(s^{t+1}, a^{t+1})
+    phi_alternatives: np.ndarray  # phi(s^t, (a', a^t_{-n})) for every a' (n_actions, critic_dim)
+    psi_now: np.ndarray  # psi_n(s^t, a') for every a' (n_actions, actor_dim)
+    own_action: int  # a_n^t
+
+
+# -- policy ---------------------------------------------------------------------------------------
+
+
+def softmax_policy(theta: np.ndarray, psi: np.ndarray) -> np.ndarray:
+    """pi_theta(a|s) proportional to exp(theta . psi(s, a)); psi holds one row per action."""
+    z = psi @ theta
+    z = np.exp(z - z.max())
+    return z / z.sum()
+
+
+def sample_action(pi: np.ndarray, rng: np.random.Generator) -> int:
+    """One draw a ~ pi from one uniform of the agent's own generator."""
+    return int(min(np.searchsorted(np.cumsum(pi), rng.random() * pi.sum(), side="right"), len(pi) - 1))
+
+
+def log_policy_gradient(pi: np.ndarray, psi: np.ndarray, action: int) -> np.ndarray:
+    """Step 9: grad_theta log pi(a|s) = psi(s,a) - sum_a' pi(a'|s) psi(s,a')."""
+    return psi[action] - pi @ psi
+
+
+# -- the pieces of one round ----------------------------------------------------------------------
+
+
+def lagrangian_cost(cost: float, g: np.ndarray, multiplier: np.ndarray, b: np.ndarray) -> float:
+    """Step 1: l = c_n^{t+1} + lambda_n^t . (g_n^{t+1} - b)."""
+    return float(cost + multiplier @ (g - b))
+
+
+def td_error(l: float, lagrangian_avg: float, q_next: float, q_now: float) -> float:
+    """Step 4: delta = l - L_n^t + Q(s^{t+1}, a^{t+1}; w) - Q(s^t, a^t; w) (average cost TD)."""
+    return l - lagrangian_avg + q_next - q_now
+
+
+def running_average(avg, target, alpha: float):
+    """Steps 5 and 7: x^{t+1} = x^t + alpha_t (target - x^t)."""
+    return avg + alpha * (target - avg)
+
+
+def critic_step(critic: np.ndarray, alpha: float, delta: float, phi_now: np.ndarray) -> np.ndarray:
+    """Step 6: w~_n = w_n^t + alpha_t delta phi(s^t, a^t)."""
+    return critic + alpha * delta * phi_now
+
+
+def advantage(critic: np.ndarray, q_now: float, phi_alternatives: np.ndarray, pi: np.ndarray) -> float:
+    """Step 8: A = Q(s^t, a^t; w) - sum_a' pi(a'|s^t) Q(s^t, (a', a^t_{-n}); w)."""
+    return q_now - float(pi @ (phi_alternatives @ critic))
+
+
+def project_box(x: np.ndarray, low: float, high: float) -> np.ndarray:
+    """Euclidean projection onto the box [low, high]^d (P_Theta and P_Lambda of SPEC 2)."""
+    return np.clip(x, low, high)
+
+
+def actor_step(theta, beta: float, adv: float, score: np.ndarray, theta_max: float) -> np.ndarray:
+    """Step 10: theta^{t+1} = P_Theta[theta^t - beta_t A psi] (descent: costs are minimised)."""
+    step = theta - beta * adv * score
+    return step if np.isinf(theta_max) else project_box(step, -theta_max, theta_max)
+
+
+def consensus(weights: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """sum_{n'} xi_{n n'} v_{n'}: rows of ``vectors`` in ascending agent id, as ``weights``.
+
+    Summed in that fixed order, one term at a time, so that every transport gives the same bits.
+    """
+    total = weights[0] * vectors[0]
+    for i in range(1, len(weights)):
+        total = total + weights[i] * vectors[i]
+    return total
+
+
+def multiplier_step(mixed: np.ndarray, gamma: float, constraint_avg: np.ndarray, b: np.ndarray,
+                    lambda_max: float) -> np.ndarray:
+    """Step 11 (second line): lambda^{t+1} = P_Lambda[mixed + gamma_t (G_n^t - b)],
+    Lambda = [0, lambda_max]^K: the dual ascent on the local constraint estimate."""
+    return project_box(mixed + gamma * (constraint_avg - b), 0.0, lambda_max)
+
+
+# -- one round ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LocalResult:
+    """What steps 1-10 produce: the new local state (critic still unmixed: w~) and what the
+    consensus step needs of the old one."""
+
+    state: AgentState  # theta^{t+1}, w~ (as critic), lambda^t, G^{t+1}, L^{t+1}
+    constraint_avg_before: np.ndarray  # G_n^t, used by the multiplier step of this round
+
+
+def local_update(state: AgentState, x: Transition, t: int, steps: StepSizes, b: np.ndarray,
+                 theta_max: float) -> LocalResult:
+    """Steps 1 and 4-10 of round t for one agent."""
+    alpha, beta, _gamma = steps.at(t)
+    w = state.critic
+    l = lagrangian_cost(x.cost, x.constraint_costs, state.multiplier, b)  # (1)
+    q_now = float(x.phi_now @ w)
+    q_next = float(x.phi_next @ w)
+    delta = td_error(l, state.lagrangian_avg, q_next, q_now)  # (4)
+    lagrangian_avg = running_average(state.lagrangian_avg, l, alpha)  # (5)
+    critic = critic_step(w, alpha, delta, x.phi_now)  # (6) w~
+    constraint_avg = running_average(state.constraint_avg, x.constraint_costs, alpha)  # (7)
+    pi = softmax_policy(state.theta, x.psi_now)
+    adv = advantage(w, q_now, x.phi_alternatives, pi)  # (8), with w^t and pi(.|s^t)
+    score = log_policy_gradient(pi, x.psi_now, x.own_action)  # (9)
+    theta = actor_step(state.theta, beta, adv, score, theta_max)  # (10)
+    new = AgentState(theta, critic, state.multiplier, constraint_avg, lagrangian_avg)
+    return LocalResult(new, state.constraint_avg)
+
+
+def consensus_update(local: LocalResult, t: int, weights: np.ndarray, critics: np.ndarray,
+                     multipliers: np.ndarray, steps: StepSizes, b: np.ndarray,
+                     lambda_max: float) -> AgentState:
+    """Step 11: mix w~ and lambda^t over the round-t neighbours (rows in ascending id, own
+    included), then the projected multiplier step with G_n^t."""
+    _alpha, _beta, gamma = steps.at(t)
+    critic = consensus(weights, critics)
+    multiplier = multiplier_step(consensus(weights, multipliers), gamma,
+                                 local.constraint_avg_before, b, lambda_max)
+    s = local.state
+    return AgentState(s.theta, critic, multiplier, s.constraint_avg, s.lagrangian_avg)
+
+
+def policy_table(theta: np.ndarray, psi_of_state) -> np.ndarray:
+    """pi_theta(.|s) for every state, shape (n_states, n_actions); psi_of_state(s) -> (A, d)."""
+    return np.stack([softmax_policy(theta, psi) for psi in psi_of_state])

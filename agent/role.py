@@ -1,0 +1,353 @@
+"""The agent role: drives agent/learner.py from messages, and owns agent n's state alone.
+
+Message flow of agent n (SPEC 6, pipelined):
+
+- ``Observation(k)`` brings a^{k-1}, s^k, c_n^k, g_n^k. With a^{k-1} round t = k-2 is complete:
+  the local update (steps 1, 4-10) runs, then a_n^k ~ pi_{theta^{k-1}}(.|s^k) goes out at once,
+  then the gossip of round t starts. The round-t update needs lambda^t and w^t, the result of the
+  gossip of round t-1: that had a whole environment round trip to finish.
+- ``Weights`` brings rows of Xi^t ahead of need; ``Gossip(t)`` from a neighbour brings its w~ and
+  lambda^t. When every neighbour of round t has spoken, step 11 mixes them.
+
+Who takes part in the gossip of round t: exactly the agents that did the update of round t, that
+is the agents in the market at steps t and t+1 (every agent sees those two joint actions). A
+neighbour of the topology's row outside that set, or one whose liveliness is gone, has its weight
+folded into agent n's own weight for that round (SPEC 6). The matrix stays symmetric, so the
+mixing stays doubly stochastic among those who take part.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cmarl.config import Config
+from cmarl.keys import Keys
+from cmarl.messages import Action, Gossip, Observation, Report, Stop, Weights
+from cmarl.role import Role
+from cmarl.transport import Transport
+
+from .learner import (
+    AgentState,
+    LocalResult,
+    StepSizes,
+    Transition,
+    consensus_update,
+    local_update,
+    policy_table,
+    sample_action,
+    softmax_policy,
+)
+
+GOSSIP_WINDOW = 64  # rounds ahead a neighbour's gossip is buffered; further ahead is refused
+
+
+def step_sizes(cfg: Config) -> StepSizes:
+    return StepSizes(cfg.alpha0, cfg.alpha_exp, cfg.alpha_t0, cfg.beta0, cfg.beta_exp,
+                     cfg.beta_t0, cfg.gamma0, cfg.gamma_exp, cfg.gamma_t0)
+
+
+@dataclass
+class _Mixing:
+    """The gossip of one round in progress."""
+
+    round: int
+    local: LocalResult
+    participants: frozenset  # agents that did the update of this round
+    row: tuple | None = None  # (ids, weights) after folding; None until the weights arrive
+    expected: set = field(default_factory=set)
+    started: float = 0.0
+
+
+class AgentRole(Role):
+    name = "agent"
+
+    def __init__(self, agent_id: int, cfg: Config, game, transport: Transport, keys: Keys,
+                 rng: np.random.Generator, state: AgentState | None = None,
+                 first_gossip_round: int = 0, log=None, clock=time.monotonic,
+                 checkpoint=None):
+        super().__init__(transport, keys, log)
+        self.name = f"agent {agent_id}"
+        self.id = agent_id
+        self.cfg = cfg
+        self.game = game
+        self.rng = rng
+        self.steps = step_sizes(cfg)
+        self.b = np.asarray(game.b, dtype=float)
+        self.state = state or AgentState.initial(game.actor_dim, game.critic_dim,
+                                                 game.n_constraints, cfg.lambda_init)
+        # Rows of Xi^t before this round do not list us (we were not a member yet): alone there.
+        self.first_gossip_round = first_gossip_round
+        self.clock = clock
+        self.checkpoint = checkpoint  # callable(agent) or None
+        self._psi = [game.actor_features(agent_id, s) for s in range(game.n_states)]
+        self.rows: dict[int, tuple] = {}
+        self.inbox: dict[int, dict[int, tuple]] = {}
+        self.dead: set[int] = set()
+        self.mixing: _Mixing | None = None
+        self.waiting: list[Observation] = []  # observations held until the mixing is done
+        self.before = None  # (s^t, members^t, actions^t) of the next round to update
+        self.after = None  # (s^{t+1}, c^{t+1}, g^{t+1}), waiting for a^{t+1}
+        self.round = None  # index t of the next local update
+        self.last_action = None
+        self.rounds_done = 0
+        self._handles = []
+
+    # -- wiring -----------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        t = self.transport
+        self._handles = [
+            t.subscribe(self.keys.agent_inbox(self.id), self.on_message),
+            t.subscribe(self.keys.stop, self.on_stop),
+            t.watch_liveliness(self.keys.alive_agents, self.on_liveliness),
+            t.declare_token(self.keys.alive_agent(self.id)),
+        ]
+
+    def close(self) -> None:
+        for h in reversed(self._handles):
+            h.close()
+        self._handles = []
+
+    def on_stop(self, key: str, payload: bytes) -> None:
+        if self.decode(payload, Stop) is not None:
+            self.finished = True
+
+    def on_message(self, key: str, payload: bytes) -> None:
+        if self.finished:
+            return
+        kind = key.rsplit("/", 2)
+        if kind[-1] == "obs":
+            msg = self.decode(payload, Observation)
+            if msg is not None:
+                self.on_observation(msg)
+        elif kind[-1] == "weights":
+            msg = self.decode(payload, Weights)
+            if msg is not None:
+                self.on_weights(msg)
+        elif kind[-2] == "gossip":
+            msg = self.decode(payload, Gossip)
+            if msg is not None:
+                if str(msg.sender) != kind[-1]:
+                    self.drop("gossip sender differs from its key")
+                else:
+                    self.on_gossip(msg)
+        else:
+            self.drop("unknown key", key)
+
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        n = self.keys.agent_of(key)
+        if n is None or n == self.id:
+            return
+        if alive:
+            self.dead.discard(n)
+        else:
+            self.dead.add(n)
+            if self.mixing is not None and n in self.mixing.expected:
+                self.mixing.expected.discard(n)
+                self._try_finish_mixing()
+
+    # -- observations: the environment's step -----------------------------------------------------
+
+    def on_observation(self, obs: Observation) -> None:
+        if obs.agent != self.id:
+            return self.drop("observation for another agent")
+        if obs.state is not None and not 0 <= obs.state < self.game.n_states:
+            return self.drop("observation state out of range")
+        if obs.constraint_costs is not None and obs.constraint_costs.shape != self.b.shape:
+            return self.drop("observation constraint costs of the wrong length")
+        if obs.actions is not None and max(obs.actions) >= self.game.n_actions:
+            return self.drop("observation action out of range")
+        if not obs.first:
+            own = obs.actions[obs.members.index(self.id)]
+            if self.last_action is None or own != self.last_action[1] \
+                    or obs.round != self.last_action[0] + 1:
+                return self.drop("observation out of sequence", f"round {obs.round}")
+        if self.mixing is not None or self.waiting:
+            self.waiting.append(obs)
+            return
+        self._process(obs)
+
+    def _process(self, obs: Observation) -> None:
+        if obs.first:
+            # Start (or restart) of our pipeline at step k: nothing to update yet.
+            self.before, self.after = None, (obs.state, None, None)
+            self.round = obs.round
+            self._act(obs.round, obs.state)
+            return
+        if self.before is not None:
+            self._local_round((obs.members, obs.actions))  # round t = k-2
+        self.before = (self.after[0], obs.members, obs.actions)
+        self.after = None if obs.final else (obs.state, obs.cost, obs.constraint_costs)
+        if not obs.final:
+            self._act(obs.round, obs.state)  # the critical path: out before the gossip
+        if self.mixing is not None:
+            self._start_mixing()
+        elif obs.final:
+            self._finish()
+
+    def _act(self, k: int, s: int) -> None:
+        """a_n^k ~ pi_{theta}( . | s^k), sent before any further learning work."""
+        a = sample_action(softmax_policy(self.state.theta, self._psi[s]), self.rng)
+        self.last_action = (k, a)
+        self.transport.put(self.keys.action(self.id), Action(k, self.id, a).encode())
+        if k == 0 and self.rounds_done == 0:
+            self._report(0)
+
+    def _local_round(self, joint) -> None:
+        """Round t = the one whose (s^t, a^t) is ``before`` and whose next step is ``joint``."""
+        s_now, members_now, actions_now = self.before
+        s_next, cost, g = self.after
+        members_next, actions_next = joint
+        i = members_now.index(self.id)
+        game = self.game
+        x = Transition(
+            cost=cost,
+            constraint_costs=g,
+            phi_now=game.critic_features(s_now, members_now, actions_now),
+            phi_next=game.critic_features(s_next, members_next, actions_next),
+            phi_alternatives=game.critic_features_alternatives(s_now, members_now, actions_now, i),
+            psi_now=self._psi[s_now],
+            own_action=actions_now[i],
+        )
+        t = self.round
+        local = local_update(self.state, x, t, self.steps, self.b, self.cfg.theta_max)
+        self.state = local.state  # theta^{t+1} already; critic is w~ until the mixing
+        participants = frozenset(members_now) & frozenset(members_next)
+        self.mixing = _Mixing(t, local, participants, started=self.clock())
+        self.round = t + 1
+
+    # -- gossip: step 11 ---------------------------------------------------------------------------
+
+    def on_weights(self, msg: Weights) -> None:
+        if msg.agent != self.id:
+            return self.drop("weights for another agent")
+        floor = self.mixing.round if self.mixing is not None else (self.round or 0)
+        for i, (ids, w) in enumerate(zip(msg.ids, msg.weights)):
+            r = msg.first_round + i
+            if r >= floor:
+                self.rows[r] = (ids, w)
+        if self.mixing is not None and self.mixing.row is None:
+            self._start_mixing()
+
+    def on_gossip(self, msg: Gossip) -> None:
+        if msg.recipient != self.id:
+            return self.drop("gossip for another agent")
+        if msg.critic.shape != self.state.critic.shape or msg.multiplier.shape != self.b.shape:
+            return self.drop("gossip vectors of the wrong size")
+        current = self.mixing.round if self.mixing is not None else (self.round or 0)
+        if msg.round < current:
+            return self.drop("gossip of a past round")
+        if msg.round > current + GOSSIP_WINDOW:
+            return self.drop("gossip too far ahead")
+        box = self.inbox.setdefault(msg.round, {})
+        if msg.sender in box:
+            return self.drop("duplicate gossip")
+        box[msg.sender] = (msg.critic, msg.multiplier)
+        if self.mixing is not None and self.mixing.round == msg.round:
+            self._try_finish_mixing()
+
+    def _row(self, t: int):
+        if t < self.first_gossip_round:
+            return (self.id,), np.ones(1)
+        return self.rows.get(t)
+
+    def _start_mixing(self) -> None:
+        m = self.mixing
+        row = self._row(m.round)
+        if row is None:
+            return  # weights not here yet: on_weights resumes
+        self.rows.pop(m.round, None)
+        ids, weights = row
+        keep_ids, keep_w, own = [], [], 0.0
+        for j, xi in zip(ids, weights):
+            if j == self.id:
+                own += xi
+            elif j in m.participants and j not in self.dead:
+                keep_ids.append(j)
+                keep_w.append(xi)
+            else:
+                own += xi  # absent neighbour: its weight folds into ours (SPEC 6)
+        critic, lam = m.local.state.critic, m.local.state.multiplier
+        for j in keep_ids:
+            self.transport.put(self.keys.gossip(j, self.id),
+                               Gossip(m.round, self.id, j, critic, lam).encode())
+        pos = sum(1 for j in keep_ids if j < self.id)
+        keep_ids.insert(pos, self.id)
+        keep_w.insert(pos, own)
+        m.row = (keep_ids, keep_w)
+        m.expected = set(keep_ids) - {self.id}
+        self._try_finish_mixing()
+
+    def _try_finish_mixing(self) -> None:
+        m = self.mixing
+        if m is None or m.row is None:
+            return
+        box = self.inbox.get(m.round, {})
+        if not m.expected <= box.keys():
+            return
+        ids, w = m.row
+        # Neighbours that left after the row was made: fold their weight into ours.
+        own_extra = sum(xi for j, xi in zip(ids, w) if j != self.id and j not in box)
+        weights, critics, lams = [], [], []
+        for j, xi in zip(ids, w):
+            if j == self.id:
+                weights.append(xi + own_extra)
+                critics.append(m.local.state.critic)
+                lams.append(m.local.state.multiplier)
+            elif j in box:
+                weights.append(xi)
+                critics.append(box[j][0])
+                lams.append(box[j][1])
+        self.state = consensus_update(m.local, m.round, np.asarray(weights), critics, lams,
+                                      self.steps, self.b, self.cfg.lambda_max)
+        self.inbox.pop(m.round, None)
+        for r in [r for r in self.inbox if r <= m.round]:
+            del self.inbox[r]
+        self.mixing = None
+        self.rounds_done += 1
+        done = m.round + 1
+        if done % self.cfg.log_every == 0 or done == self.cfg.steps:
+            self._report(done)
+        if self.checkpoint is not None and self.cfg.checkpoint_every and \
+                done % self.cfg.checkpoint_every == 0:
+            self.checkpoint(self)
+        if self.after is None and not self.waiting:
+            self._finish()
+            return
+        while self.waiting and self.mixing is None and not self.finished:
+            self._process(self.waiting.pop(0))
+
+    def poll(self, now: float) -> None:
+        """A live neighbour that does not gossip within the round deadline is left out of
+        this round, like a departed one; the run must not stall on a hung peer."""
+        m = self.mixing
+        if m is None or m.row is None or not m.expected:
+            return
+        if now - m.started > self.cfg.round_deadline:
+            box = self.inbox.get(m.round, {})
+            late = sorted(m.expected - box.keys())
+            self.log(f"round {m.round}: no gossip from {late} within "
+                     f"{self.cfg.round_deadline} s; mixing without them")
+            m.expected -= set(late)
+            self._try_finish_mixing()
+
+    # -- reporting --------------------------------------------------------------------------------
+
+    def policy(self) -> np.ndarray:
+        return policy_table(self.state.theta, self._psi)
+
+    def _report(self, done: int) -> None:
+        evaluate = done % self.cfg.eval_every == 0 or done == self.cfg.steps
+        table = self.policy() if evaluate else None
+        msg = Report(done, self.id, self.state.multiplier, self.state.critic,
+                     None if table is None else table.ravel(), self.game.n_states,
+                     self.game.n_actions)
+        self.transport.put(self.keys.report(self.id), msg.encode())
+
+    def _finish(self) -> None:
+        if self.checkpoint is not None:
+            self.checkpoint(self)
+        self.finished = True

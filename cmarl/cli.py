@@ -1,0 +1,235 @@
+"""The `cmarl` command.
+
+Exit codes: 0 success, 1 a run that failed, 2 bad usage or bad configuration (with a one-line
+reason on stderr), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+from .config import ConfigError, load_config, parse_override
+
+EXIT_FAIL, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
+
+
+class UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line and exit 2, like every other usage error here
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _config_args(p: argparse.ArgumentParser, run: bool = True) -> None:
+    p.add_argument("--preset", default="paper", help="paper (the seed's settings) or tuned")
+    p.add_argument("--config", metavar="FILE", help="TOML file of config keys (flat)")
+    p.add_argument("--agents", type=int, metavar="N", help="number of agents")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config key (repeatable)")
+    if run:
+        p.add_argument("--steps", type=int, metavar="T", help="learning rounds")
+        p.add_argument("--seed", type=int, metavar="S", help="root seed")
+        p.add_argument("--transport", choices=("loopback", "zenoh"), help="transport")
+        p.add_argument("--eval-every", type=int, metavar="E", help="rounds between exact evals")
+
+
+def _load(args) -> "Config":  # noqa: F821
+    overrides = dict(parse_override(s) for s in args.set)
+    for name in ("agents", "steps", "seed", "transport", "eval_every"):
+        value = getattr(args, name, None)
+        if value is not None:
+            overrides[name] = value
+    if overrides.get("eval_every") is not None and "log_every" not in overrides:
+        # a user who asks for evaluations every E rounds should not have to align log_every
+        import math
+
+        from .config import PRESETS, Config
+
+        log_every = PRESETS.get(args.preset, {}).get("log_every", Config.log_every)
+        overrides["log_every"] = math.gcd(log_every, overrides["eval_every"])
+    return load_config(args.preset, args.config, overrides)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="cmarl", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("run", help="run the experiment and write a run directory")
+    _config_args(p)
+    p.add_argument("--out", metavar="DIR", help="run directory (default runs/<timestamp>)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no role logs")
+
+    p = sub.add_parser("bound", help="print the LP bound J* and the optimal multiplier")
+    _config_args(p, run=False)
+
+    p = sub.add_parser("plot", help="redraw the figures of a run directory from metrics.csv")
+    p.add_argument("dir", metavar="DIR")
+
+    p = sub.add_parser("config", help="print the resolved config as TOML")
+    _config_args(p)
+    return parser
+
+
+def main(argv=None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+    except UsageError as exc:
+        print(str(exc), file=sys.stderr)
+        return EXIT_USAGE
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0)
+    try:
+        return COMMANDS[args.command](args)
+    except (ConfigError, UsageError) as exc:
+        print(f"cmarl: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("cmarl: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+# -- commands -------------------------------------------------------------------------------------
+
+
+def cmd_config(args) -> int:
+    sys.stdout.write(_load(args).as_toml())
+    return 0
+
+
+def cmd_bound(args) -> int:
+    from .runner import build_game
+
+    cfg = _load(args)
+    game = build_game(cfg)
+    try:
+        j_star, lam = game.lp_bound()
+    except RuntimeError as exc:
+        raise ConfigError(f"no policy satisfies the constraint ({exc}); raise b or lower m") from None
+    print(f"agents            {cfg.agents}")
+    print(f"J* (LP bound)     {j_star:.10g}")
+    print("lambda* (dual)    " + ", ".join(f"{x:.10g}" for x in lam))
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from .plots import draw_figures
+
+    path = os.path.join(args.dir, "metrics.csv")
+    if not os.path.exists(path):
+        raise UsageError(f"{path} does not exist: DIR must be a run directory")
+    try:
+        for p in draw_figures(args.dir):
+            print(p)
+    except (ValueError, KeyError) as exc:
+        print(f"cmarl: cannot read {path}: {exc}", file=sys.stderr)
+        return EXIT_FAIL
+    return 0
+
+
+def cmd_run(args) -> int:
+    from . import runner
+
+    cfg = _load(args)
+    out = args.out or runner.default_out_dir()
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"cannot create run directory {out}: {exc.strerror}") from None
+    game = runner.build_game(cfg)
+    try:
+        j_star, lam_star = runner.lp_bound(cfg, game)
+    except RuntimeError as exc:
+        raise ConfigError(f"no policy satisfies the constraint ({exc}); raise b or lower m") from None
+    from .config import check_lambda_max
+
+    check_lambda_max(cfg, lam_star)
+    rho = runner.rho_estimate(cfg)
+    if not args.quiet:
+        print(f"cmarl run: {cfg.agents} agents, {cfg.steps} rounds, seed {cfg.seed}, "
+              f"{cfg.features} features, {cfg.transport} transport -> {out}")
+        print(f"consensus weights: {cfg.topology}, rho = {rho:.4f} (spectral norm of "
+              f"E[Xi^T (I - 11^T/N) Xi]); LP bound J* = {j_star:.6g}, lambda* = "
+              + ", ".join(f"{x:.6g}" for x in lam_star))
+    bar = None if args.quiet else Progress(cfg.steps)
+    if cfg.transport == "loopback":
+        summary = runner.run_loopback(cfg, out, progress=bar, quiet=args.quiet)
+    else:
+        from .launcher import run_zenoh
+
+        summary = run_zenoh(cfg, out, progress=bar, quiet=args.quiet)
+    if bar is not None:
+        bar.close()
+    summary["rho"] = rho
+    if not args.quiet:
+        print_summary(summary, out)
+    return 0 if summary.get("completed", True) else EXIT_FAIL
+
+
+def print_summary(s: dict, out: str) -> None:
+    def f(x, spec=".6g"):
+        return "-" if x is None else format(x, spec)
+
+    g = s["G"][0] if s.get("G") else None
+    gb = s["G_minus_b"][0] if s.get("G_minus_b") else None
+    rows = [
+        ("rounds", f(s["steps"], "d")),
+        ("agents live at the end", ", ".join(map(str, s["live_agents"]))),
+        ("exact J (final joint policy)", f(s["J"])),
+        ("LP bound J*", f(s["lp_bound"]["J_star"])),
+        ("J / J*", f(s.get("J_over_J_star"), ".4f")),
+        ("exact G", f(g)),
+        ("G - b", f(gb, "+.5f")),
+        ("mean multiplier", ", ".join(f(x) for x in s["lambda_mean"])),
+        ("LP multiplier lambda*", ", ".join(f(x) for x in s["lp_bound"]["lambda_star"])),
+        ("multiplier spread", f(s["lambda_spread"], ".3e")),
+        ("rounds per second", f(s["steps_per_s"], ".1f")),
+        ("wall time (s)", f(s["wall_s"], ".2f")),
+        ("join/leave events", str(len(s.get("events", [])))),
+        ("messages dropped", str(s.get("dropped_messages", 0))),
+    ]
+    width = max(len(k) for k, _ in rows)
+    print()
+    print("-" * (width + 24))
+    for k, v in rows:
+        print(f"{k:<{width}}  {v}")
+    print("-" * (width + 24))
+    print(f"wrote {out}/: config.toml metrics.csv summary.json policy.npy "
+          f"multipliers.png objective.png")
+
+
+class Progress:
+    """A one-line progress bar on stderr (redrawn at most ten times a second)."""
+
+    def __init__(self, total: int, stream=sys.stderr):
+        self.total, self.stream = total, stream
+        self.start = time.perf_counter()
+        self.last = 0.0
+        self.tty = stream.isatty()
+
+    def __call__(self, done: int) -> None:
+        now = time.perf_counter()
+        if now - self.last < (0.1 if self.tty else 5.0) and done < self.total:
+            return
+        self.last = now
+        frac = done / self.total if self.total else 1.0
+        rate = done / (now - self.start) if now > self.start else 0.0
+        bar = "#" * int(30 * frac)
+        line = f"[{bar:<30}] {done}/{self.total} rounds {rate:,.0f}/s"
+        self.stream.write(("\r" + line) if self.tty else (line + "\n"))
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+COMMANDS = {"run": cmd_run, "bound": cmd_bound, "plot": cmd_plot, "config": cmd_config}
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,269 @@
+"""Run configuration: one typed dataclass, one flat TOML format, validated once at start-up.
+
+Every field has a docstring (``doc`` metadata) that the README's config reference is made from.
+``load_config`` merges, in order: the preset, a TOML file, command-line overrides; then
+``validate`` refuses anything that cannot run, with a message that says what to change.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+GENERATORS = ("erdos_renyi", "ring", "complete", "pairwise")
+FEATURES = ("paper", "structured")
+TRANSPORTS = ("loopback", "zenoh")
+GAMES = ("cournot",)
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot run; the message says what to change."""
+
+
+def _f(default, doc, **kw):
+    return field(default=default, metadata={"doc": doc, **kw})
+
+
+@dataclass(frozen=True)
+class Config:
+    # -- the run
+    agents: int = _f(5, "number of agents at the start of the run")
+    steps: int = _f(20000, "learning rounds T (each agent does T actor-critic updates)")
+    seed: int = _f(0, "root seed; every generator derives from it by role and agent id")
+    transport: str = _f("loopback", "loopback (one process) or zenoh (one process per role)")
+    log_every: int = _f(10, "rounds between metric rows (lambda of every agent, spreads)")
+    eval_every: int = _f(500, "rounds between exact evaluations of the joint policy (J, G)")
+    # -- the game
+    game: str = _f("cournot", "the constrained Markov game")
+    features: str = _f("paper", "paper (random features of SPEC 3) or structured")
+    feature_seed: int = _f(0, "seed of the paper features (same for every agent)")
+    m: tuple = _f((0.1, 0.3, 0.5, 0.1, 0.0), "constraint coefficients m_n of agents 0, 1, ...")
+    m_default: float = _f(0.1, "m of agents beyond the list m")
+    b: float = _f(0.75, "constraint bound: average m_n x must stay <= b")
+    h: float = _f(1.0, "unit production cost h")
+    noise: float = _f(0.0, "std of zero-mean Gaussian noise added to observed costs (0: off)")
+    # -- step sizes: alpha_t = alpha0 (t + alpha_t0)^-alpha_exp, and so on (SPEC 2)
+    alpha0: float = _f(1.0, "critic and running-average step-size scale")
+    alpha_exp: float = _f(0.6, "critic step-size exponent")
+    alpha_t0: float = _f(1.0, "critic step-size offset t0")
+    beta0: float = _f(1.0, "actor step-size scale")
+    beta_exp: float = _f(0.75, "actor step-size exponent (must exceed alpha_exp)")
+    beta_t0: float = _f(1.0, "actor step-size offset t0")
+    gamma0: float = _f(1.0, "multiplier step-size scale")
+    gamma_exp: float = _f(0.9, "multiplier step-size exponent (must exceed beta_exp)")
+    gamma_t0: float = _f(1.0, "multiplier step-size offset t0")
+    # -- projections and initial values
+    theta_max: float = _f(math.inf, "actor box [-theta_max, theta_max]^d; inf turns it off")
+    lambda_max: float = _f(30.0, "multiplier box [0, lambda_max]; must exceed the LP multiplier")
+    lambda_init: float = _f(0.0, "initial multiplier estimate of every agent")
+    # -- consensus weights
+    topology: str = _f("erdos_renyi", "weight generator: erdos_renyi, ring, complete, pairwise")
+    edge_prob: float = _f(0.5, "edge probability of the fresh Erdos-Renyi graph of each round")
+    weights_ahead: int = _f(32, "rounds of weights the topology service keeps sent ahead")
+    # -- distributed runtime
+    round_deadline: float = _f(10.0, "seconds a role waits for a live agent before dropping it")
+    lease_ms: int = _f(2000, "Zenoh transport lease on every process (failure detection)")
+    checkpoint_every: int = _f(1000, "rounds between agent checkpoints (0: only on clean exit)")
+
+    def as_toml(self) -> str:
+        lines = []
+        for f in fields(self):
+            lines.append(f"# {f.metadata['doc']}")
+            lines.append(f"{f.name} = {_toml_value(getattr(self, f.name))}")
+        return "\n".join(lines) + "\n"
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["m"] = list(self.m)
+        return d
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (tuple, list)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+PRESETS: dict[str, dict] = {
+    # The seed's experiment as the paper specifies it: random features, paper step sizes.
+    "paper": {},
+    # Structured features, step sizes chosen for the game (docs/results.md says how).
+    "tuned": {
+        "features": "structured",
+        "alpha0": 1.0,
+        "alpha_exp": 0.6,
+        "alpha_t0": 100.0,
+        "beta0": 2.0,
+        "beta_exp": 0.7,
+        "beta_t0": 100.0,
+        "gamma0": 2.0,
+        "gamma_exp": 0.8,
+        "gamma_t0": 100.0,
+        "theta_max": 50.0,
+    },
+}
+
+_FIELDS = {f.name: f for f in fields(Config)}
+
+
+def _coerce(name: str, value):
+    """Check one raw value against the field's type; return it in the field's type."""
+    f = _FIELDS.get(name)
+    if f is None:
+        known = ", ".join(sorted(_FIELDS))
+        raise ConfigError(f"unknown config key {name!r}; known keys: {known}")
+    default = f.default
+    what = None
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+        what = "true or false"
+    elif isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+        what = "an integer"
+    elif isinstance(default, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        what = "a number"
+        if ok:
+            value = float(value)
+    elif isinstance(default, str):
+        ok = isinstance(value, str)
+        what = "a string"
+    elif isinstance(default, tuple):
+        ok = isinstance(value, (list, tuple)) and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in value
+        )
+        what = "a list of numbers"
+        if ok:
+            value = tuple(float(x) for x in value)
+    else:  # pragma: no cover - every field has one of the types above
+        ok = True
+    if not ok:
+        raise ConfigError(f"{name} must be {what}, got {value!r}")
+    return value
+
+
+def parse_override(text: str) -> tuple[str, object]:
+    """``key=value`` with a TOML value (strings may go unquoted)."""
+    if "=" not in text:
+        raise ConfigError(f"--set takes key=value, got {text!r}")
+    key, raw = (s.strip() for s in text.split("=", 1))
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, value
+
+
+def load_config(
+    preset: str | None = "paper", path: str | Path | None = None, overrides: dict | None = None
+) -> Config:
+    """Preset, then TOML file, then overrides; validated. Raises ConfigError."""
+    values: dict = {}
+    if preset is not None:
+        if preset not in PRESETS:
+            raise ConfigError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}")
+        values.update(PRESETS[preset])
+    if path is not None:
+        try:
+            with open(path, "rb") as fh:
+                data = tomllib.load(fh)
+        except FileNotFoundError:
+            raise ConfigError(f"config file {path} does not exist") from None
+        except OSError as exc:
+            raise ConfigError(f"cannot read config file {path}: {exc.strerror}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
+        for key, value in data.items():
+            if isinstance(value, dict):
+                raise ConfigError(f"config file {path}: tables ([{key}]) are not used; keys are flat")
+            values[key] = value
+    values.update(overrides or {})
+    typed = {k: _coerce(k, v) for k, v in values.items()}
+    cfg = replace(Config(), **typed)
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: Config) -> Config:
+    def need(ok: bool, message: str):
+        if not ok:
+            raise ConfigError(message)
+
+    need(cfg.agents >= 1, f"agents must be at least 1, got {cfg.agents}")
+    need(cfg.agents <= 1000, f"agents must be at most 1000, got {cfg.agents}")
+    need(cfg.steps >= 1, f"steps must be at least 1, got {cfg.steps}")
+    need(cfg.seed >= 0, f"seed must be nonnegative, got {cfg.seed}")
+    need(cfg.log_every >= 1, f"log_every must be at least 1, got {cfg.log_every}")
+    need(cfg.eval_every >= 1, f"eval_every must be at least 1, got {cfg.eval_every}")
+    need(
+        cfg.eval_every % cfg.log_every == 0,
+        f"eval_every ({cfg.eval_every}) must be a multiple of log_every ({cfg.log_every})",
+    )
+    need(cfg.transport in TRANSPORTS, f"transport must be one of {', '.join(TRANSPORTS)}")
+    need(cfg.game in GAMES, f"game must be one of {', '.join(GAMES)}, got {cfg.game!r}")
+    need(cfg.features in FEATURES, f"features must be one of {', '.join(FEATURES)}")
+    need(cfg.feature_seed >= 0, "feature_seed must be nonnegative")
+    need(all(math.isfinite(x) for x in cfg.m), "m must hold finite numbers")
+    for name in ("m_default", "b", "h", "noise"):
+        need(math.isfinite(getattr(cfg, name)), f"{name} must be finite")
+    need(cfg.noise >= 0, f"noise must be >= 0, got {cfg.noise}")
+    for s in ("alpha", "beta", "gamma"):
+        scale, exp, t0 = getattr(cfg, s + "0"), getattr(cfg, s + "_exp"), getattr(cfg, s + "_t0")
+        need(math.isfinite(scale) and scale > 0, f"{s}0 must be a positive number, got {scale}")
+        need(
+            0.5 < exp <= 1.0,
+            f"{s}_exp must lie in (0.5, 1] (sum of steps infinite, of squares finite), got {exp}",
+        )
+        need(math.isfinite(t0) and t0 >= 1, f"{s}_t0 must be >= 1, got {t0}")
+    need(
+        cfg.beta_exp > cfg.alpha_exp,
+        f"timescales: the actor must be slower than the critic (beta_t/alpha_t -> 0): set "
+        f"beta_exp above alpha_exp (now {cfg.beta_exp} <= {cfg.alpha_exp})",
+    )
+    need(
+        cfg.gamma_exp > cfg.beta_exp,
+        f"timescales: the multiplier must be slower than the actor (gamma_t/beta_t -> 0): set "
+        f"gamma_exp above beta_exp (now {cfg.gamma_exp} <= {cfg.beta_exp})",
+    )
+    need(cfg.theta_max > 0, f"theta_max must be positive (inf: no projection), got {cfg.theta_max}")
+    need(
+        math.isfinite(cfg.lambda_max) and cfg.lambda_max > 0,
+        f"lambda_max must be a positive finite number, got {cfg.lambda_max}",
+    )
+    need(
+        0 <= cfg.lambda_init <= cfg.lambda_max,
+        f"lambda_init must lie in [0, lambda_max={cfg.lambda_max}], got {cfg.lambda_init}",
+    )
+    need(cfg.topology in GENERATORS, f"topology must be one of {', '.join(GENERATORS)}")
+    need(0 < cfg.edge_prob <= 1, f"edge_prob must lie in (0, 1], got {cfg.edge_prob}")
+    need(cfg.weights_ahead >= 2, f"weights_ahead must be at least 2, got {cfg.weights_ahead}")
+    need(
+        math.isfinite(cfg.round_deadline) and cfg.round_deadline > 0,
+        f"round_deadline must be a positive number of seconds, got {cfg.round_deadline}",
+    )
+    need(cfg.lease_ms >= 100, f"lease_ms must be at least 100, got {cfg.lease_ms}")
+    need(cfg.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {cfg.checkpoint_every}")
+    return cfg
+
+
+def check_lambda_max(cfg: Config, lambda_star) -> None:
+    """SPEC 2: lambda_max must sit well above the optimal multiplier, or the constraint cannot
+    be enforced. 'Well above' is taken as 1.5 times."""
+    top = float(max(lambda_star)) if len(lambda_star) else 0.0
+    if cfg.lambda_max < 1.5 * top:
+        raise ConfigError(
+            f"lambda_max={cfg.lambda_max} is not well above the optimal multiplier "
+            f"{top:.4g} of this game (LP bound); set lambda_max to at least {1.5 * top:.3g}"
+        )

@@ -1,0 +1,387 @@
+"""Wire messages: small typed records with a versioned msgpack encoding.
+
+Every message is a msgpack array ``[VERSION, kind, field, field, ...]`` in the order of its
+``FIELDS``. Float vectors travel as raw little-endian float64 bytes, so a value crosses every
+transport bit for bit (the determinism of SPEC section 6 depends on it).
+
+``decode`` validates everything it can know without the game: version, kind, field count and
+types, integer ranges, finite floats, array lengths that are whole float64s. Checks that need the
+receiver's context (the critic dimension, whether a sender is a neighbour, whether a round is
+stale) are the receiving role's job. Every failure raises ``MessageError`` and nothing else.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import ClassVar
+
+import msgpack
+import numpy as np
+
+VERSION = 1
+
+MAX_INT = 2**53  # ids and rounds above this are refused: no legitimate run gets there
+MAX_LIST = 1 << 16  # member lists and batches: bound what a hostile sender can make us allocate
+MAX_BYTES = 1 << 24  # one float array: 16 MiB
+MAX_TEXT = 4096
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message of the expected kind."""
+
+
+# -- field kinds ----------------------------------------------------------------------------------
+
+
+def _int(value, name):
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise MessageError(f"field {name!r} must be an integer, got {type(value).__name__}")
+    if not 0 <= value < MAX_INT:
+        raise MessageError(f"field {name!r} out of range: {value}")
+    return value
+
+
+def _float(value, name):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise MessageError(f"field {name!r} must be a number, got {type(value).__name__}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise MessageError(f"field {name!r} is not finite")
+    return value
+
+
+def _bool(value, name):
+    if not isinstance(value, bool):
+        raise MessageError(f"field {name!r} must be a boolean")
+    return value
+
+
+def _text(value, name):
+    if not isinstance(value, str) or len(value) > MAX_TEXT:
+        raise MessageError(f"field {name!r} must be a string of at most {MAX_TEXT} characters")
+    return value
+
+
+def _ints(value, name):
+    if not isinstance(value, (list, tuple)) or len(value) > MAX_LIST:
+        raise MessageError(f"field {name!r} must be a list of at most {MAX_LIST} integers")
+    return tuple(_int(v, name) for v in value)
+
+
+def _vector(value, name):
+    if not isinstance(value, bytes) or len(value) % 8 or len(value) > MAX_BYTES:
+        raise MessageError(f"field {name!r} must be float64 bytes")
+    arr = np.frombuffer(value, dtype="<f8")
+    if not np.all(np.isfinite(arr)):
+        raise MessageError(f"field {name!r} holds a NaN or an infinity")
+    return arr
+
+
+def _vector_list(value, name):
+    if not isinstance(value, (list, tuple)) or len(value) > MAX_LIST:
+        raise MessageError(f"field {name!r} must be a list of float64 vectors")
+    return tuple(_vector(v, name) for v in value)
+
+
+def _ints_list(value, name):
+    if not isinstance(value, (list, tuple)) or len(value) > MAX_LIST:
+        raise MessageError(f"field {name!r} must be a list of integer lists")
+    return tuple(_ints(v, name) for v in value)
+
+
+def _optional(check):
+    def optional(value, name):
+        return None if value is None else check(value, name)
+
+    return optional
+
+
+_ENCODERS = {
+    _vector: lambda v: np.ascontiguousarray(v, dtype="<f8").tobytes(),
+    _vector_list: lambda vs: [np.ascontiguousarray(v, dtype="<f8").tobytes() for v in vs],
+    _ints: lambda v: [int(x) for x in v],
+    _ints_list: lambda vs: [[int(x) for x in v] for v in vs],
+    _int: int,
+    _float: float,
+}
+
+
+def _encoder(check):
+    inner = getattr(check, "inner", None)
+    if inner is not None:
+        enc = _ENCODERS.get(inner, lambda v: v)
+        return lambda v: None if v is None else enc(v)
+    return _ENCODERS.get(check, lambda v: v)
+
+
+def optional(check):
+    f = _optional(check)
+    f.inner = check
+    return f
+
+
+# -- the messages ---------------------------------------------------------------------------------
+
+
+class Message:
+    """Base of all wire messages. Subclasses are dataclasses with a KIND and a FIELDS schema."""
+
+    KIND: ClassVar[str]
+    SCHEMA: ClassVar[tuple]
+
+    def encode(self) -> bytes:
+        return encode(self)
+
+
+_REGISTRY: dict[str, type[Message]] = {}
+
+
+def message(kind: str, **schema):
+    """Class decorator: register a dataclass as wire message ``kind`` with per-field checks."""
+
+    def wrap(cls):
+        cls = dataclass(frozen=True, slots=True)(cls)
+        names = tuple(f.name for f in fields(cls))
+        if set(names) != set(schema):
+            raise TypeError(f"schema of {kind} does not match its fields")
+        cls.KIND = kind
+        cls.SCHEMA = tuple((n, schema[n], _encoder(schema[n])) for n in names)
+        _REGISTRY[kind] = cls
+        return cls
+
+    return wrap
+
+
+@message(
+    "observation",
+    round=_int,
+    agent=_int,
+    members=optional(_ints),
+    actions=optional(_ints),
+    state=optional(_int),
+    cost=optional(_float),
+    constraint_costs=optional(_vector),
+)
+class Observation(Message):
+    """Environment -> agent n, private: everything of the step k-1 -> k that agent n may see.
+
+    ``members``/``actions`` are the joint action a^{k-1} (None on an agent's first observation);
+    ``state`` is s^k, ``cost`` c_n^k and ``constraint_costs`` g_n^k. The final observation of a
+    run carries a^{k-1} and no state: the agent finishes its last round and sends no action.
+    """
+
+    round: int
+    agent: int
+    members: tuple | None
+    actions: tuple | None
+    state: int | None
+    cost: float | None
+    constraint_costs: np.ndarray | None
+
+    @property
+    def first(self) -> bool:
+        return self.members is None
+
+    @property
+    def final(self) -> bool:
+        return self.state is None
+
+
+@message("action", round=_int, agent=_int, action=_int)
+class Action(Message):
+    """Agent n -> environment: a_n^k, sampled from pi_{theta_n^{k-1}}( . | s^k)."""
+
+    round: int
+    agent: int
+    action: int
+
+
+@message("gossip", round=_int, sender=_int, recipient=_int, critic=_vector, multiplier=_vector)
+class Gossip(Message):
+    """Agent -> one neighbour: the consensus inputs of round t, w~_n (critic after its TD step)
+    and lambda_n^t (multiplier before mixing)."""
+
+    round: int
+    sender: int
+    recipient: int
+    critic: np.ndarray
+    multiplier: np.ndarray
+
+
+@message("weights", agent=_int, first_round=_int, ids=_ints_list, weights=_vector_list)
+class Weights(Message):
+    """Topology -> agent n: row n of Xi^t for rounds first_round, first_round+1, ...
+
+    ``ids[i]`` are the agents with a positive weight in row n of round first_round+i (n
+    included, ascending) and ``weights[i]`` those weights.
+    """
+
+    agent: int
+    first_round: int
+    ids: tuple
+    weights: tuple
+
+
+@message("tick", round=_int, members=_ints)
+class Tick(Message):
+    """Environment -> topology and recorder: the environment is at step k with this market."""
+
+    round: int
+    members: tuple
+
+
+@message(
+    "report",
+    round=_int,
+    agent=_int,
+    multiplier=_vector,
+    critic=_vector,
+    policy=optional(_vector),
+    n_states=_int,
+    n_actions=_int,
+)
+class Report(Message):
+    """Agent -> recorder: its multiplier and critic after ``round`` completed rounds, and at
+    evaluation rounds its policy table pi_theta_n(a|s) (flattened n_states x n_actions)."""
+
+    round: int
+    agent: int
+    multiplier: np.ndarray
+    critic: np.ndarray
+    policy: np.ndarray | None
+    n_states: int
+    n_actions: int
+
+    def policy_table(self) -> np.ndarray | None:
+        if self.policy is None:
+            return None
+        return self.policy.reshape(self.n_states, self.n_actions)
+
+
+@message("event", round=_int, agent=_int, what=_text, reason=_text)
+class Event(Message):
+    """Membership event (``join`` or ``leave``) as the topology service or environment saw it."""
+
+    round: int
+    agent: int
+    what: str
+    reason: str
+
+
+@message("stop", reason=_text)
+class Stop(Message):
+    """Ends every role's loop."""
+
+    reason: str
+
+
+@message("join_request", agent=optional(_int), resume_round=optional(_int))
+class JoinRequest(Message):
+    """A starting agent asks the topology service for an id (None: any free id)."""
+
+    agent: int | None
+    resume_round: int | None
+
+
+@message("join_reply", agent=_int, accepted=_bool, reason=_text, round=_int)
+class JoinReply(Message):
+    """The id granted (or the refusal) and the round the environment is at."""
+
+    agent: int
+    accepted: bool
+    reason: str
+    round: int
+
+
+# -- codec ----------------------------------------------------------------------------------------
+
+
+def encode(msg: Message) -> bytes:
+    body = [VERSION, msg.KIND]
+    for name, _check, enc in msg.SCHEMA:
+        body.append(enc(getattr(msg, name)))
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def decode(payload: bytes, expected: type[Message] | tuple[type[Message], ...] | None = None):
+    """Bytes -> validated message. Raises MessageError on anything else, never another error."""
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise MessageError("payload is not bytes")
+    if len(payload) > MAX_BYTES * 4:
+        raise MessageError("payload too large")
+    try:
+        body = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, use_list=True)
+    except Exception as exc:  # msgpack raises several types on garbage; all mean the same here
+        raise MessageError(f"not msgpack: {type(exc).__name__}") from None
+    if not isinstance(body, list) or len(body) < 2:
+        raise MessageError("not a cmarl message")
+    version, kind = body[0], body[1]
+    if version != VERSION:
+        raise MessageError(f"unsupported message version {version!r} (this build speaks {VERSION})")
+    cls = _REGISTRY.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise MessageError(f"unknown message kind {kind!r}")
+    if expected is not None:
+        allowed = expected if isinstance(expected, tuple) else (expected,)
+        if cls not in allowed:
+            raise MessageError(f"unexpected message kind {kind!r}")
+    values = body[2:]
+    if len(values) != len(cls.SCHEMA):
+        raise MessageError(f"{kind}: expected {len(cls.SCHEMA)} fields, got {len(values)}")
+    try:
+        args = [check(v, name) for (name, check, _enc), v in zip(cls.SCHEMA, values)]
+    except MessageError as exc:
+        raise MessageError(f"{kind}: {exc}") from None
+    msg = cls(*args)
+    _check_consistency(msg)
+    return msg
+
+
+def _check_consistency(msg: Message) -> None:
+    """Cross-field checks that hold for every receiver."""
+    if isinstance(msg, Observation):
+        if (msg.members is None) != (msg.actions is None):
+            raise MessageError("observation: members and actions go together")
+        if msg.members is not None:
+            if len(msg.members) != len(msg.actions) or not msg.members:
+                raise MessageError("observation: members and actions differ in length")
+            if list(msg.members) != sorted(set(msg.members)):
+                raise MessageError("observation: members must be ascending and distinct")
+            if msg.agent not in msg.members:
+                raise MessageError("observation: the joint action does not include its recipient")
+        if (msg.cost is None) != (msg.constraint_costs is None):
+            raise MessageError("observation: cost and constraint costs go together")
+        if msg.cost is not None and (msg.state is None or msg.members is None):
+            raise MessageError("observation: costs come with a state and a joint action")
+        if msg.members is not None and msg.state is not None and msg.cost is None:
+            raise MessageError("observation: a step with a state must carry its costs")
+        if msg.members is None and msg.state is None:
+            raise MessageError("observation: neither a joint action nor a state")
+    elif isinstance(msg, Weights):
+        if len(msg.ids) != len(msg.weights) or not msg.ids:
+            raise MessageError("weights: ids and weights differ in length")
+        for ids, w in zip(msg.ids, msg.weights):
+            if len(ids) != len(w) or list(ids) != sorted(set(ids)) or msg.agent not in ids:
+                raise MessageError("weights: a row must list distinct ascending ids incl. its agent")
+            if np.any(w < 0) or abs(float(w.sum()) - 1.0) > 1e-9:
+                raise MessageError("weights: a row must be nonnegative and sum to 1")
+    elif isinstance(msg, Tick):
+        if list(msg.members) != sorted(set(msg.members)):
+            raise MessageError("tick: members must be ascending and distinct")
+    elif isinstance(msg, Report):
+        if msg.policy is not None:
+            if msg.policy.size != msg.n_states * msg.n_actions or msg.policy.size == 0:
+                raise MessageError("report: policy size does not match its shape")
+            table = msg.policy.reshape(msg.n_states, msg.n_actions)
+            if np.any(table < 0) or np.any(np.abs(table.sum(axis=1) - 1.0) > 1e-6):
+                raise MessageError("report: policy rows must be distributions")
+    elif isinstance(msg, Gossip):
+        if msg.sender == msg.recipient:
+            raise MessageError("gossip: sender and recipient are the same agent")
+    elif isinstance(msg, Event):
+        if msg.what not in ("join", "leave"):
+            raise MessageError("event: what must be 'join' or 'leave'")
+
+
+ALL_MESSAGES = tuple(_REGISTRY.values())

@@ -1,0 +1,90 @@
+"""The paper's two figures, drawn from metrics.csv (so `cmarl plot DIR` redraws them any time):
+the local multipliers of every agent over training, and J with G - b over training."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+
+import numpy as np
+
+
+def read_metrics(path: str) -> dict[str, np.ndarray]:
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    if not rows:
+        raise ValueError(f"{path} is empty")
+    header, body = rows[0], rows[1:]
+    cols = {}
+    for i, name in enumerate(header):
+        cols[name] = np.array([float(r[i]) if i < len(r) and r[i] != "" else np.nan for r in body])
+    return cols
+
+
+def draw_figures(run_dir: str) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = read_metrics(os.path.join(run_dir, "metrics.csv"))
+    b = lp = None
+    summary_path = os.path.join(run_dir, "summary.json")
+    if os.path.exists(summary_path):
+        with open(summary_path) as fh:
+            summary = json.load(fh)
+        b = summary.get("b")
+        lp = summary.get("lp_bound") or {}
+    t = cols["round"]
+    written = []
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    lam_cols = [c for c in cols if c.startswith("lambda_") and c[7:].replace("_", "").isdigit()]
+    for c in lam_cols:
+        if np.all(np.isnan(cols[c])):
+            continue
+        ax.plot(t, cols[c], lw=1.0, label=f"agent {c[7:]}")
+    if lp and lp.get("lambda_star") is not None:
+        ax.axhline(lp["lambda_star"][0], color="k", ls="--", lw=0.8, label=r"LP $\lambda^*$")
+    ax.set_xlabel("round t")
+    ax.set_ylabel(r"local multiplier $\lambda_n^t$")
+    ax.set_title("Consensus of the local multipliers")
+    ax.legend(fontsize=8, ncol=2)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = os.path.join(run_dir, "multipliers.png")
+    _save(fig, path)
+    written.append(path)
+    plt.close(fig)
+
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    ev = ~np.isnan(cols["J"])
+    ax1.plot(t[ev], cols["J"][ev], marker=".", lw=1.2, label="exact J of the joint policy")
+    if lp and lp.get("J_star") is not None:
+        ax1.axhline(lp["J_star"], color="k", ls="--", lw=0.8, label="LP bound J*")
+    ax1.set_ylabel("global objective cost J")
+    ax1.legend(fontsize=8)
+    ax1.grid(alpha=0.3)
+    g_cols = [c for c in cols if c == "G" or c.startswith("G_")]
+    for k, c in enumerate(g_cols):
+        bk = b[k] if isinstance(b, list) else (b if b is not None else 0.0)
+        ax2.plot(t[ev], cols[c][ev] - bk, marker=".", lw=1.2, label=f"G{'' if len(g_cols) == 1 else k} - b")
+    ax2.axhline(0.0, color="k", ls="--", lw=0.8)
+    ax2.set_xlabel("round t")
+    ax2.set_ylabel("constraint violation G - b")
+    ax2.legend(fontsize=8)
+    ax2.grid(alpha=0.3)
+    fig.suptitle("Global objective and constraint during training")
+    fig.tight_layout()
+    path = os.path.join(run_dir, "objective.png")
+    _save(fig, path)
+    written.append(path)
+    plt.close(fig)
+    return written
+
+
+def _save(fig, path: str) -> None:
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=110)
+    os.replace(tmp, path)

@@ -1,0 +1,187 @@
+"""The recorder role: turns the agents' reports into metrics.csv, one row per logged round.
+
+A row holds each agent's multiplier, their spread (max - min), the critic disagreement (root mean
+square distance of the critics to their mean) and, at evaluation rounds, the exact J and G of the
+joint policy the agents reported. It holds no wall-clock value, so two runs with the same seed
+write the same bytes. Each row is written with a single write and flushed: a crash leaves whole
+rows only.
+
+The recorder is an observer, not a learner: it sees what agents publish for measurement
+(multipliers and critics, which they gossip anyway, and their policy tables at evaluation
+rounds), never their costs or their generators.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .keys import Keys
+from .messages import Event, Report, Stop, Tick
+from .role import Role
+from .transport import Transport
+
+LAG_ROWS = 3  # a row waits for late reporters until reports this many log rounds later arrive
+
+
+def critic_disagreement(critics: np.ndarray) -> float:
+    """sqrt(mean_n ||w_n - w_bar||^2): how far the critics are from consensus."""
+    critics = np.asarray(critics, dtype=float)
+    return float(np.sqrt(np.mean(np.sum((critics - critics.mean(axis=0)) ** 2, axis=1))))
+
+
+def multiplier_spread(multipliers: np.ndarray) -> float:
+    """max_n lambda_n - min_n lambda_n, the largest over constraints."""
+    multipliers = np.asarray(multipliers, dtype=float)
+    return float(np.max(multipliers.max(axis=0) - multipliers.min(axis=0)))
+
+
+def _fmt(x) -> str:
+    return "" if x is None else repr(float(x))
+
+
+class Recorder(Role):
+    name = "recorder"
+
+    def __init__(self, transport: Transport, keys: Keys, out_dir: str, max_agents: int,
+                 n_constraints: int, b, steps: int, log_every: int, evaluate, initial_agents,
+                 log=None):
+        super().__init__(transport, keys, log)
+        self.out_dir = out_dir
+        self.max_agents = max_agents
+        self.K = n_constraints
+        self.b = np.asarray(b, dtype=float)
+        self.steps = steps
+        self.log_every = log_every
+        self.evaluate = evaluate  # (policy tables (N,S,A), agent ids) -> (J, G)
+        self.pending: dict[int, dict[int, Report]] = {}
+        self.market: set[int] = set(initial_agents)  # who acts, as the environment's ticks say
+        self.dead: set[int] = set()
+        self.last_row = -1
+        self.rows_written = 0
+        self.final: dict | None = None  # the last row's values and policies, for the summary
+        self.events: list[dict] = []
+        self._handles = []
+        self._fd = None
+        self.header = self._header()
+
+    def _lambda_cols(self):
+        if self.K == 1:
+            return [f"lambda_{n}" for n in range(self.max_agents)]
+        return [f"lambda_{n}_{k}" for n in range(self.max_agents) for k in range(self.K)]
+
+    def _header(self):
+        g = ["G"] if self.K == 1 else [f"G_{k}" for k in range(self.K)]
+        return ["round", "live", *self._lambda_cols(), "lambda_mean", "lambda_spread",
+                "critic_disagreement", "J", *g]
+
+    def start(self) -> None:
+        os.makedirs(self.out_dir, exist_ok=True)
+        path = os.path.join(self.out_dir, "metrics.csv")
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.write(self._fd, (",".join(self.header) + "\n").encode())
+        t = self.transport
+        self._handles = [
+            t.subscribe(self.keys.reports, self.on_report),
+            t.subscribe(self.keys.event, self.on_event),
+            t.subscribe(self.keys.tick, self.on_tick),
+            t.subscribe(self.keys.stop, self.on_stop),
+            t.watch_liveliness(self.keys.alive_agents, self.on_liveliness),
+            t.declare_token(self.keys.alive_role("recorder")),
+        ]
+
+    def close(self) -> None:
+        for h in reversed(self._handles):
+            h.close()
+        self._handles = []
+        if self._fd is not None:
+            os.fsync(self._fd)
+            os.close(self._fd)
+            self._fd = None
+
+    def on_stop(self, key: str, payload: bytes) -> None:
+        if self.decode(payload, Stop) is not None:
+            self.flush_all()
+            self.finished = True
+
+    def on_event(self, key: str, payload: bytes) -> None:
+        msg = self.decode(payload, Event)
+        if msg is not None:
+            self.events.append({"round": msg.round, "agent": msg.agent, "event": msg.what,
+                                "reason": msg.reason})
+
+    def on_tick(self, key: str, payload: bytes) -> None:
+        msg = self.decode(payload, Tick)
+        if msg is not None:
+            self.market = set(msg.members)
+            self._flush_ready()
+
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        n = self.keys.agent_of(key)
+        if n is None:
+            return
+        if alive:
+            self.dead.discard(n)
+        else:
+            self.dead.add(n)
+            self._flush_ready()
+
+    def on_report(self, key: str, payload: bytes) -> None:
+        msg = self.decode(payload, Report)
+        if msg is None:
+            return
+        if self.keys.agent_of(key) != msg.agent:
+            return self.drop("report sender differs from its key")
+        if msg.agent >= self.max_agents:
+            return self.drop("report from an id beyond max_agents")
+        if msg.multiplier.shape != (self.K,):
+            return self.drop("report multiplier of the wrong size")
+        if msg.round <= self.last_row or msg.round > self.steps or (
+                msg.round % self.log_every and msg.round != self.steps):
+            return self.drop("report of a round that is not pending", f"round {msg.round}, last row {self.last_row}")
+        self.pending.setdefault(msg.round, {})[msg.agent] = msg
+        self._flush_ready()
+
+    def _flush_ready(self) -> None:
+        while self.pending:
+            r = min(self.pending)
+            got = self.pending[r]
+            expected = self.market - self.dead
+            newest = max(self.pending)
+            if expected <= got.keys() or newest >= r + LAG_ROWS * self.log_every:
+                self._write_row(r, self.pending.pop(r))
+            else:
+                return
+
+    def flush_all(self) -> None:
+        while self.pending:
+            r = min(self.pending)
+            self._write_row(r, self.pending.pop(r))
+
+    @property
+    def complete(self) -> bool:
+        return self.last_row == self.steps
+
+    def _write_row(self, r: int, reports: dict[int, Report]) -> None:
+        ids = sorted(reports)
+        lams = np.array([reports[n].multiplier for n in ids])
+        critics = [reports[n].critic for n in ids]
+        same_dim = len({c.shape for c in critics}) == 1
+        lam_cells = [""] * (self.max_agents * self.K)
+        for n in ids:
+            for k in range(self.K):
+                lam_cells[n * self.K + k] = _fmt(reports[n].multiplier[k])
+        J, G = None, None
+        tables = [reports[n].policy_table() for n in ids]
+        if all(tb is not None for tb in tables):
+            J, G = self.evaluate(np.stack(tables), tuple(ids))
+        row = [str(r), str(len(ids)), *lam_cells, _fmt(lams.mean()), _fmt(multiplier_spread(lams)),
+               _fmt(critic_disagreement(np.stack(critics)) if same_dim else None), _fmt(J)]
+        row += [_fmt(None if G is None else G[k]) for k in range(self.K)]
+        os.write(self._fd, (",".join(row) + "\n").encode())
+        self.last_row = r
+        self.rows_written += 1
+        entry = {"round": r, "live": len(ids), "ids": ids, "multipliers": lams,
+                 "J": J, "G": None if G is None else np.asarray(G, dtype=float)}
+        self.final = dict(entry, policy=np.stack(tables) if J is not None else None)

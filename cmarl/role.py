@@ -1,0 +1,54 @@
+"""What every role process has in common: its transport, its keys, its log, its drop counters.
+
+A role is an event handler: the transport (or the process shell) calls its ``on_*`` methods, one
+at a time, and the role answers by putting bytes on the transport. ``poll(now)`` gives it the
+clock for deadlines; nothing in a fault-free run depends on it.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections import Counter
+
+from .keys import Keys
+from .messages import MessageError, decode
+from .transport import Transport
+
+
+class Role:
+    name = "role"
+
+    def __init__(self, transport: Transport, keys: Keys, log=None):
+        self.transport = transport
+        self.keys = keys
+        self.dropped: Counter = Counter()  # reason -> messages refused
+        self.finished = False
+        self._log = log if log is not None else _stderr_log
+
+    def log(self, text: str) -> None:
+        self._log(f"[{self.name}] {text}")
+
+    def drop(self, reason: str, detail: str = "") -> None:
+        """Count a refused message; log the first of each kind only (a flood must not flood)."""
+        self.dropped[reason] += 1
+        if self.dropped[reason] == 1:
+            self.log(f"dropped a message: {reason}{': ' + detail if detail else ''} "
+                     f"(further ones of this kind are counted, not logged)")
+
+    def decode(self, payload: bytes, expected):
+        """Decode or count-and-drop: returns None for anything invalid."""
+        try:
+            return decode(payload, expected)
+        except MessageError as exc:
+            self.drop("invalid message", str(exc))
+            return None
+
+    def poll(self, now: float) -> None:
+        """Deadlines; the default role has none."""
+
+    def close(self) -> None:
+        """Release what the role declared on the transport."""
+
+
+def _stderr_log(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)

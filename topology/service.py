@@ -1,0 +1,152 @@
+"""The topology service role: owns membership and the consensus weights Xi^t.
+
+It generates one matrix per round, in round order, over the current members, checks it doubly
+stochastic, and sends each member its row, ``weights_ahead`` rounds ahead of the environment (the
+environment's Tick says where it is). Rows once sent are final: a change of membership affects
+the rounds not sent yet, and the agents fold the weight of a neighbour that is not there (SPEC 6).
+
+Joining is a query on ``cmarl/<run>/join``: the service grants the asked id (a restart) or the
+smallest free one, and answers with the first round whose rows list the joiner.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cmarl.config import Config
+from cmarl.keys import Keys
+from cmarl.messages import JoinReply, JoinRequest, MessageError, Stop, Tick, Weights, decode
+from cmarl.role import Role
+from cmarl.transport import Transport
+
+from .weights import WeightGenerator, check_doubly_stochastic
+
+
+class TopologyService(Role):
+    name = "topology"
+
+    def __init__(self, cfg: Config, generator: WeightGenerator, transport: Transport, keys: Keys,
+                 rng: np.random.Generator, initial_agents, max_agents: int, log=None):
+        super().__init__(transport, keys, log)
+        self.cfg = cfg
+        self.generator = generator
+        self.rng = rng
+        self.members: list[int] = sorted(initial_agents)
+        self.max_agents = max_agents
+        self.live: set[int] = set()
+        self.sent_until = 0  # rows of rounds < sent_until are out
+        self.env_round = 0
+        self.batch = max(1, cfg.weights_ahead // 2)
+        self.sent: dict[int, dict[int, tuple]] = {}  # agent -> round -> (ids, weights) not stale
+        self.matrices_checked = 0
+        self._handles = []
+
+    def start(self) -> None:
+        t = self.transport
+        self._handles = [
+            t.subscribe(self.keys.tick, self.on_tick),
+            t.subscribe(self.keys.stop, self.on_stop),
+            t.watch_liveliness(self.keys.alive_agents, self.on_liveliness),
+            t.serve(self.keys.join, self.on_join),
+            t.declare_token(self.keys.alive_role("topology")),
+        ]
+        self._send_ahead()
+
+    def close(self) -> None:
+        for h in reversed(self._handles):
+            h.close()
+        self._handles = []
+
+    def on_stop(self, key: str, payload: bytes) -> None:
+        if self.decode(payload, Stop) is not None:
+            self.finished = True
+
+    def on_tick(self, key: str, payload: bytes) -> None:
+        msg = self.decode(payload, Tick)
+        if msg is None:
+            return
+        self.env_round = max(self.env_round, msg.round)
+        for rows in self.sent.values():
+            for r in [r for r in rows if r < self.env_round - 1]:
+                del rows[r]
+        self._send_ahead()
+
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        n = self.keys.agent_of(key)
+        if n is None:
+            return
+        if alive:
+            self.live.add(n)
+            self._resend(n)  # its rows may have gone out before it subscribed
+        else:
+            self.live.discard(n)
+            if n in self.members:
+                self.members.remove(n)
+                self.log(f"agent {n} left: out of the weights from round {self.sent_until}")
+
+    def on_join(self, payload: bytes) -> bytes:
+        try:
+            req = decode(payload, JoinRequest)
+        except MessageError as exc:
+            self.drop("invalid join request", str(exc))
+            return JoinReply(0, False, f"invalid request: {exc}", self.env_round).encode()
+        if req.agent is not None:
+            n = req.agent
+            if n >= self.max_agents:
+                return JoinReply(n, False, f"id {n} is beyond max_agents={self.max_agents}",
+                                 self.env_round).encode()
+            if n in self.live:
+                return JoinReply(n, False, f"agent {n} is live already", self.env_round).encode()
+        else:
+            taken = set(self.members) | self.live
+            free = [i for i in range(self.max_agents) if i not in taken]
+            if not free:
+                return JoinReply(0, False, f"no free id below max_agents={self.max_agents}",
+                                 self.env_round).encode()
+            n = free[0]
+        if n in self.members:
+            first = 0  # listed in every row sent so far: a member from the start
+        else:
+            self.members = sorted(self.members + [n])
+            first = self.sent_until
+            self.log(f"agent {n} joins: in the weights from round {first}")
+        return JoinReply(n, True, "", first).encode()
+
+    def _send_ahead(self) -> None:
+        """Keep rows out for every round below env_round + weights_ahead."""
+        target = self.env_round + self.cfg.weights_ahead
+        while self.sent_until < target and not self.finished:
+            self._send_batch(self.sent_until, self.batch)
+            self.sent_until += self.batch
+
+    def _send_batch(self, first: int, count: int) -> None:
+        members = self.members
+        if not members:
+            return
+        rows: dict[int, tuple[list, list]] = {n: ([], []) for n in members}
+        for _ in range(count):
+            xi = self.generator(len(members), self.rng)
+            check_doubly_stochastic(xi, tol=1e-9)
+            self.matrices_checked += 1
+            for i, n in enumerate(members):
+                nz = np.flatnonzero(xi[i] > 0)
+                rows[n][0].append([members[j] for j in nz])
+                rows[n][1].append(xi[i, nz])
+        for n in members:
+            ids, ws = rows[n]
+            cache = self.sent.setdefault(n, {})
+            for i in range(count):
+                cache[first + i] = (ids[i], ws[i])
+            self.transport.put(self.keys.weights(n), Weights(n, first, ids, ws).encode())
+
+    def _resend(self, n: int) -> None:
+        rows = self.sent.get(n)
+        if not rows:
+            return
+        first = min(rows)
+        rounds = range(first, max(rows) + 1)
+        if any(r not in rows for r in rounds):
+            return
+        ids = [rows[r][0] for r in rounds]
+        ws = [rows[r][1] for r in rounds]
+        self.transport.put(self.keys.weights(n), Weights(n, first, ids, ws).encode())
