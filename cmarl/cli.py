@@ -12,6 +12,7 @@ import sys
 import time
 
 from .config import ConfigError, load_config, parse_override
+from .transport import TransportError
 
 EXIT_FAIL, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
 
@@ -72,7 +73,44 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("config", help="print the resolved config as TOML")
     _config_args(p)
+
+    p = sub.add_parser("router", help="a Zenoh router: the rendezvous point of a run")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="tcp endpoint to listen on (default tcp/127.0.0.1:7447; repeatable)")
+    p.add_argument("--lease-ms", type=int, default=2000, help="transport lease (ms)")
+    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh config file (TLS, ACL, ...)")
+
+    for name, text in (("env", "the environment server"), ("topology", "the topology service"),
+                       ("agent", "one agent"), ("status", "print the state of a running run")):
+        p = sub.add_parser(name, help=text)
+        _zenoh_args(p)
+        if name in ("env", "topology"):
+            p.add_argument("--config", required=True, metavar="FILE",
+                           help="the run's resolved config (config.toml of the run directory)")
+        if name == "agent":
+            p.add_argument("--config", metavar="FILE",
+                           help="the run's config (default: ask the running topology service)")
+            p.add_argument("--id", type=int, metavar="N",
+                           help="agent id (default: a free id from the topology service)")
+            p.add_argument("--checkpoint-dir", metavar="DIR",
+                           help="write checkpoints here and resume from one if it exists")
+            p.add_argument("--detached", action="store_true",
+                           help="keep running when the process that started it exits")
     return parser
+
+
+def _zenoh_args(p) -> None:
+    p.add_argument("--connect", default=os.environ.get("CMARL_CONNECT", "tcp/127.0.0.1:7447"),
+                   metavar="ENDPOINT", help="the router's endpoint (env CMARL_CONNECT)")
+    p.add_argument("--run", default=os.environ.get("CMARL_RUN", "default"), metavar="RUN_ID",
+                   help="run id: the key prefix cmarl/<run>/ (env CMARL_RUN)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="endpoint this process listens on for its peers "
+                        "(default tcp/127.0.0.1:0; env CMARL_LISTEN)")
+    p.add_argument("--zenoh-config", metavar="FILE", default=os.environ.get("CMARL_ZENOH_CONFIG"),
+                   help="Zenoh config file for anything else (TLS, access control, endpoints)")
+    p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
+                   help="seconds to keep trying to reach the router and the run")
 
 
 def main(argv=None) -> int:
@@ -91,6 +129,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("cmarl: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except (TransportError, RuntimeError) as exc:
+        print(f"cmarl: {exc}", file=sys.stderr)
+        return EXIT_FAIL
 
 
 # -- commands -------------------------------------------------------------------------------------
@@ -229,7 +270,26 @@ class Progress:
             self.stream.flush()
 
 
-COMMANDS = {"run": cmd_run, "bound": cmd_bound, "plot": cmd_plot, "config": cmd_config}
+def _role(name):
+    def command(args) -> int:
+        from . import processes
+
+        from .keys import check_run_id
+
+        try:
+            if hasattr(args, "run"):
+                check_run_id(args.run)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        if getattr(args, "listen", None) is None and os.environ.get("CMARL_LISTEN"):
+            args.listen = [os.environ["CMARL_LISTEN"]]
+        return getattr(processes, f"{name}_main")(args)
+
+    return command
+
+
+COMMANDS = {"run": cmd_run, "bound": cmd_bound, "plot": cmd_plot, "config": cmd_config,
+            **{n: _role(n) for n in ("router", "env", "topology", "agent", "status")}}
 
 if __name__ == "__main__":
     sys.exit(main())

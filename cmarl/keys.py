@@ -15,6 +15,8 @@ cmarl/<run>/metrics/report/<n>          agent n -> recorder          Report
 cmarl/<run>/metrics/event               topology, env -> recorder    Event (join / leave)
 cmarl/<run>/stop                        runner -> all roles          Stop
 cmarl/<run>/join                        agent -> topology (query)    JoinRequest / JoinReply
+cmarl/<run>/config                      anyone -> topology (query)   Document (the run's TOML)
+cmarl/<run>/status                      anyone -> recorder (query)   Document (JSON snapshot)
 cmarl/<run>/alive/agent/<n>             liveliness token of agent n
 cmarl/<run>/alive/<role>                liveliness token of env, topology, recorder
 ======================================  ===========================  ==========================
@@ -83,6 +85,14 @@ class Keys:
     @property
     def join(self) -> str:
         return f"{self.prefix}/join"
+
+    @property
+    def config(self) -> str:
+        return f"{self.prefix}/config"
+
+    @property
+    def status(self) -> str:
+        return f"{self.prefix}/status"
 
     def alive_agent(self, n: int) -> str:
         return f"{self.prefix}/alive/agent/{n}"

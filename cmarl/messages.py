@@ -25,6 +25,7 @@ MAX_INT = 2**53  # ids and rounds above this are refused: no legitimate run gets
 MAX_LIST = 1 << 16  # member lists and batches: bound what a hostile sender can make us allocate
 MAX_BYTES = 1 << 24  # one float array: 16 MiB
 MAX_TEXT = 4096
+MAX_DOCUMENT = 1 << 20  # a config file or a status document
 
 
 class MessageError(ValueError):
@@ -60,6 +61,12 @@ def _bool(value, name):
 def _text(value, name):
     if not isinstance(value, str) or len(value) > MAX_TEXT:
         raise MessageError(f"field {name!r} must be a string of at most {MAX_TEXT} characters")
+    return value
+
+
+def _document(value, name):
+    if not isinstance(value, str) or len(value) > MAX_DOCUMENT:
+        raise MessageError(f"field {name!r} must be a string of at most {MAX_DOCUMENT} characters")
     return value
 
 
@@ -286,12 +293,21 @@ class JoinRequest(Message):
 
 @message("join_reply", agent=_int, accepted=_bool, reason=_text, round=_int)
 class JoinReply(Message):
-    """The id granted (or the refusal) and the round the environment is at."""
+    """The id granted (or the refusal) and the first round whose consensus weights list it
+    (before that round the joiner mixes with nobody but itself)."""
 
     agent: int
     accepted: bool
     reason: str
     round: int
+
+
+@message("document", what=_text, body=_document)
+class Document(Message):
+    """A text document: the run's resolved config (TOML) or a status snapshot (JSON)."""
+
+    what: str
+    body: str
 
 
 # -- codec ----------------------------------------------------------------------------------------

@@ -18,7 +18,7 @@ import os
 import numpy as np
 
 from .keys import Keys
-from .messages import Event, Report, Stop, Tick
+from .messages import Document, Event, Report, Stop, Tick
 from .role import Role
 from .transport import Transport
 
@@ -62,6 +62,7 @@ class Recorder(Role):
         self.rows_written = 0
         self.final: dict | None = None  # the last row's values and policies, for the summary
         self.events: list[dict] = []
+        self.last_eval = None  # (round, J, G)
         self._handles = []
         self._fd = None
         self.header = self._header()
@@ -88,6 +89,7 @@ class Recorder(Role):
             t.subscribe(self.keys.tick, self.on_tick),
             t.subscribe(self.keys.stop, self.on_stop),
             t.watch_liveliness(self.keys.alive_agents, self.on_liveliness),
+            t.serve(self.keys.status, self.on_status),
             t.declare_token(self.keys.alive_role("recorder")),
         ]
 
@@ -116,6 +118,29 @@ class Recorder(Role):
         if msg is not None:
             self.market = set(msg.members)
             self._flush_ready()
+
+    def status(self) -> dict:
+        """A snapshot for `cmarl status`: live agents, round, each multiplier, the spread."""
+        f = self.final or {}
+        ids = f.get("ids", [])
+        lams = f.get("multipliers")
+        return {
+            "run": self.keys.run_id,
+            "round": self.last_row,
+            "steps": self.steps,
+            "live_agents": sorted(self.market - self.dead),
+            "multipliers": {str(n): [float(x) for x in lams[i]] for i, n in enumerate(ids)},
+            "lambda_spread": None if lams is None else multiplier_spread(lams),
+            "J": self.last_eval[1] if self.last_eval else None,
+            "G": self.last_eval[2] if self.last_eval else None,
+            "eval_round": self.last_eval[0] if self.last_eval else None,
+            "events": self.events,
+        }
+
+    def on_status(self, request: bytes) -> bytes:
+        import json
+
+        return Document("status", json.dumps(self.status())).encode()
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         n = self.keys.agent_of(key)
@@ -176,6 +201,7 @@ class Recorder(Role):
         tables = [reports[n].policy_table() for n in ids]
         if all(tb is not None for tb in tables):
             J, G = self.evaluate(np.stack(tables), tuple(ids))
+            self.last_eval = (r, float(J), [float(g) for g in G])
         row = [str(r), str(len(ids)), *lam_cells, _fmt(lams.mean()), _fmt(multiplier_spread(lams)),
                _fmt(critic_disagreement(np.stack(critics)) if same_dim else None), _fmt(J)]
         row += [_fmt(None if G is None else G[k]) for k in range(self.K)]

@@ -1,0 +1,164 @@
+"""`cmarl run --transport zenoh`: every role its own OS process on this machine.
+
+The launcher starts a Zenoh router, the topology service, the environment server and N agents
+as child processes (exec'd fresh: no session ever crosses a fork), hosts the recorder itself,
+and stops every child by its pid on completion, on Ctrl-C and on SIGTERM. It writes
+DIR/endpoint.json (so that other processes can join) and DIR/processes.json (role, agent id and
+pid of every child, so that a user can kill a chosen agent).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+
+from .config import Config, check_lambda_max
+from .keys import Keys
+from .processes import POLL
+from .results import atomic_write, write_json
+from .zenoh_transport import ZenohTransport, make_config
+
+STOP_GRACE = 10.0  # seconds children get to exit after Stop before SIGTERM, then SIGKILL
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Children:
+    """Child processes, ended by their pid and nothing else."""
+
+    def __init__(self, out_dir: str):
+        self.out_dir = out_dir
+        self.procs: list[dict] = []
+        os.makedirs(os.path.join(out_dir, "logs"), exist_ok=True)
+
+    def start(self, role: str, argv: list[str], agent: int | None = None) -> subprocess.Popen:
+        name = role if agent is None else f"agent-{agent}"
+        log = open(os.path.join(self.out_dir, "logs", f"{name}.log"), "ab")
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "cmarl.cli", *argv],
+            stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+            start_new_session=True,  # a terminal's Ctrl-C reaches the launcher, which stops us
+        )
+        log.close()
+        self.procs.append({"role": role, "agent": agent, "pid": proc.pid, "proc": proc})
+        self.write()
+        return proc
+
+    def write(self) -> None:
+        write_json(os.path.join(self.out_dir, "processes.json"),
+                   [{"role": p["role"], "agent": p["agent"], "pid": p["pid"]} for p in self.procs])
+
+    def role(self, role: str):
+        return [p for p in self.procs if p["role"] == role]
+
+    def stop_all(self, grace: float = STOP_GRACE) -> None:
+        """Roles end on the Stop message; whoever has not within ``grace`` (and the router,
+        which serves until told) gets SIGTERM, then SIGKILL."""
+        deadline = time.monotonic() + grace
+        for p in self.procs:
+            if p["role"] == "router":
+                continue
+            try:
+                p["proc"].wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            alive = [p for p in self.procs if p["proc"].poll() is None]
+            for p in alive:
+                try:
+                    os.kill(p["pid"], sig)
+                except ProcessLookupError:
+                    pass
+            for p in alive:
+                try:
+                    p["proc"].wait(timeout=5.0)
+                except subprocess.TimeoutExpired:
+                    pass
+
+
+def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
+              run_id: str | None = None, endpoint: str | None = None) -> dict:
+    from .messages import Stop
+    from .runner import build_game, build_recorder, finish_run, lp_bound
+
+    game = build_game(cfg)
+    lp = lp_bound(cfg, game)
+    check_lambda_max(cfg, lp[1])
+    run_id = run_id or f"run-{uuid.uuid4().hex[:8]}"
+    endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys(run_id)
+    os.makedirs(out_dir, exist_ok=True)
+    config_path = os.path.join(out_dir, "config.toml")
+    atomic_write(config_path, cfg.as_toml().encode())
+    write_json(os.path.join(out_dir, "endpoint.json"), {"endpoint": endpoint, "run": run_id})
+    ckpt_dir = os.path.join(out_dir, "checkpoints")
+    common = ["--connect", endpoint, "--run", run_id]
+
+    stop = {}
+
+    def on_signal(signum, _frame):
+        stop["why"] = signal.Signals(signum).name
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    children = Children(out_dir)
+    transport = None
+    recorder = None
+    try:
+        children.start("router", ["router", "--listen", endpoint, "--lease-ms", str(cfg.lease_ms)])
+        conf = make_config("peer", [endpoint], ["tcp/127.0.0.1:0"], cfg.lease_ms)
+        transport = ZenohTransport.open(conf, retry_for=30.0)
+        log = (lambda text: None) if quiet else None
+        recorder = build_recorder(cfg, game, transport, keys, out_dir, log=log)
+        recorder.start()
+        children.start("topology", ["topology", *common, "--config", config_path])
+        children.start("env", ["env", *common, "--config", config_path])
+        for n in range(cfg.agents):
+            children.start("agent", ["agent", *common, "--config", config_path, "--id", str(n),
+                                     "--checkpoint-dir", ckpt_dir], agent=n)
+        started = None
+        core = children.role("env") + children.role("topology") + children.role("router")
+        while not recorder.complete:
+            transport.pump(POLL)
+            if started is None and recorder.last_row >= 0:
+                started = time.perf_counter()  # the clock starts with the first round
+            if progress is not None:
+                progress(max(recorder.last_row, 0))
+            if stop:
+                raise KeyboardInterrupt(stop["why"])
+            dead = [p for p in core if p["proc"].poll() is not None]
+            if dead:
+                p = dead[0]
+                raise RuntimeError(f"the {p['role']} process exited with code "
+                                   f"{p['proc'].returncode} (see {out_dir}/logs/{p['role']}.log)")
+        wall = time.perf_counter() - (started or time.perf_counter())
+        transport.put(keys.stop, Stop("run complete").encode())
+        live = sorted(recorder.market - recorder.dead)
+        recorder.close()
+        transport.close()
+        transport = None
+        children.stop_all()
+        events = [(e["round"], e["agent"], e["event"], e["reason"]) for e in recorder.events]
+        return finish_run(cfg, out_dir, game, lp, recorder, wall, transport="zenoh", live=live,
+                          events=events, dropped=sum(recorder.dropped.values()),
+                          extra={"run_id": run_id, "endpoint": endpoint})
+    finally:
+        if transport is not None:
+            try:
+                transport.put(keys.stop, Stop("launcher stopping").encode())
+            except Exception:
+                pass
+            if recorder is not None:
+                recorder.close()
+            transport.close()
+        children.stop_all(grace=3.0)
+        for s, h in old.items():
+            signal.signal(s, h)

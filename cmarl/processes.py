@@ -1,0 +1,242 @@
+"""Process shells: each role as its own OS process over Zenoh.
+
+Every shell has the same shape: open a session (retrying until the router answers), build the
+role, run one loop that pumps the transport and gives the role the clock, end on the role's own
+finish, on a Stop message, on SIGTERM/SIGINT, or when the parent that started it is gone; close
+the session on every path.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import time
+
+from .config import Config, ConfigError, load_config
+from .keys import Keys
+from .messages import Document, JoinReply, JoinRequest, MessageError, decode
+from .transport import TransportError
+from .zenoh_transport import ZenohTransport, make_config
+
+POLL = 0.05  # seconds the loop waits for a message before giving the role the clock
+
+
+class Stopping(Exception):
+    pass
+
+
+def _install_signals(flag: dict) -> None:
+    def on_signal(signum, _frame):
+        flag["stop"] = signal.Signals(signum).name
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+
+def serve(role, transport: ZenohTransport, flag: dict, watch_parent: bool = True) -> str:
+    """The loop of every role process. Returns why it ended."""
+    parent = os.getppid()
+    role.start()
+    try:
+        while not role.finished:
+            transport.pump(POLL)
+            role.poll(time.monotonic())
+            if flag.get("stop"):
+                return flag["stop"]
+            if watch_parent and parent != 1 and os.getppid() != parent:
+                return "parent exited"
+        return "finished"
+    finally:
+        role.close()
+
+
+def session_for(args, mode: str = "peer", lease_ms: int = 2000, listen=None) -> ZenohTransport:
+    listen = listen if listen is not None else (args.listen or ["tcp/127.0.0.1:0"])
+    conf = make_config(mode, [args.connect], listen, lease_ms, args.zenoh_config)
+    return ZenohTransport.open(conf, retry_for=args.connect_timeout)
+
+
+def fetch_config(transport: ZenohTransport, keys: Keys, timeout: float) -> Config:
+    """The run's resolved config, from the topology service (for agents that join by hand)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            reply = transport.query(keys.config, b"", timeout=2.0)
+            doc = decode(reply, Document)
+            break
+        except (TransportError, MessageError) as exc:
+            if time.monotonic() >= deadline:
+                raise TransportError(f"no run {keys.run_id!r} answers at this endpoint ({exc})")
+    import tempfile
+
+    with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as fh:
+        fh.write(doc.body)
+        path = fh.name
+    try:
+        return load_config(None, path)
+    finally:
+        os.unlink(path)
+
+
+def ask_to_join(transport: ZenohTransport, keys: Keys, agent_id, timeout: float) -> JoinReply:
+    deadline = time.monotonic() + timeout
+    request = JoinRequest(agent_id, None).encode()
+    while True:
+        try:
+            reply = decode(transport.query(keys.join, request, timeout=2.0), JoinReply)
+            break
+        except (TransportError, MessageError) as exc:
+            if time.monotonic() >= deadline:
+                raise TransportError(f"the topology service of run {keys.run_id!r} did not "
+                                     f"answer the join request ({exc})")
+    if not reply.accepted:
+        raise TransportError(f"join refused: {reply.reason}")
+    return reply
+
+
+# -- role mains -----------------------------------------------------------------------------------
+
+
+def router_main(args) -> int:
+    import zenoh
+
+    flag: dict = {}
+    _install_signals(flag)
+    listen = args.listen or ["tcp/127.0.0.1:7447"]
+    conf = make_config("router", None, listen, args.lease_ms, args.zenoh_config)
+    try:
+        session = zenoh.open(conf)
+    except Exception as exc:
+        print(f"cmarl router: cannot listen on {', '.join(listen)}: {exc}", file=sys.stderr)
+        return 1
+    try:
+        print(f"cmarl router: ready on {', '.join(listen)}", flush=True)
+        while not flag.get("stop"):
+            time.sleep(0.2)  # the router works on Zenoh's threads; this thread waits for a signal
+        return 0
+    finally:
+        session.close()
+
+
+def _role_setup(args):
+    flag: dict = {}
+    _install_signals(flag)
+    keys = Keys(args.run)
+    return flag, keys
+
+
+def env_main(args) -> int:
+    from .runner import build_env, build_game
+
+    flag, keys = _role_setup(args)
+    cfg = load_config(None, args.config)
+    game = build_game(cfg)
+    t = session_for(args, lease_ms=cfg.lease_ms)
+    try:
+        role = build_env(cfg, game, t, keys)
+        why = serve(role, t, flag)
+        role.log(f"exits: {why}; dropped {dict(role.dropped) or 'nothing'}")
+    finally:
+        t.close()
+    return 0
+
+
+def topology_main(args) -> int:
+    from .runner import build_topology
+
+    flag, keys = _role_setup(args)
+    cfg = load_config(None, args.config)
+    t = session_for(args, lease_ms=cfg.lease_ms)
+    try:
+        role = build_topology(cfg, t, keys)
+        text = cfg.as_toml()
+        t.serve(keys.config, lambda _req: Document("config", text).encode())
+        why = serve(role, t, flag)
+        role.log(f"exits: {why}; {role.matrices_checked} matrices checked doubly stochastic")
+    finally:
+        t.close()
+    return 0
+
+
+def agent_main(args) -> int:
+    from agent import checkpoint as ckpt
+
+    from .runner import build_agent, build_game
+
+    flag, keys = _role_setup(args)
+    t = None
+    try:
+        if args.config:
+            cfg = load_config(None, args.config)
+            t = session_for(args, lease_ms=cfg.lease_ms)
+        else:
+            t = session_for(args)
+            cfg = fetch_config(t, keys, args.connect_timeout)
+        game = build_game(cfg)
+        saved = None
+        if args.id is not None and args.checkpoint_dir:
+            saved = ckpt.load(args.checkpoint_dir, args.id,
+                              (game.actor_dim, game.critic_dim, game.n_constraints))
+        reply = ask_to_join(t, keys, args.id, args.connect_timeout)
+        n = reply.agent
+        state = rng = None
+        if saved is not None:
+            state, rng, done = saved
+            print(f"[agent {n}] resumes from its checkpoint of round {done}", file=sys.stderr,
+                  flush=True)
+
+        checkpoint = None
+        if args.checkpoint_dir:
+            def checkpoint(agent):
+                ckpt.save(args.checkpoint_dir, agent.id, agent.state, agent.rng, agent.round or 0)
+
+        role = build_agent(cfg, game, t, keys, n, state=state, rng=rng,
+                           first_gossip_round=reply.round, checkpoint=checkpoint)
+        if args.id is None:
+            role.log(f"joined with id {n}; in the consensus weights from round {reply.round}")
+        why = serve(role, t, flag, watch_parent=not args.detached)
+        if why != "finished" and checkpoint is not None and role.round is not None:
+            checkpoint(role)
+        role.log(f"exits: {why} after {role.rounds_done} rounds; dropped "
+                 f"{dict(role.dropped) or 'nothing'}")
+    except (TransportError, ckpt.CheckpointError) as exc:
+        print(f"cmarl agent: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        if t is not None:
+            t.close()
+    return 0
+
+
+def status_main(args) -> int:
+    keys = Keys(args.run)
+    t = session_for(args, mode="client", listen=[])
+    try:
+        try:
+            doc = decode(t.query(keys.status, b"", timeout=args.connect_timeout), Document)
+        except (TransportError, MessageError) as exc:
+            print(f"cmarl status: no recorder of run {args.run!r} answers: {exc}",
+                  file=sys.stderr)
+            return 1
+        status = json.loads(doc.body)
+    finally:
+        t.close()
+    print(format_status(status))
+    return 0
+
+
+def format_status(s: dict) -> str:
+    lines = [f"run {s['run']}: round {s['round']} of {s['steps']}, "
+             f"{len(s['live_agents'])} agents live: {s['live_agents']}"]
+    for n, lam in sorted(s["multipliers"].items(), key=lambda kv: int(kv[0])):
+        lines.append(f"  agent {n}: lambda = " + ", ".join(f"{x:.6g}" for x in lam))
+    spread = s.get("lambda_spread")
+    lines.append("  lambda spread (max - min): " + ("-" if spread is None else f"{spread:.3e}"))
+    if s.get("J") is not None:
+        lines.append(f"  exact J = {s['J']:.6g} at round {s['eval_round']}, G = "
+                     + ", ".join(f"{g:.6g}" for g in s["G"]))
+    for e in s.get("events", [])[-10:]:
+        lines.append(f"  event: round {e['round']}: agent {e['agent']} {e['event']} ({e['reason']})")
+    return "\n".join(lines)

@@ -1,0 +1,209 @@
+"""The Zenoh implementation of Transport (eclipse-zenoh 1.10).
+
+Every callback Zenoh makes (samples, liveliness changes, queries) is put on one queue and run by
+``pump`` on the role's own thread, one at a time: roles never see two threads, exactly as on the
+loopback bus. Protocol traffic is reliable with BLOCK congestion control: the default (DROP)
+loses messages when queues fill, and a lost action or gossip message would stall a round.
+
+Sessions are opened in the process that uses them (never before a fork) and closed on exit.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+
+import zenoh
+
+from .transport import (
+    Closeable,
+    Handler,
+    LivelinessHandler,
+    QueryHandler,
+    Transport,
+    TransportError,
+)
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def make_config(mode: str = "peer", connect: list[str] | None = None,
+                listen: list[str] | None = None, lease_ms: int = 2000,
+                config_file: str | None = None) -> zenoh.Config:
+    """A Zenoh config for one cmarl process.
+
+    Multicast scouting is off (Docker networks carry none, and a run must only see its own
+    router); peers still find each other through the router's gossip and then talk directly.
+    The transport lease bounds how long a frozen process goes undetected.
+    """
+    try:
+        conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    except Exception as exc:
+        raise TransportError(f"cannot load Zenoh config {config_file}: {exc}") from None
+    try:
+        conf.insert_json5("mode", json.dumps(mode))
+        if connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+            # fail fast when the router is not there yet; open_session retries with back-off
+            conf.insert_json5("connect/exit_on_failure", json.dumps({mode: True}))
+            conf.insert_json5("connect/timeout_ms", json.dumps({mode: 1000}))
+        if listen is not None:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+        # keep-alives several times per lease, so that a live peer is never expired by mistake
+        conf.insert_json5("transport/link/tx/keep_alive", "4")
+    except Exception as exc:
+        raise TransportError(f"invalid Zenoh setting: {exc}") from None
+    return conf
+
+
+def open_session(conf: zenoh.Config, retry_for: float = 30.0) -> zenoh.Session:
+    """Open a session, retrying while the router is not up yet (connect with retry, no sleeps
+    in the callers). Raises TransportError after ``retry_for`` seconds."""
+    deadline = time.monotonic() + retry_for
+    delay = 0.05
+    while True:
+        try:
+            return zenoh.open(conf)
+        except Exception as exc:  # zenoh.ZError: cannot connect yet
+            if time.monotonic() >= deadline:
+                raise TransportError(f"cannot open a Zenoh session: {exc}") from None
+            time.sleep(delay)  # a back-off between connection attempts, not a synchronisation
+            delay = min(delay * 2, 1.0)
+
+
+class _Handle(Closeable):
+    def __init__(self, undeclare):
+        self._undeclare = undeclare
+
+    def close(self) -> None:
+        if self._undeclare is not None:
+            try:
+                self._undeclare()
+            except Exception:  # the session may be closed already
+                pass
+            self._undeclare = None
+
+
+class ZenohTransport(Transport):
+    """One role's Zenoh session. Call ``pump`` from the role's loop to run its handlers."""
+
+    def __init__(self, session: zenoh.Session):
+        self.session = session
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._handles: list[_Handle] = []
+        self._closed = False
+        self._lock = threading.Lock()
+
+    @classmethod
+    def open(cls, conf: zenoh.Config, retry_for: float = 30.0) -> "ZenohTransport":
+        return cls(open_session(conf, retry_for))
+
+    # -- Transport --------------------------------------------------------------------------------
+
+    def put(self, key: str, payload: bytes) -> None:
+        if self._closed:
+            raise TransportError("transport is closed")
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(
+                key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            self._publishers[key] = pub
+        pub.put(payload)
+
+    def subscribe(self, key_expr: str, handler: Handler) -> Closeable:
+        inbox = self.inbox
+
+        def on_sample(sample):
+            inbox.put((handler, (str(sample.key_expr), sample.payload.to_bytes())))
+
+        sub = self.session.declare_subscriber(key_expr, on_sample)
+        return self._own(sub.undeclare)
+
+    def declare_token(self, key: str) -> Closeable:
+        token = self.session.liveliness().declare_token(key)
+        return self._own(token.undeclare)
+
+    def watch_liveliness(self, key_expr: str, handler: LivelinessHandler) -> Closeable:
+        inbox = self.inbox
+
+        def on_change(sample):
+            alive = sample.kind == zenoh.SampleKind.PUT
+            inbox.put((handler, (str(sample.key_expr), alive)))
+
+        sub = self.session.liveliness().declare_subscriber(key_expr, on_change, history=True)
+        return self._own(sub.undeclare)
+
+    def serve(self, key: str, handler: QueryHandler) -> Closeable:
+        inbox = self.inbox
+
+        def answer(query):
+            try:
+                request = query.payload.to_bytes() if query.payload is not None else b""
+                query.reply(key, handler(request))
+            finally:
+                query.drop()  # finalises the query: the asker stops waiting
+
+        def on_query(query):
+            inbox.put((answer, (query,)))  # answered on the role's thread, with its state
+
+        q = self.session.declare_queryable(key, on_query)
+        return self._own(q.undeclare)
+
+    def query(self, key: str, payload: bytes, timeout: float) -> bytes:
+        replies = self.session.get(key, payload=payload, timeout=timeout)
+        for reply in replies:
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+        raise TransportError(f"no answer on {key} within {timeout} s")
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        for h in reversed(self._handles):
+            h.close()
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except Exception:
+                pass
+        self._publishers.clear()
+        try:
+            self.session.close()
+        except Exception:
+            pass
+
+    # -- the role's loop ---------------------------------------------------------------------------
+
+    def pump(self, timeout: float) -> int:
+        """Run queued callbacks on this thread: wait up to ``timeout`` for the first, then take
+        whatever else is queued. Returns how many ran."""
+        try:
+            fn, args = self.inbox.get(timeout=timeout)
+        except queue.Empty:
+            return 0
+        fn(*args)
+        n = 1
+        get = self.inbox.get_nowait
+        while n < 10000:
+            try:
+                fn, args = get()
+            except queue.Empty:
+                break
+            fn(*args)
+            n += 1
+        return n
+
+    def _own(self, undeclare) -> Closeable:
+        h = _Handle(undeclare)
+        self._handles.append(h)
+        return h
