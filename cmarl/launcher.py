@@ -115,7 +115,7 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
     try:
         children.start("router", ["router", "--listen", endpoint, "--lease-ms", str(cfg.lease_ms)])
         conf = make_config("peer", [endpoint], ["tcp/127.0.0.1:0"], cfg.lease_ms)
-        transport = ZenohTransport.open(conf, retry_for=30.0)
+        transport = ZenohTransport.open(conf, retry_for=30.0, inbox=f"{keys.prefix}/metrics/**")
         log = (lambda text: None) if quiet else None
         recorder = build_recorder(cfg, game, transport, keys, out_dir, log=log)
         recorder.start()

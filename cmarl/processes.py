@@ -39,6 +39,12 @@ def serve(role, transport: ZenohTransport, flag: dict, watch_parent: bool = True
     """The loop of every role process. Returns why it ended."""
     parent = os.getppid()
     role.start()
+    profile = os.environ.get("CMARL_PROFILE")  # a path prefix: write cProfile stats per process
+    if profile:
+        import cProfile
+
+        prof = cProfile.Profile()
+        prof.enable()
     try:
         while not role.finished:
             transport.pump(POLL)
@@ -49,6 +55,9 @@ def serve(role, transport: ZenohTransport, flag: dict, watch_parent: bool = True
                 return "parent exited"
         return "finished"
     finally:
+        if profile:
+            prof.disable()
+            prof.dump_stats(f"{profile}.{role.name.replace(' ', '-')}.{os.getpid()}")
         role.close()
 
 
@@ -135,6 +144,7 @@ def env_main(args) -> int:
     game = build_game(cfg)
     t = session_for(args, lease_ms=cfg.lease_ms)
     try:
+        t.use_inbox(f"{keys.prefix}/env/**")
         role = build_env(cfg, game, t, keys)
         why = serve(role, t, flag)
         role.log(f"exits: {why}; dropped {dict(role.dropped) or 'nothing'}")
@@ -181,6 +191,7 @@ def agent_main(args) -> int:
                               (game.actor_dim, game.critic_dim, game.n_constraints))
         reply = ask_to_join(t, keys, args.id, args.connect_timeout)
         n = reply.agent
+        t.use_inbox(keys.agent_inbox(n))
         state = rng = None
         if saved is not None:
             state, rng, done = saved

@@ -24,6 +24,7 @@ from .transport import (
     QueryHandler,
     Transport,
     TransportError,
+    key_matches,
 )
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -89,19 +90,67 @@ class _Handle(Closeable):
 
 
 class ZenohTransport(Transport):
-    """One role's Zenoh session. Call ``pump`` from the role's loop to run its handlers."""
+    """One role's Zenoh session. Call ``pump`` from the role's loop to run its handlers.
 
-    def __init__(self, session: zenoh.Session):
+    ``inbox`` names the role's hot key expression (e.g. ``cmarl/<run>/agent/<n>/**``): its
+    samples arrive through one FIFO channel that the role's thread reads itself, so that the
+    frequent messages cost no thread hop (SPEC 6). Everything else (liveliness, queries, rare
+    keys) comes through callbacks, which queue their work and wake the channel with an empty
+    sample on ``<inbox>/wake``; a ticker thread does the same every ``tick`` seconds so that
+    deadlines and signals are served while no message arrives.
+    """
+
+    def __init__(self, session: zenoh.Session, inbox: str | None = None, tick: float = 0.05):
         self.session = session
-        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._handles: list[_Handle] = []
         self._closed = False
         self._lock = threading.Lock()
+        self._hot = None
+        self._hot_handlers: list[tuple[str, Handler]] = []
+        self._routes: dict[str, list[Handler]] = {}
+        self._tick_every = tick
+        if inbox is not None:
+            self.use_inbox(inbox)
+
+    def use_inbox(self, inbox: str) -> None:
+        """Serve key expressions under ``inbox`` from one channel read by the role's thread.
+        Call before subscribing under it."""
+        if not inbox.endswith("/**"):
+            raise ValueError("an inbox key expression must end with /**")
+        if self._hot is not None:
+            raise ValueError("this transport has an inbox already")
+        self._prefix = inbox[:-2]
+        self._wake_key = self._prefix + "wake"
+        self._waker = self.session.declare_publisher(
+            self._wake_key, congestion_control=zenoh.CongestionControl.DROP,
+            allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        self._hot = self.session.declare_subscriber(inbox, zenoh.handlers.FifoChannel(1 << 16))
+        self._ticker_stop = threading.Event()
+        self._ticker = threading.Thread(target=self._tick, args=(self._tick_every,), daemon=True,
+                                        name="cmarl-ticker")
+        self._ticker.start()
 
     @classmethod
-    def open(cls, conf: zenoh.Config, retry_for: float = 30.0) -> "ZenohTransport":
-        return cls(open_session(conf, retry_for))
+    def open(cls, conf: zenoh.Config, retry_for: float = 30.0, inbox: str | None = None,
+             ) -> "ZenohTransport":
+        return cls(open_session(conf, retry_for), inbox=inbox)
+
+    def _tick(self, every: float) -> None:
+        while not self._ticker_stop.wait(every):
+            self._wake()
+
+    def _wake(self) -> None:
+        try:
+            self._waker.put(b"")
+        except Exception:  # closing
+            pass
+
+    def _enqueue(self, fn, args) -> None:
+        self.queue.put((fn, args))
+        if self._hot is not None:
+            self._wake()
 
     # -- Transport --------------------------------------------------------------------------------
 
@@ -114,15 +163,27 @@ class ZenohTransport(Transport):
                 key,
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE,
+                express=True,  # lockstep rounds: send now rather than wait to fill a batch
             )
             self._publishers[key] = pub
         pub.put(payload)
 
     def subscribe(self, key_expr: str, handler: Handler) -> Closeable:
-        inbox = self.inbox
+        if self._hot is not None and key_expr.startswith(self._prefix):
+            entry = (key_expr, handler)
+            self._hot_handlers.append(entry)
+            self._routes.clear()
+
+            def remove():
+                if entry in self._hot_handlers:
+                    self._hot_handlers.remove(entry)
+                    self._routes.clear()
+
+            return self._own(remove)
+        enqueue = self._enqueue
 
         def on_sample(sample):
-            inbox.put((handler, (str(sample.key_expr), sample.payload.to_bytes())))
+            enqueue(handler, (str(sample.key_expr), sample.payload.to_bytes()))
 
         sub = self.session.declare_subscriber(key_expr, on_sample)
         return self._own(sub.undeclare)
@@ -132,17 +193,17 @@ class ZenohTransport(Transport):
         return self._own(token.undeclare)
 
     def watch_liveliness(self, key_expr: str, handler: LivelinessHandler) -> Closeable:
-        inbox = self.inbox
+        enqueue = self._enqueue
 
         def on_change(sample):
             alive = sample.kind == zenoh.SampleKind.PUT
-            inbox.put((handler, (str(sample.key_expr), alive)))
+            enqueue(handler, (str(sample.key_expr), alive))
 
         sub = self.session.liveliness().declare_subscriber(key_expr, on_change, history=True)
         return self._own(sub.undeclare)
 
     def serve(self, key: str, handler: QueryHandler) -> Closeable:
-        inbox = self.inbox
+        enqueue = self._enqueue
 
         def answer(query):
             try:
@@ -152,7 +213,7 @@ class ZenohTransport(Transport):
                 query.drop()  # finalises the query: the asker stops waiting
 
         def on_query(query):
-            inbox.put((answer, (query,)))  # answered on the role's thread, with its state
+            enqueue(answer, (query,))  # answered on the role's thread, with its state
 
         q = self.session.declare_queryable(key, on_query)
         return self._own(q.undeclare)
@@ -169,14 +230,22 @@ class ZenohTransport(Transport):
             if self._closed:
                 return
             self._closed = True
+        if self._hot is not None:
+            self._ticker_stop.set()
+            self._ticker.join(timeout=1.0)
         for h in reversed(self._handles):
             h.close()
-        for pub in self._publishers.values():
+        for pub in list(self._publishers.values()) + ([self._waker] if self._hot else []):
             try:
                 pub.undeclare()
             except Exception:
                 pass
         self._publishers.clear()
+        if self._hot is not None:
+            try:
+                self._hot.undeclare()
+            except Exception:
+                pass
         try:
             self.session.close()
         except Exception:
@@ -185,15 +254,46 @@ class ZenohTransport(Transport):
     # -- the role's loop ---------------------------------------------------------------------------
 
     def pump(self, timeout: float) -> int:
-        """Run queued callbacks on this thread: wait up to ``timeout`` for the first, then take
-        whatever else is queued. Returns how many ran."""
-        try:
-            fn, args = self.inbox.get(timeout=timeout)
-        except queue.Empty:
+        """Run pending work on this thread: queued callbacks, then the inbox channel (blocking
+        until a sample or a wake-up arrives; without an inbox, up to ``timeout`` on the queue).
+        Returns how many handlers ran."""
+        n = self._drain_queue()
+        if self._hot is None:
+            if n:
+                return n
+            try:
+                fn, args = self.queue.get(timeout=timeout)
+            except queue.Empty:
+                return 0
+            fn(*args)
+            return 1 + self._drain_queue()
+        sample = self._hot.recv()
+        n += self._dispatch(sample)
+        try_recv = self._hot.try_recv
+        for _ in range(10000):
+            sample = try_recv()
+            if sample is None:
+                break
+            n += self._dispatch(sample)
+        return n + self._drain_queue()
+
+    def _dispatch(self, sample) -> int:
+        key = str(sample.key_expr)
+        if key == self._wake_key:
             return 0
-        fn(*args)
-        n = 1
-        get = self.inbox.get_nowait
+        handlers = self._routes.get(key)
+        if handlers is None:
+            handlers = [h for expr, h in self._hot_handlers if key_matches(expr, key)]
+            if len(self._routes) < 4096:
+                self._routes[key] = handlers
+        payload = sample.payload.to_bytes()
+        for h in handlers:
+            h(key, payload)
+        return len(handlers)
+
+    def _drain_queue(self) -> int:
+        n = 0
+        get = self.queue.get_nowait
         while n < 10000:
             try:
                 fn, args = get()

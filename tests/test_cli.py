@@ -1,0 +1,220 @@
+"""Tests of the `cmarl` command, run as a subprocess: exit codes, one-line errors, run directory."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+import tomllib
+
+import numpy as np
+import pytest
+
+from cmarl.config import Config, load_config
+
+PNG = b"\x89PNG\r\n\x1a\n"
+J_STAR_5 = -2.266373891
+LAMBDA_STAR_5 = 12.332183
+
+
+def cmarl(*args, cwd=None, timeout=120):
+    return subprocess.run([sys.executable, "-m", "cmarl.cli", *map(str, args)], cwd=cwd,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def assert_usage_error(proc, *needles):
+    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
+    assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("cmarl")
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+
+
+# --------------------------------------------------------------------------- bad usage
+
+
+@pytest.mark.parametrize("args,needles", [
+    (["run", "--steps", "0"], ["steps"]),
+    (["run", "--set", "beta_exp=0.5"], ["beta_exp"]),
+    (["run", "--config", "/nonexistent.toml"], ["/nonexistent.toml"]),
+    (["run", "--set", "lambda_max=1"], ["lambda_max"]),
+    (["run", "--preset", "nope"], ["nope"]),
+    (["run", "--agents", "abc"], ["--agents", "abc"]),
+    (["run", "--set", "nosuchkey=3"], ["nosuchkey"]),
+    (["run", "--set", "steps"], ["key=value"]),
+    (["run", "--eval-every", "15", "--set", "log_every=10"], ["eval_every"]),
+    ([], []),
+])
+def test_bad_usage_exits_2_with_one_line(tmp_path, args, needles):
+    assert_usage_error(cmarl(*args, cwd=tmp_path), *needles)
+    if "lambda_max=1" not in args:  # (see test_refused_lambda_max_leaves_no_run_directory)
+        assert not (tmp_path / "runs").exists()  # nothing was started
+
+
+@pytest.mark.xfail(reason="BUG: cmd_run creates the run directory before check_lambda_max "
+                          "refuses the config, leaving an empty runs/<stamp>/ behind",
+                   strict=True)
+def test_refused_lambda_max_leaves_no_run_directory(tmp_path):
+    assert_usage_error(cmarl("run", "--set", "lambda_max=1", "--out", tmp_path / "out",
+                             cwd=tmp_path), "lambda_max")
+    assert not (tmp_path / "out").exists()
+
+
+def test_garbage_toml_file_exits_2(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("this is = = not toml [[\n")
+    assert_usage_error(cmarl("run", "--config", p, cwd=tmp_path), "bad.toml")
+    p.write_text('steps = "many"\n')
+    assert_usage_error(cmarl("run", "--config", p, cwd=tmp_path), "steps")
+
+
+@pytest.mark.xfail(reason="BUG: a non-UTF-8 config file escapes load_config as "
+                          "UnicodeDecodeError: traceback and exit 1 instead of exit 2",
+                   strict=True)
+def test_binary_garbage_config_exits_2(tmp_path):
+    p = tmp_path / "bin.toml"
+    p.write_bytes(b"\xff\xfe\x00\x01garbage\x80\n")
+    assert_usage_error(cmarl("run", "--config", p, cwd=tmp_path), "bin.toml")
+
+
+def test_plot_of_missing_dir_exits_2(tmp_path):
+    assert_usage_error(cmarl("plot", "/nonexistent", cwd=tmp_path), "/nonexistent")
+    assert_usage_error(cmarl("plot", tmp_path, cwd=tmp_path), "metrics.csv")
+
+
+# --------------------------------------------------------------------------- bound, config
+
+
+def test_bound_prints_lp_value_and_multiplier(tmp_path):
+    proc = cmarl("bound", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    values = {}
+    for line in proc.stdout.splitlines():
+        key, _, rest = line.rpartition("  ")
+        values[key.strip()] = rest.strip()
+    assert values["agents"] == "5"
+    assert float(values["J* (LP bound)"]) == pytest.approx(J_STAR_5, abs=1e-6)
+    lam = [float(x) for x in values["lambda* (dual)"].split(",")]
+    assert len(lam) == 1
+    assert lam[0] == pytest.approx(LAMBDA_STAR_5, abs=1e-6)
+    # another game gives other numbers: a looser bound b lowers the multiplier
+    proc = cmarl("bound", "--set", "b=0.9", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("lambda*")][0]
+    assert float(line.split()[-1]) < LAMBDA_STAR_5
+
+
+def test_config_command_prints_reloadable_toml(tmp_path):
+    proc = cmarl("config", "--preset", "tuned", "--set", "seed=17", "--agents", "3", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    cfg = load_config(None, None, tomllib.loads(proc.stdout))
+    assert cfg == load_config("tuned", None, {"seed": 17, "agents": 3})
+
+
+# --------------------------------------------------------------------------- a real run
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    proc = cmarl("run", "--steps", 300, "--eval-every", 100, "--out", out, "--quiet",
+                 "--transport", "loopback", cwd=out)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    return out
+
+
+def read_csv(path):
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    return rows[0], rows[1:]
+
+
+def test_run_writes_reloadable_config(run_dir):
+    cfg = load_config(None, run_dir / "config.toml")
+    assert cfg == load_config("paper", None, {"steps": 300, "eval_every": 100, "log_every": 10,
+                                              "transport": "loopback"})
+    assert cfg.steps == 300 and cfg.eval_every == 100
+    assert cfg.log_every == 10  # gcd(default log_every, eval_every)
+    assert isinstance(cfg, Config)
+
+
+def test_run_writes_metrics_csv(run_dir):
+    header, rows = read_csv(run_dir / "metrics.csv")
+    assert header[:2] == ["round", "live"]
+    for name in ("lambda_0", "lambda_1", "lambda_2", "lambda_3", "lambda_4", "lambda_spread",
+                 "critic_disagreement", "J", "G"):
+        assert name in header, name
+    col = {name: i for i, name in enumerate(header)}
+    assert all(len(r) == len(header) for r in rows)
+    rounds = [int(r[col["round"]]) for r in rows]
+    assert rounds == list(range(0, 301, 10))
+    assert rounds[-1] == 300
+    for r in rows:
+        rnd = int(r[col["round"]])
+        assert int(r[col["live"]]) == 5
+        lams = [float(r[col[f"lambda_{n}"]]) for n in range(5)]
+        assert all(0.0 <= x <= 30.0 for x in lams)
+        assert float(r[col["lambda_spread"]]) == pytest.approx(max(lams) - min(lams), abs=1e-12)
+        if rnd % 100 == 0:
+            J, G = float(r[col["J"]]), float(r[col["G"]])
+            assert math.isfinite(J) and math.isfinite(G)
+            assert J >= J_STAR_5 - 1e-9  # no product policy beats the LP bound
+        else:
+            assert r[col["J"]] == "" and r[col["G"]] == ""
+
+
+def test_run_writes_summary(run_dir):
+    summary = json.loads((run_dir / "summary.json").read_text())
+    for key in ("steps", "agents", "seed", "transport", "J", "G", "b", "lambda_mean",
+                "lambda_spread", "lp_bound", "steps_per_s", "wall_s", "live_agents", "events"):
+        assert key in summary, key
+    assert summary["steps"] == 300 and summary["agents"] == 5 and summary["seed"] == 0
+    assert summary["transport"] == "loopback"
+    assert summary["live_agents"] == [0, 1, 2, 3, 4]
+    assert summary["events"] == []
+    assert summary["b"] == [0.75]
+    assert summary["lp_bound"]["J_star"] == pytest.approx(J_STAR_5, abs=1e-6)
+    assert summary["lp_bound"]["lambda_star"][0] == pytest.approx(LAMBDA_STAR_5, abs=1e-6)
+    assert summary["wall_s"] > 0 and summary["steps_per_s"] > 0
+    header, rows = read_csv(run_dir / "metrics.csv")
+    col = {name: i for i, name in enumerate(header)}
+    last = rows[-1]
+    assert summary["J"] == float(last[col["J"]])
+    assert summary["G"] == [float(last[col["G"]])]
+    assert summary["lambda_spread"] == pytest.approx(float(last[col["lambda_spread"]]), abs=1e-15)
+    lams = [float(last[col[f"lambda_{n}"]]) for n in range(5)]
+    assert summary["lambda_mean"][0] == pytest.approx(np.mean(lams), rel=1e-12)
+
+
+def test_run_writes_policy(run_dir):
+    policy = np.load(run_dir / "policy.npy")
+    assert policy.shape == (5, 10, 10)
+    assert np.all(policy >= 0)
+    np.testing.assert_allclose(policy.sum(axis=2), 1.0, atol=1e-12)
+    # the policy of the summary's J: re-evaluate it exactly
+    from cmarl.runner import build_game
+
+    J, G = build_game(load_config(None, run_dir / "config.toml")).exact(policy, tuple(range(5)))
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert J == pytest.approx(summary["J"], rel=1e-12)
+    assert np.atleast_1d(G)[0] == pytest.approx(summary["G"][0], rel=1e-12)
+
+
+def test_run_writes_figures_and_plot_redraws_them(run_dir):
+    for name in ("multipliers.png", "objective.png"):
+        assert (run_dir / name).read_bytes()[:8] == PNG
+    for name in ("multipliers.png", "objective.png"):
+        (run_dir / name).unlink()
+    proc = cmarl("plot", run_dir, cwd=run_dir)
+    assert proc.returncode == 0, proc.stderr
+    printed = proc.stdout.split()
+    assert len(printed) == 2
+    for name in ("multipliers.png", "objective.png"):
+        data = (run_dir / name).read_bytes()
+        assert data[:8] == PNG and len(data) > 1000
+        assert any(p.endswith(name) for p in printed)

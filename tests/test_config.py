@@ -1,0 +1,271 @@
+"""Tests of cmarl/config.py: presets, TOML files, overrides, validation, as_toml round trip."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+
+import numpy as np
+import pytest
+
+from cmarl.config import (
+    PRESETS,
+    Config,
+    ConfigError,
+    check_lambda_max,
+    load_config,
+    parse_override,
+    validate,
+)
+
+
+def write(tmp_path, text, name="cfg.toml", mode="w"):
+    p = tmp_path / name
+    if mode == "wb":
+        p.write_bytes(text)
+    else:
+        p.write_text(text)
+    return p
+
+
+# --------------------------------------------------------------------------- presets
+
+
+def test_paper_preset_is_the_spec():
+    cfg = load_config("paper")
+    assert cfg == Config()
+    assert cfg.agents == 5 and cfg.features == "paper"
+    assert (cfg.alpha0, cfg.beta0, cfg.gamma0) == (1.0, 1.0, 1.0)
+    assert (cfg.alpha_exp, cfg.beta_exp, cfg.gamma_exp) == (0.6, 0.75, 0.9)
+    assert (cfg.alpha_t0, cfg.beta_t0, cfg.gamma_t0) == (1.0, 1.0, 1.0)
+    assert cfg.m == (0.1, 0.3, 0.5, 0.1, 0.0) and cfg.b == 0.75 and cfg.h == 1.0
+    assert math.isinf(cfg.theta_max) and cfg.lambda_init == 0.0
+
+
+def test_tuned_preset_loads():
+    cfg = load_config("tuned")
+    assert cfg.features == "structured"
+    assert (cfg.beta0, cfg.beta_exp, cfg.gamma_exp, cfg.theta_max) == (2.0, 0.7, 0.8, 50.0)
+    assert cfg.alpha_t0 == cfg.beta_t0 == cfg.gamma_t0 == 100.0
+    assert cfg.agents == 5  # untouched keys keep their defaults
+    for name in PRESETS:
+        validate(load_config(name))
+
+
+def test_no_preset_is_the_defaults():
+    assert load_config(None) == Config()
+
+
+def test_overrides_apply_over_preset_and_file(tmp_path):
+    p = write(tmp_path, 'steps = 123\nseed = 9\ntopology = "ring"\nbeta0 = 3\n')
+    cfg = load_config("tuned", p, {"seed": 4, "agents": 7})
+    assert cfg.steps == 123  # from the file
+    assert cfg.seed == 4  # the override beats the file
+    assert cfg.agents == 7
+    assert cfg.topology == "ring"
+    assert cfg.beta0 == 3.0 and isinstance(cfg.beta0, float)  # file beats preset; int -> float
+    assert cfg.features == "structured"  # the preset is still there
+
+
+def test_toml_file_loads_every_type(tmp_path):
+    p = write(tmp_path, "\n".join([
+        "# a comment",
+        "agents = 3",
+        "steps = 50",
+        'features = "structured"',
+        "m = [0.2, 1, 0.0]",
+        "theta_max = inf",
+        "lambda_max = 40.5",
+        "b = 1",
+        "",
+    ]))
+    cfg = load_config(None, str(p))
+    assert cfg.agents == 3 and cfg.steps == 50 and cfg.features == "structured"
+    assert cfg.m == (0.2, 1.0, 0.0) and all(isinstance(x, float) for x in cfg.m)
+    assert math.isinf(cfg.theta_max) and cfg.lambda_max == 40.5
+    assert cfg.b == 1.0 and isinstance(cfg.b, float)
+
+
+def test_parse_override():
+    assert parse_override("steps=10") == ("steps", 10)
+    assert parse_override(" beta_exp = 0.8 ") == ("beta_exp", 0.8)
+    assert parse_override("topology=ring") == ("topology", "ring")  # unquoted string
+    assert parse_override('topology="ring"') == ("topology", "ring")
+    assert parse_override("m=[0.1, 0.2]") == ("m", [0.1, 0.2])
+    assert parse_override("theta_max=inf") == ("theta_max", math.inf)
+    assert parse_override("a=b=c") == ("a", "b=c")
+    with pytest.raises(ConfigError, match="key=value"):
+        parse_override("steps")
+
+
+# --------------------------------------------------------------------------- refusals
+
+
+def refused(match, **overrides):
+    with pytest.raises(ConfigError, match=match):
+        load_config("paper", None, overrides)
+
+
+def test_unknown_key_refused(tmp_path):
+    refused("unknown config key 'stepz'", stepz=3)
+    p = write(tmp_path, "lamda_max = 40\n")
+    with pytest.raises(ConfigError, match="lamda_max"):
+        load_config("paper", p)
+
+
+@pytest.mark.parametrize("key,value", [
+    ("agents", "5"), ("agents", 2.5), ("agents", True), ("steps", 1.0), ("seed", [1]),
+    ("beta_exp", "0.8"), ("lambda_max", True), ("theta_max", None), ("topology", 3),
+    ("features", ["paper"]), ("m", 0.1), ("m", ["a"]), ("m", [True]), ("b", "0.75"),
+])
+def test_wrong_type_refused_naming_the_key(key, value):
+    with pytest.raises(ConfigError, match=rf"^{key} must be"):
+        load_config("paper", None, {key: value})
+
+
+def test_wrong_type_in_file_refused(tmp_path):
+    p = write(tmp_path, 'agents = "five"\n')
+    with pytest.raises(ConfigError, match="agents must be an integer"):
+        load_config("paper", p)
+
+
+def test_tables_in_file_refused(tmp_path):
+    p = write(tmp_path, "[run]\nsteps = 3\n")
+    with pytest.raises(ConfigError, match=r"\[run\]"):
+        load_config("paper", p)
+
+
+def test_timescale_order_enforced():
+    refused("beta_exp", beta_exp=0.6)  # beta_exp == alpha_exp
+    refused("beta_exp", beta_exp=0.55)  # below
+    refused("gamma_exp", gamma_exp=0.75)  # gamma_exp == beta_exp
+    refused("gamma_exp", gamma_exp=0.7)
+    refused("beta_exp", alpha_exp=0.8)  # alpha_exp raised above beta_exp
+    # the order is strict but any strictly increasing exponents are fine
+    cfg = load_config("paper", None, {"alpha_exp": 0.55, "beta_exp": 0.56, "gamma_exp": 0.57})
+    assert (cfg.alpha_exp, cfg.beta_exp, cfg.gamma_exp) == (0.55, 0.56, 0.57)
+
+
+@pytest.mark.parametrize("key,value", [
+    ("alpha_exp", 0.5), ("beta_exp", 1.01), ("gamma_exp", 2.0), ("alpha0", 0.0),
+    ("beta0", -1.0), ("gamma0", math.inf), ("alpha_t0", 0.5), ("gamma_t0", math.nan),
+])
+def test_step_size_parameters_validated(key, value):
+    refused(key, **{key: value})
+
+
+@pytest.mark.parametrize("key,value", [
+    ("agents", 0), ("agents", -3), ("steps", 0), ("steps", -1), ("log_every", 0),
+    ("eval_every", 0), ("eval_every", -10), ("weights_ahead", 1), ("lease_ms", 0),
+    ("checkpoint_every", -1), ("seed", -1), ("round_deadline", 0.0), ("theta_max", 0.0),
+    ("lambda_max", 0.0), ("lambda_max", -5.0), ("lambda_max", math.inf), ("edge_prob", 0.0),
+    ("edge_prob", 1.5), ("noise", -0.1), ("agents", 1001),
+])
+def test_nonpositive_and_out_of_range_sizes_refused(key, value):
+    refused(key, **{key: value})
+
+
+def test_other_validation():
+    refused("eval_every", eval_every=15)  # not a multiple of log_every = 10
+    refused("topology", topology="star")
+    refused("features", features="deep")
+    refused("transport", transport="carrier-pigeon")
+    refused("game", game="bertrand")
+    refused("lambda_init", lambda_init=31.0)  # above lambda_max = 30
+    refused("lambda_init", lambda_init=-0.5)
+    refused("m must hold finite", m=[0.1, math.nan])
+    refused("b must be finite", b=math.inf)
+    for topo in ("erdos_renyi", "ring", "complete", "pairwise"):
+        assert load_config("paper", None, {"topology": topo}).topology == topo
+
+
+def test_file_errors(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config("paper", tmp_path / "nope.toml")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config("paper", write(tmp_path, "steps = = 3 [[\n"))
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config("paper", tmp_path)  # a directory
+    with pytest.raises(ConfigError, match="unknown preset 'nope'"):
+        load_config("nope")
+
+
+@pytest.mark.xfail(reason="BUG: a config file that is not UTF-8 makes tomllib raise "
+                          "UnicodeDecodeError, which load_config does not turn into ConfigError",
+                   strict=True)
+def test_binary_garbage_file_is_a_config_error(tmp_path):
+    p = write(tmp_path, b"\xff\xfe\x00garbage = 1\n", mode="wb")
+    with pytest.raises(ConfigError, match="TOML"):
+        load_config("paper", p)
+
+
+def test_check_lambda_max():
+    cfg = load_config("paper")  # lambda_max = 30
+    check_lambda_max(cfg, np.array([12.33218]))  # 30 >= 18.5
+    check_lambda_max(cfg, np.array([20.0]))  # exactly 1.5 x: allowed
+    check_lambda_max(cfg, np.array([]))
+    with pytest.raises(ConfigError, match="lambda_max") as info:
+        check_lambda_max(cfg, np.array([20.01]))
+    assert "30" in str(info.value)
+    with pytest.raises(ConfigError, match="lambda_max"):
+        check_lambda_max(load_config("paper", None, {"lambda_max": 18.0}), np.array([12.33218]))
+    with pytest.raises(ConfigError, match="lambda_max"):
+        check_lambda_max(cfg, [1.0, 25.0])  # the largest multiplier counts
+
+
+# --------------------------------------------------------------------------- as_toml
+
+
+def reload(cfg: Config) -> Config:
+    return load_config(None, None, tomllib.loads(cfg.as_toml()))
+
+
+def test_as_toml_reloads_to_an_equal_config(tmp_path):
+    for cfg in (Config(), load_config("tuned"),
+                load_config("paper", None, {"m": [0.25], "theta_max": 7.5, "seed": 2**40,
+                                            "alpha0": 1e-5, "b": 1e16, "topology": "ring",
+                                            "lambda_init": 1 / 3})):
+        out = reload(cfg)
+        assert out == cfg
+        assert tuple(out.m) == tuple(cfg.m)
+        p = write(tmp_path, cfg.as_toml())
+        assert load_config(None, p) == cfg
+    text = Config().as_toml()
+    assert "theta_max = inf" in text
+    assert "m = [0.1, 0.3, 0.5, 0.1, 0.0]" in text
+    assert 'transport = "loopback"' in text
+    # one documented line per field
+    names = [f.name for f in dataclasses.fields(Config)]
+    keys = [ln.split(" = ")[0] for ln in text.splitlines() if ln and not ln.startswith("#")]
+    assert keys == names
+    assert text.count("\n# ") + 1 == len(names)
+
+
+def test_as_toml_round_trip_random_configs():
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        a = float(rng.uniform(0.51, 0.8))
+        b = float(rng.uniform(a + 1e-3, 0.95))
+        g = float(rng.uniform(b + 1e-4, 1.0))
+        log_every = int(rng.integers(1, 20))
+        over = {
+            "agents": int(rng.integers(1, 50)), "steps": int(rng.integers(1, 10**6)),
+            "seed": int(rng.integers(0, 2**62)), "log_every": log_every,
+            "eval_every": log_every * int(rng.integers(1, 10)),
+            "alpha_exp": a, "beta_exp": b, "gamma_exp": g,
+            "alpha0": float(rng.lognormal()), "beta_t0": float(rng.uniform(1, 1e4)),
+            "theta_max": float(rng.choice([math.inf, rng.uniform(0.1, 100)])),
+            "lambda_max": float(rng.uniform(1, 1e3)), "m": list(rng.random(int(rng.integers(6)))),
+            "b": float(rng.normal()), "noise": float(rng.random() / 7),
+            "topology": str(rng.choice(["erdos_renyi", "ring", "complete", "pairwise"])),
+            "edge_prob": float(rng.uniform(1e-3, 1.0)),
+        }
+        cfg = load_config("paper", None, over)
+        assert reload(cfg) == cfg
+
+
+def test_to_dict():
+    d = Config().to_dict()
+    assert d["m"] == [0.1, 0.3, 0.5, 0.1, 0.0] and d["agents"] == 5
+    assert set(d) == {f.name for f in dataclasses.fields(Config)}
