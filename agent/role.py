@@ -93,6 +93,7 @@ class AgentRole(Role):
         self.round = None  # index t of the next local update
         self.last_action = None
         self.rounds_done = 0
+        self._alts_cache = None
         self._handles = []
 
     # -- wiring -----------------------------------------------------------------------------------
@@ -202,13 +203,17 @@ class AgentRole(Role):
         s_next, cost, g = self.after
         members_next, actions_next = joint
         i = members_now.index(self.id)
-        game = self.game
+        j = members_next.index(self.id)
+        # phi(s, a) is the row a_n of phi(s, (a', a_{-n})): one feature evaluation per round,
+        # and this round's alternatives at (s^{t+1}, a^{t+1}) are the next round's at s^t.
+        alts_now = self._alternatives(s_now, members_now, actions_now, i)
+        alts_next = self._alternatives(s_next, members_next, actions_next, j)
         x = Transition(
             cost=cost,
             constraint_costs=g,
-            phi_now=game.critic_features(s_now, members_now, actions_now),
-            phi_next=game.critic_features(s_next, members_next, actions_next),
-            phi_alternatives=game.critic_features_alternatives(s_now, members_now, actions_now, i),
+            phi_now=alts_now[actions_now[i]],
+            phi_next=alts_next[actions_next[j]],
+            phi_alternatives=alts_now,
             psi_now=self._psi[s_now],
             own_action=actions_now[i],
         )
@@ -218,6 +223,14 @@ class AgentRole(Role):
         participants = frozenset(members_now) & frozenset(members_next)
         self.mixing = _Mixing(t, local, participants, started=self.clock())
         self.round = t + 1
+
+    def _alternatives(self, s, members, actions, i):
+        key = (s, members, actions)
+        if self._alts_cache is not None and self._alts_cache[0] == key:
+            return self._alts_cache[1]
+        alts = self.game.critic_features_alternatives(s, members, actions, i)
+        self._alts_cache = (key, alts)
+        return alts
 
     # -- gossip: step 11 ---------------------------------------------------------------------------
 

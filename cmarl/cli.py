@@ -177,10 +177,6 @@ def cmd_run(args) -> int:
 
     cfg = _load(args)
     out = args.out or runner.default_out_dir()
-    try:
-        os.makedirs(out, exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"cannot create run directory {out}: {exc.strerror}") from None
     game = runner.build_game(cfg)
     try:
         j_star, lam_star = runner.lp_bound(cfg, game)
@@ -189,6 +185,10 @@ def cmd_run(args) -> int:
     from .config import check_lambda_max
 
     check_lambda_max(cfg, lam_star)
+    try:  # only now: a refused config leaves no empty run directory behind
+        os.makedirs(out, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"cannot create run directory {out}: {exc.strerror}") from None
     rho = runner.rho_estimate(cfg)
     if not args.quiet:
         print(f"cmarl run: {cfg.agents} agents, {cfg.steps} rounds, seed {cfg.seed}, "

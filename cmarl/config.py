@@ -185,6 +185,9 @@ def load_config(
             raise ConfigError(f"cannot read config file {path}: {exc.strerror}") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"config file {path} is not valid TOML (not UTF-8: {exc.reason})"
+                              ) from None
         for key, value in data.items():
             if isinstance(value, dict):
                 raise ConfigError(f"config file {path}: tables ([{key}]) are not used; keys are flat")

@@ -80,7 +80,7 @@ def _vector(value, name):
     if not isinstance(value, bytes) or len(value) % 8 or len(value) > MAX_BYTES:
         raise MessageError(f"field {name!r} must be float64 bytes")
     arr = np.frombuffer(value, dtype="<f8")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise MessageError(f"field {name!r} holds a NaN or an infinity")
     return arr
 
@@ -333,7 +333,7 @@ def decode(payload: bytes, expected: type[Message] | tuple[type[Message], ...] |
     if not isinstance(body, list) or len(body) < 2:
         raise MessageError("not a cmarl message")
     version, kind = body[0], body[1]
-    if version != VERSION:
+    if type(version) is not int or version != VERSION:
         raise MessageError(f"unsupported message version {version!r} (this build speaks {VERSION})")
     cls = _REGISTRY.get(kind) if isinstance(kind, str) else None
     if cls is None:

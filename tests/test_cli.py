@@ -55,9 +55,6 @@ def test_bad_usage_exits_2_with_one_line(tmp_path, args, needles):
         assert not (tmp_path / "runs").exists()  # nothing was started
 
 
-@pytest.mark.xfail(reason="BUG: cmd_run creates the run directory before check_lambda_max "
-                          "refuses the config, leaving an empty runs/<stamp>/ behind",
-                   strict=True)
 def test_refused_lambda_max_leaves_no_run_directory(tmp_path):
     assert_usage_error(cmarl("run", "--set", "lambda_max=1", "--out", tmp_path / "out",
                              cwd=tmp_path), "lambda_max")
@@ -72,9 +69,6 @@ def test_garbage_toml_file_exits_2(tmp_path):
     assert_usage_error(cmarl("run", "--config", p, cwd=tmp_path), "steps")
 
 
-@pytest.mark.xfail(reason="BUG: a non-UTF-8 config file escapes load_config as "
-                          "UnicodeDecodeError: traceback and exit 1 instead of exit 2",
-                   strict=True)
 def test_binary_garbage_config_exits_2(tmp_path):
     p = tmp_path / "bin.toml"
     p.write_bytes(b"\xff\xfe\x00\x01garbage\x80\n")

@@ -191,9 +191,6 @@ def test_file_errors(tmp_path):
         load_config("nope")
 
 
-@pytest.mark.xfail(reason="BUG: a config file that is not UTF-8 makes tomllib raise "
-                          "UnicodeDecodeError, which load_config does not turn into ConfigError",
-                   strict=True)
 def test_binary_garbage_file_is_a_config_error(tmp_path):
     p = write(tmp_path, b"\xff\xfe\x00garbage = 1\n", mode="wb")
     with pytest.raises(ConfigError, match="TOML"):

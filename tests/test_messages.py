@@ -220,8 +220,6 @@ def test_wrong_version_refused():
         decode(pack([2, *good[1:]]))
 
 
-@pytest.mark.xfail(reason="BUG: decode compares the version with ==, so True and 1.0 pass as "
-                          "version 1 (bool/float are not the integer version)", strict=True)
 def test_version_must_be_an_integer_not_bool_or_float():
     good = body(Action(7, 2, 9))
     for version in (True, 1.0):
