@@ -15,6 +15,7 @@ from .config import ConfigError, load_config, parse_override
 from .transport import TransportError
 
 EXIT_FAIL, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
+EXTRA_COMMANDS: dict = {}  # filled by cmarl.research.add_commands
 
 
 class UsageError(Exception):
@@ -74,6 +75,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("config", help="print the resolved config as TOML")
     _config_args(p)
 
+    from .research import add_commands
+
+    EXTRA_COMMANDS.update(add_commands(sub))
+
     p = sub.add_parser("router", help="a Zenoh router: the rendezvous point of a run")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="tcp endpoint to listen on (default tcp/127.0.0.1:7447; repeatable)")
@@ -122,7 +127,7 @@ def main(argv=None) -> int:
     except SystemExit as exc:  # --help
         return int(exc.code or 0)
     try:
-        return COMMANDS[args.command](args)
+        return {**COMMANDS, **EXTRA_COMMANDS}[args.command](args)
     except (ConfigError, UsageError) as exc:
         print(f"cmarl: {exc}", file=sys.stderr)
         return EXIT_USAGE

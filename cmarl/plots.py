@@ -39,19 +39,34 @@ def draw_figures(run_dir: str) -> list[str]:
     t = cols["round"]
     written = []
 
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, (ax, axs) = plt.subplots(2, 1, figsize=(7, 6), sharex=True,
+                                  gridspec_kw={"height_ratios": [3, 2]})
     lam_cols = [c for c in cols if c.startswith("lambda_") and c[7:].replace("_", "").isdigit()]
     for c in lam_cols:
         if np.all(np.isnan(cols[c])):
             continue
         ax.plot(t, cols[c], lw=1.0, label=f"agent {c[7:]}")
-    if lp and lp.get("lambda_star") is not None:
-        ax.axhline(lp["lambda_star"][0], color="k", ls="--", lw=0.8, label=r"LP $\lambda^*$")
-    ax.set_xlabel("round t")
+    lam_star = (lp or {}).get("lambda_star")
+    if lam_star is not None:
+        lo, hi = ax.get_ylim()
+        if lo <= lam_star[0] <= hi + 0.25 * (hi - lo):
+            ax.axhline(lam_star[0], color="k", ls="--", lw=0.8, label=r"LP $\lambda^*$")
+        else:  # far off the curves: say it rather than squash them
+            ax.set_title(rf"(LP multiplier $\lambda^*$ = {lam_star[0]:.4g}, off this scale)",
+                         fontsize=9)
     ax.set_ylabel(r"local multiplier $\lambda_n^t$")
-    ax.set_title("Consensus of the local multipliers")
-    ax.legend(fontsize=8, ncol=2)
+    ax.legend(fontsize=8, ncol=3)
     ax.grid(alpha=0.3)
+    spread = cols["lambda_spread"]
+    axs.semilogy(t, np.where(spread > 0, spread, np.nan), lw=1.0, color="C3")
+    axs.set_ylabel(r"spread $\max_n \lambda_n - \min_n \lambda_n$")
+    axs.set_xlabel("round t")
+    axs.grid(alpha=0.3, which="both")
+    if "live" in cols and np.nanmin(cols["live"]) != np.nanmax(cols["live"]):
+        axl = axs.twinx()
+        axl.step(t, cols["live"], where="post", color="0.5", lw=0.8)
+        axl.set_ylabel("live agents", color="0.4")
+    fig.suptitle("Consensus of the local multipliers")
     fig.tight_layout()
     path = os.path.join(run_dir, "multipliers.png")
     _save(fig, path)

@@ -11,6 +11,7 @@ Sessions are opened in the process that uses them (never before a fork) and clos
 from __future__ import annotations
 
 import json
+import os
 import queue
 import threading
 import time
@@ -28,6 +29,14 @@ from .transport import (
 )
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+# One worker thread per Zenoh runtime pool: a cmarl process handles one message at a time, and
+# on a 2-core machine with 8 processes the default pools cost more in wake-ups than they give
+# (measured: agent CPU per round 1.2 ms -> 0.8 ms). Read when the first session opens; a user's
+# own ZENOH_RUNTIME wins.
+SMALL_RUNTIME = ("(app: (worker_threads: 1), acc: (worker_threads: 1), net: (worker_threads: 1), "
+                 "tx: (max_blocking_threads: 1, worker_threads: 1), rx: (worker_threads: 1))")
+os.environ.setdefault("ZENOH_RUNTIME", SMALL_RUNTIME)
 
 
 def make_config(mode: str = "peer", connect: list[str] | None = None,
