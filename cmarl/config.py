@@ -32,7 +32,7 @@ class Config:
     agents: int = _f(5, "number of agents at the start of the run")
     steps: int = _f(20000, "learning rounds T (each agent does T actor-critic updates)")
     seed: int = _f(0, "root seed; every generator derives from it by role and agent id")
-    transport: str = _f("loopback", "loopback (one process) or zenoh (one process per role)")
+    transport: str = _f("zenoh", "zenoh (one process per role) or loopback (all in one process)")
     log_every: int = _f(10, "rounds between metric rows (lambda of every agent, spreads)")
     eval_every: int = _f(500, "rounds between exact evaluations of the joint policy (J, G)")
     # -- the game

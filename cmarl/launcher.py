@@ -125,9 +125,20 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
             children.start("agent", ["agent", *common, "--config", config_path, "--id", str(n),
                                      "--checkpoint-dir", ckpt_dir], agent=n)
         started = None
+        ready = False
+        live_roles: set[str] = set()
+
+        def on_alive(key: str, alive: bool) -> None:
+            (live_roles.add if alive else live_roles.discard)(key.rsplit("/alive/", 1)[-1])
+
+        transport.watch_liveliness(f"{keys.prefix}/alive/**", on_alive)
+        wanted = {"env", "topology", *(f"agent/{n}" for n in range(cfg.agents))}
         core = children.role("env") + children.role("topology") + children.role("router")
         while not recorder.complete:
             transport.pump(POLL)
+            if not ready and wanted <= live_roles:
+                ready = True  # one line a script or test can wait on (no sleeps)
+                print(f"cmarl: ready endpoint={endpoint} run={run_id} dir={out_dir}", flush=True)
             if started is None and recorder.last_row >= 0:
                 started = time.perf_counter()  # the clock starts with the first round
             if progress is not None:
@@ -141,7 +152,7 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
                                    f"{p['proc'].returncode} (see {out_dir}/logs/{p['role']}.log)")
         wall = time.perf_counter() - (started or time.perf_counter())
         transport.put(keys.stop, Stop("run complete").encode())
-        live = sorted(recorder.market - recorder.dead)
+        live = recorder.final["ids"]  # who finished the last round (tokens go as agents exit)
         recorder.close()
         transport.close()
         transport = None

@@ -63,6 +63,7 @@ class Recorder(Role):
         self.final: dict | None = None  # the last row's values and policies, for the summary
         self.events: list[dict] = []
         self.last_eval = None  # (round, J, G)
+        self.tick_round = 0
         self._handles = []
         self._fd = None
         self.header = self._header()
@@ -115,9 +116,13 @@ class Recorder(Role):
 
     def on_tick(self, key: str, payload: bytes) -> None:
         msg = self.decode(payload, Tick)
-        if msg is not None:
-            self.market = set(msg.members)
-            self._flush_ready()
+        if msg is None:
+            return
+        if msg.round < self.tick_round:
+            return self.drop("tick of a past step")
+        self.tick_round = msg.round
+        self.market = set(msg.members)
+        self._flush_ready()
 
     def status(self) -> dict:
         """A snapshot for `cmarl status`: live agents, round, each multiplier, the spread."""
@@ -160,6 +165,8 @@ class Recorder(Role):
             return self.drop("report sender differs from its key")
         if msg.agent >= self.max_agents:
             return self.drop("report from an id beyond max_agents")
+        if msg.agent not in self.market:
+            return self.drop("report from an agent outside the market")
         if msg.multiplier.shape != (self.K,):
             return self.drop("report multiplier of the wrong size")
         if msg.round <= self.last_row or msg.round > self.steps or (

@@ -65,6 +65,9 @@ class TopologyService(Role):
         msg = self.decode(payload, Tick)
         if msg is None:
             return
+        if msg.round > self.sent_until + self.cfg.weights_ahead:
+            # the environment cannot be past the rows it has: not a tick of this run's env
+            return self.drop("tick beyond the rounds sent", f"step {msg.round}")
         self.env_round = max(self.env_round, msg.round)
         for rows in self.sent.values():
             for r in [r for r in rows if r < self.env_round - 1]:

@@ -1,0 +1,82 @@
+"""Batched views of the Cournot game for the in-process fast path (cmarl/fast.py).
+
+The per-agent runtime asks the game one agent at a time; the fast path holds all N agents'
+states as arrays and asks once per round for all of them. Everything here computes the same
+numbers as ``Cournot.step``, ``Cournot.critic_features_alternatives`` and
+``Cournot.actor_features`` (tests/test_fast.py checks them equal, bit for bit), for a fixed
+market ``ids`` (no joins or leaves: the fast path models a run without faults).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .cournot import N_LEVELS, Cournot, _mix, _to_unit
+
+_sum = np.add.reduce
+
+
+class BatchedCournot:
+    """The game over the fixed market ``ids`` (ascending), every agent at once."""
+
+    def __init__(self, game: Cournot, ids):
+        self.game = game
+        self.ids = tuple(int(i) for i in ids)
+        self.n = len(self.ids)
+        self.n_states, self.n_actions = game.n_states, game.n_actions
+        self.critic_dim, self.actor_dim = game.critic_dim, game.actor_dim
+        self.structured = game.features == "structured"
+        self.m = np.array([[game.m_of(i)] for i in self.ids])  # (N, 1)
+        self.state_values = [float(v) for v in game.state_values]
+        self.rows = np.arange(self.n)
+        self._alt_offsets = np.arange(self.n_actions)
+        if not self.structured:
+            # term(id, a) of every member, (N, A) uint64: the critic key of a joint action is a
+            # modular sum of these (environment/cournot.py), so all N alternatives at once are
+            # ``rest_n + term[n, :]`` with rest_n = total - term[n, a_n].
+            self.terms = np.stack([game._terms_row(i)[0] for i in self.ids])
+            self.state_keys = game._state_keys
+            self.feat_offsets = game._feat_offsets
+        # psi_n(s, a) of every agent, (N, S, A, actor_dim); the same numbers as actor_features
+        self.actor_table = np.stack([np.stack([game.actor_features(i, s)
+                                               for s in range(self.n_states)])
+                                     for i in self.ids])
+
+    # -- dynamics ---------------------------------------------------------------------------------
+
+    def step(self, state: int, actions: np.ndarray, rng: np.random.Generator):
+        """``Cournot.step`` of the whole market: (next_state, c (N,), g (N, 1)), same draws."""
+        n = self.n
+        total = int(_sum(actions))
+        q = total / N_LEVELS
+        x = n - self.state_values[state] * q
+        a = actions / N_LEVELS
+        h = self.game.h
+        c = -(x * a - h * a)
+        g = self.m * x
+        p = min(max(0.1 + 0.8 * (1.0 - q / n), 0.0), 1.0)
+        next_state = int(rng.binomial(N_LEVELS, p))
+        if self.game.noise > 0:
+            c = c + rng.normal(0.0, self.game.noise, size=n)
+            g = g + rng.normal(0.0, self.game.noise, size=(n, 1))
+        return next_state, c, g
+
+    # -- features ---------------------------------------------------------------------------------
+
+    def critic_alternatives(self, state: int, actions: np.ndarray) -> np.ndarray:
+        """(N, A, critic_dim): row [n, a'] = phi(s, (a', a_{-n})), as
+        ``critic_features_alternatives(s, ids, actions, n)`` for every n."""
+        if self.structured:
+            rest = int(_sum(actions)) - actions
+            q = (rest[:, None] + self._alt_offsets[None, :]).astype(np.float64) / (N_LEVELS * self.n)
+            out = np.zeros((self.n, self.n_actions, self.critic_dim))
+            out[:, :, 3 * state] = 1.0
+            out[:, :, 3 * state + 1] = q
+            out[:, :, 3 * state + 2] = q * q
+            return out
+        own = self.terms[self.rows, actions]  # (N,)
+        total = own.sum(dtype=np.uint64)  # modular: uint64 array sums wrap
+        rest = total - own
+        sums = rest[:, None] + self.terms
+        keys = _mix(self.state_keys[state] ^ sums)  # (N, A)
+        return _to_unit(_mix(keys[:, :, None] + self.feat_offsets[None, None, :]))

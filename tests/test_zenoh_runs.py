@@ -1,0 +1,262 @@
+"""Multi-process runs over Zenoh: determinism against loopback, a SIGKILL, a join, a restart
+from checkpoint, hostile messages. Every test waits on ready lines, ticks, events and liveliness,
+never on sleeps, and ends every process it started by pid."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from cmarl.config import load_config
+from cmarl.keys import Keys
+from cmarl.messages import (Action, Event, Gossip, MessageError, Observation, Report, Tick,
+                            Weights, decode)
+from cmarl.runner import run_loopback
+from zhelpers import REPO, Launched, pump_until, zenoh_transport
+
+pytestmark = pytest.mark.zenoh
+
+
+def rows(out_dir):
+    with open(os.path.join(out_dir, "metrics.csv"), newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def lambdas(row):
+    return {int(k[7:]): float(v) for k, v in row.items() if k.startswith("lambda_")
+            and k[7:].isdigit() and v != ""}
+
+
+class Watcher:
+    """The test's own Zenoh session on a run: ticks and membership events."""
+
+    def __init__(self, run: Launched):
+        self.keys = Keys(run.run_id)
+        self.t = zenoh_transport(run.endpoint)
+        self.round = 0
+        self.events: list[tuple[float, Event]] = []
+        self.t.subscribe(self.keys.tick, self._tick)
+        self.t.subscribe(self.keys.event, self._event)
+
+    def _tick(self, key, payload):
+        try:  # the hostile test puts junk on these keys too
+            self.round = max(self.round, decode(payload, Tick).round)
+        except MessageError:
+            pass
+
+    def _event(self, key, payload):
+        try:
+            self.events.append((time.monotonic(), decode(payload, Event)))
+        except MessageError:
+            pass
+
+    def until_round(self, r: int, timeout: float = 120.0):
+        pump_until(self.t, lambda: self.round >= r, timeout, f"round {r}")
+
+    def until_event(self, what: str, agent: int, timeout: float = 30.0) -> float:
+        def seen():
+            return any(e.what == what and e.agent == agent for _, e in self.events)
+
+        pump_until(self.t, seen, timeout, f"{what} of agent {agent}")
+        return next(ts for ts, e in self.events if e.what == what and e.agent == agent)
+
+    def close(self):
+        self.t.close()
+
+
+def test_zenoh_run_is_byte_identical_to_loopback(tmp_path):
+    steps = 2000
+    run = Launched(str(tmp_path / "zenoh"), "--steps", str(steps), "--seed", "3")
+    assert run.wait() == 0
+    cfg = load_config("paper", None, {"steps": steps, "seed": 3, "transport": "loopback"})
+    run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
+    a = (tmp_path / "zenoh" / "metrics.csv").read_bytes()
+    b = (tmp_path / "loop" / "metrics.csv").read_bytes()
+    assert len(rows(str(tmp_path / "zenoh"))) == steps // 10 + 1
+    assert a == b
+    s = run.summary()
+    assert s["transport"] == "zenoh" and s["live_agents"] == [0, 1, 2, 3, 4]
+    assert s["dropped_messages"] == 0
+    # every agent wrote its checkpoint on clean exit, at the end of the run
+    for n in range(5):
+        with np.load(tmp_path / "zenoh" / "checkpoints" / f"agent-{n}.npz") as z:
+            assert int(z["round"]) == steps
+
+
+def test_sigkill_of_an_agent_mid_run(tmp_path):
+    steps = 4000
+    run = Launched(str(tmp_path / "run"), "--steps", str(steps))
+    w = Watcher(run)
+    try:
+        w.until_round(800)
+        pid = run.pid_of_agent(2)
+        killed_at = time.monotonic()
+        os.kill(pid, signal.SIGKILL)
+        left_at = w.until_event("leave", 2, timeout=10.0)
+        assert left_at - killed_at < 2.0, f"dropped after {left_at - killed_at:.2f} s"
+    finally:
+        w.close()
+    assert run.wait() == 0
+    s = run.summary()
+    assert s["live_agents"] == [0, 1, 3, 4]
+    assert [(e["event"], e["agent"]) for e in s["events"]] == [("leave", 2)]
+    body = rows(run.out_dir)
+    assert int(body[-1]["round"]) == steps and body[-1]["live"] == "4"
+    kill_round = s["events"][0]["round"]
+    assert 800 <= kill_round < steps
+    # the survivors reach consensus again, without agent 2
+    final = lambdas(body[-1])
+    assert sorted(final) == [0, 1, 3, 4]
+    assert max(final.values()) - min(final.values()) < 5e-3
+    assert all(r["live"] == "4" for r in body if int(r["round"]) > kill_round + 30)
+
+
+def test_a_new_agent_joins_a_running_experiment(tmp_path):
+    steps = 4000
+    run = Launched(str(tmp_path / "run"), "--steps", str(steps), "--agents", "4")
+    w = Watcher(run)
+    joiner = None
+    try:
+        w.until_round(500)
+        joiner = subprocess.Popen(
+            [sys.executable, "-m", "cmarl.cli", "agent", "--connect", run.endpoint,
+             "--run", run.run_id], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO)
+        w.until_event("join", 4, timeout=30.0)
+        w.until_round(1000)
+        status = subprocess.run(
+            [sys.executable, "-m", "cmarl.cli", "status", "--connect", run.endpoint,
+             "--run", run.run_id], capture_output=True, text=True, timeout=60, cwd=REPO)
+        assert status.returncode == 0, status.stderr
+        assert "5 agents live: [0, 1, 2, 3, 4]" in status.stdout
+        assert status.stdout.count("lambda =") == 5
+        assert "join" in status.stdout
+    finally:
+        w.close()
+    assert run.wait() == 0
+    out = joiner.communicate(timeout=60)[0].decode()
+    assert joiner.returncode == 0, out
+    assert "joined with id 4" in out
+    s = run.summary()
+    assert s["live_agents"] == [0, 1, 2, 3, 4]
+    assert [(e["event"], e["agent"]) for e in s["events"]] == [("join", 4)]
+    body = rows(run.out_dir)
+    assert body[0]["live"] == "4" and body[-1]["live"] == "5"
+    final = lambdas(body[-1])
+    others = [v for n, v in final.items() if n != 4]
+    spread = max(others) - min(others)
+    # the joiner started from lambda = 0 and converged to the others' multiplier
+    assert min(others) - spread - 1e-3 <= final[4] <= max(others) + spread + 1e-3
+    first = next(r for r in body if lambdas(r).get(4) is not None)
+    assert abs(lambdas(first)[4] - np.mean(others)) > abs(final[4] - np.mean(others))
+
+
+def test_an_agent_restarted_with_its_id_resumes_from_its_checkpoint(tmp_path):
+    steps = 4000
+    out = str(tmp_path / "run")
+    run = Launched(out, "--steps", str(steps), "--set", "checkpoint_every=200")
+    w = Watcher(run)
+    restarted = None
+    try:
+        w.until_round(900)
+        os.kill(run.pid_of_agent(3), signal.SIGKILL)
+        w.until_event("leave", 3)
+        ckpt = os.path.join(out, "checkpoints", "agent-3.npz")
+        with np.load(ckpt) as z:
+            saved_round, saved_lam = int(z["round"]), float(z["multiplier"][0])
+        assert 600 <= saved_round <= 1000
+        restarted = subprocess.Popen(
+            [sys.executable, "-m", "cmarl.cli", "agent", "--connect", run.endpoint, "--run",
+             run.run_id, "--id", "3", "--config", os.path.join(out, "config.toml"),
+             "--checkpoint-dir", os.path.join(out, "checkpoints")],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO)
+        w.until_event("join", 3)
+    finally:
+        w.close()
+    assert run.wait() == 0
+    log = restarted.communicate(timeout=60)[0].decode()
+    assert f"resumes from its checkpoint of round {saved_round}" in log
+    s = run.summary()
+    assert s["live_agents"] == [0, 1, 2, 3, 4]
+    assert [(e["event"], e["agent"]) for e in s["events"]] == [("leave", 3), ("join", 3)]
+    body = rows(out)
+    rejoin = s["events"][1]["round"]
+    back = next(r for r in body if int(r["round"]) > rejoin + 2 and 3 in lambdas(r))
+    # it came back with its learned multiplier, not lambda_init = 0
+    assert abs(lambdas(back)[3] - saved_lam) < 0.05 and saved_lam > 0.1
+    assert body[-1]["live"] == "5"
+
+
+def _hostile_burst(t, keys: Keys, r: int, rng) -> int:
+    """Bad messages on every key the run uses. Returns how many were sent."""
+    vec = np.arange(4, dtype=float)
+    nan = np.array([np.nan, 1.0])
+    good = {
+        "obs": Observation(r + 500, 0, (0, 1), (0, 0), 1, 0.0, np.zeros(1)).encode(),
+        "gossip": Gossip(r + 1, 7, 0, np.zeros(20), np.zeros(1)).encode(),  # 7: not a neighbour
+        "old_gossip": Gossip(1, 1, 0, np.zeros(20), np.zeros(1)).encode(),  # a past round
+        "shape_gossip": Gossip(r + 1, 1, 0, vec, vec).encode(),  # wrong shapes
+        "weights_other": Weights(1, r + 100, ((1,),), (np.ones(1),)).encode(),
+        "old_action": Action(1, 0, 3).encode(),
+        "action_bad_value": Action(r, 0, 99).encode(),
+        "old_tick": Tick(1, (0,)).encode(),
+        "report_stranger": Report(r, 9, np.zeros(1), np.zeros(20), None, 10, 10).encode(),
+    }
+    nan_gossip = msgpack.packb([1, "gossip", r + 1, 1, 0, np.zeros(20).tobytes(), nan.tobytes()])
+    wrong_version = msgpack.packb([99, "action", r, 0, 1])
+    junk = [rng.bytes(int(n)) for n in rng.integers(0, 300, 20)] + [b"", wrong_version, nan_gossip,
+                                                                     msgpack.packb({"a": 1})]
+    targets = {
+        keys.obs(0): [good["obs"], good["gossip"]],
+        keys.gossip(0, 1): [good["old_gossip"], good["shape_gossip"], nan_gossip],
+        keys.gossip(0, 7): [good["gossip"]],
+        keys.weights(0): [good["weights_other"]],
+        keys.action(0): [good["old_action"], good["action_bad_value"]],
+        keys.tick: [good["old_tick"]],
+        keys.report(9): [good["report_stranger"]],
+        keys.event: [],
+        keys.stop: [],
+    }
+    sent = 0
+    for key, specific in targets.items():
+        for payload in specific + junk:
+            t.put(key, payload)
+            sent += 1
+    for payload in junk:
+        try:
+            t.query(keys.join, payload, timeout=2.0)  # answered with a refusal, not a crash
+        except Exception:
+            pass
+    return sent
+
+
+def test_hostile_messages_leave_the_run_unharmed(tmp_path):
+    steps, seed = 2000, 5
+    run = Launched(str(tmp_path / "run"), "--steps", str(steps), "--seed", str(seed))
+    w = Watcher(run)
+    try:
+        rng = np.random.default_rng(0)
+        for r in (300, 900, 1500):
+            w.until_round(r)
+            assert _hostile_burst(w.t, w.keys, w.round, rng) > 100
+    finally:
+        w.close()
+    assert run.wait() == 0
+    s = run.summary()
+    assert s["live_agents"] == [0, 1, 2, 3, 4] and s["events"] == []
+    # nothing of it reached the learning: the trajectory is the fault-free one, bit for bit
+    cfg = load_config("paper", None, {"steps": steps, "seed": seed, "transport": "loopback"})
+    run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
+    assert (tmp_path / "run" / "metrics.csv").read_bytes() == \
+        (tmp_path / "loop" / "metrics.csv").read_bytes()
+    logs = "".join(open(os.path.join(run.out_dir, "logs", f)).read()
+                   for f in os.listdir(os.path.join(run.out_dir, "logs")))
+    assert "Traceback" not in logs
+    assert "dropped a message" in logs
