@@ -89,40 +89,86 @@ def default_out_dir() -> str:
     return os.path.join("runs", stamp)
 
 
+class LoopbackRun:
+    """Every role on one in-process bus; deterministic for a given config.
+
+    ``advance(until)`` delivers messages until the environment reaches step ``until`` (or the
+    run ends); tests use it to act on a run between steps (kill, freeze or add an agent)."""
+
+    def __init__(self, cfg: Config, out_dir: str, quiet: bool = False, clock=None):
+        self.cfg = cfg
+        self.out_dir = out_dir
+        self.log = (lambda text: None) if quiet else None
+        self.game = build_game(cfg)
+        self.lp = lp_bound(cfg, self.game)
+        check_lambda_max(cfg, self.lp[1])
+        self.bus = LoopbackBus()
+        self.keys = Keys("loopback")
+        self.recorder = build_recorder(cfg, self.game, LoopbackTransport(self.bus), self.keys,
+                                       out_dir, log=self.log)
+        self.agents = [build_agent(cfg, self.game, LoopbackTransport(self.bus), self.keys, n,
+                                   log=self.log) for n in range(cfg.agents)]
+        self.topology = build_topology(cfg, LoopbackTransport(self.bus), self.keys, log=self.log)
+        self.env = build_env(cfg, self.game, LoopbackTransport(self.bus), self.keys, log=self.log)
+        if clock is not None:
+            self.env.clock = clock
+            for a in self.agents:
+                a.clock = clock
+        self.wall = 0.0
+
+    def start(self) -> None:
+        self.recorder.start()
+        for a in self.agents:
+            a.start()
+        self.topology.start()
+        self.env.start()
+
+    def add_agent(self, agent_id: int | None = None):
+        """A new agent joins as over Zenoh: a join query for an id, then its role starts."""
+        from .messages import JoinReply, JoinRequest, decode
+
+        t = LoopbackTransport(self.bus)
+        reply = decode(t.query(self.keys.join, JoinRequest(agent_id, None).encode(), 1.0),
+                       JoinReply)
+        if not reply.accepted:
+            raise RuntimeError(reply.reason)
+        agent = build_agent(self.cfg, self.game, t, self.keys, reply.agent, log=self.log,
+                            first_gossip_round=reply.round)
+        agent.clock = self.env.clock
+        self.agents.append(agent)
+        agent.start()
+        return agent
+
+    def advance(self, until: int | None = None, progress=None) -> None:
+        started = time.perf_counter()
+        while self.bus.pending() and (until is None or self.env.k < until):
+            self.bus.run(max_deliveries=20000 if until is None else 1)
+            if progress is not None:
+                progress(min(self.env.k, self.cfg.steps))
+        self.wall += time.perf_counter() - started
+
+    def roles(self):
+        return [self.recorder, *self.agents, self.topology, self.env]
+
+    def finish(self) -> dict:
+        self.recorder.flush_all()
+        for r in self.roles():
+            r.close()
+        if not self.recorder.complete:
+            raise RuntimeError(f"the loopback run stopped at round {self.recorder.last_row} of "
+                               f"{self.cfg.steps}")
+        dropped = sum(sum(r.dropped.values()) for r in self.roles())
+        return finish_run(self.cfg, self.out_dir, self.game, self.lp, self.recorder, self.wall,
+                          transport="loopback", live=self.recorder.final["ids"],
+                          events=self.env.events, dropped=dropped)
+
+
 def run_loopback(cfg: Config, out_dir: str, progress=None, quiet: bool = False) -> dict:
     """Every role on one in-process bus; deterministic for a given config."""
-    log = (lambda text: None) if quiet else None
-    game = build_game(cfg)
-    lp = lp_bound(cfg, game)
-    check_lambda_max(cfg, lp[1])
-    bus = LoopbackBus()
-    keys = Keys("loopback")
-    recorder = build_recorder(cfg, game, LoopbackTransport(bus), keys, out_dir, log=log)
-    agents = [build_agent(cfg, game, LoopbackTransport(bus), keys, n, log=log)
-              for n in range(cfg.agents)]
-    topology = build_topology(cfg, LoopbackTransport(bus), keys, log=log)
-    env = build_env(cfg, game, LoopbackTransport(bus), keys, log=log)
-    started = time.perf_counter()
-    recorder.start()
-    for a in agents:
-        a.start()
-    topology.start()
-    env.start()
-    while bus.pending():
-        bus.run(max_deliveries=20000)
-        if progress is not None:
-            progress(min(env.k, cfg.steps))
-    wall = time.perf_counter() - started
-    recorder.flush_all()
-    roles = [recorder, *agents, topology, env]
-    for r in roles:
-        r.close()
-    if not recorder.complete:
-        raise RuntimeError(f"the loopback run stopped at round {recorder.last_row} of {cfg.steps}")
-    dropped = sum(sum(r.dropped.values()) for r in roles)
-    return finish_run(cfg, out_dir, game, lp, recorder, wall, transport="loopback",
-                      live=[a.id for a in agents if a.finished], events=env.events,
-                      dropped=dropped)
+    run = LoopbackRun(cfg, out_dir, quiet=quiet)
+    run.start()
+    run.advance(progress=progress)
+    return run.finish()
 
 
 def finish_run(cfg: Config, out_dir: str, game, lp, recorder: Recorder, wall: float,

@@ -1,0 +1,137 @@
+"""Membership on the loopback bus, deterministic: an agent dies, hangs, or joins mid-run."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+from cmarl.config import load_config
+from cmarl.runner import LoopbackRun
+
+
+def rows(out_dir):
+    with open(f"{out_dir}/metrics.csv", newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def lambdas(row):
+    return {int(k[7:]): float(v) for k, v in row.items()
+            if k.startswith("lambda_") and k[7:].isdigit() and v != ""}
+
+
+def make(tmp_path, name, **over):
+    cfg = load_config("paper", None, {"transport": "loopback", "steps": 2000, **over})
+    now = [0.0]
+    run = LoopbackRun(cfg, str(tmp_path / name), quiet=True, clock=lambda: now[0])
+    run.start()
+    return run, now
+
+
+def kill(run, n):
+    agent = next(a for a in run.agents if a.id == n)
+    agent.transport.close()  # its token goes: liveliness tells everyone, as a SIGKILL would
+    agent.finished = True
+
+
+def test_an_agent_that_dies_is_dropped_and_the_survivors_agree(tmp_path):
+    run, _ = make(tmp_path, "a")
+    run.advance(until=700)
+    kill(run, 2)
+    run.advance()
+    s = run.finish()
+    assert s["live_agents"] == [0, 1, 3, 4]
+    assert [(e["event"], e["agent"], e["round"]) for e in s["events"]] == [("leave", 2, 700)]
+    body = rows(tmp_path / "a")
+    assert int(body[-1]["round"]) == 2000
+    after = [r for r in body if int(r["round"]) > 720]
+    assert after and all(r["live"] == "4" and r["lambda_2"] == "" for r in after)
+    final = lambdas(body[-1])
+    assert max(final.values()) - min(final.values()) < 5e-3
+    assert 2 not in run.topology.members
+
+
+def test_a_fault_is_deterministic_too(tmp_path):
+    for name in ("x", "y"):
+        run, _ = make(tmp_path, name, steps=1200)
+        run.advance(until=400)
+        kill(run, 0)
+        run.advance()
+        run.finish()
+    assert (tmp_path / "x" / "metrics.csv").read_bytes() == \
+        (tmp_path / "y" / "metrics.csv").read_bytes()
+
+
+def test_a_hung_but_alive_agent_is_dropped_at_the_round_deadline(tmp_path):
+    run, now = make(tmp_path, "h", steps=1500, round_deadline=5.0)
+    run.advance(until=600)
+    hung = next(a for a in run.agents if a.id == 1)
+    hung.finished = True  # alive (token held) but silent: it never acts or gossips again
+    run.advance()
+    assert run.env.k < 1500, "the run must wait for a live agent until the deadline"
+    stalled_at = run.env.k
+    now[0] += 4.0
+    run.env.poll(now[0])
+    run.advance()
+    assert run.env.k == stalled_at, "not before the deadline"
+    now[0] += 2.0
+    run.env.poll(now[0])
+    for a in run.agents:
+        a.poll(now[0])
+    run.advance()
+    s = run.finish()
+    assert s["live_agents"] == [0, 2, 3, 4]
+    (ev,) = s["events"]
+    assert (ev["event"], ev["agent"]) == ("leave", 1) and "deadline" in ev["reason"]
+    assert int(rows(tmp_path / "h")[-1]["round"]) == 1500
+
+
+def test_a_new_agent_joins_gets_a_free_id_and_converges(tmp_path):
+    run, _ = make(tmp_path, "j", agents=4, steps=3000)
+    run.advance(until=400)
+    new = run.add_agent()
+    assert new.id == 4
+    assert new.first_gossip_round >= 400, "its first round in the weights lies ahead"
+    run.advance()
+    s = run.finish()
+    assert s["live_agents"] == [0, 1, 2, 3, 4]
+    assert [(e["event"], e["agent"]) for e in s["events"]] == [("join", 4)]
+    body = rows(tmp_path / "j")
+    assert body[0]["live"] == "4" and body[-1]["live"] == "5"
+    final = lambdas(body[-1])
+    others = [v for n, v in final.items() if n != 4]
+    assert min(others) - 1e-3 <= final[4] <= max(others) + 1e-3
+
+
+def test_join_refuses_a_live_id_and_ids_beyond_the_limit(tmp_path):
+    run, _ = make(tmp_path, "r", steps=50)
+    run.advance(until=10)  # the tokens of agents 0-4 have reached the topology service
+    with pytest.raises(RuntimeError, match="live already"):
+        run.add_agent(3)
+    with pytest.raises(RuntimeError, match="max_agents"):
+        run.add_agent(99)
+    run.advance()
+    run.finish()
+
+
+def test_agent_mixing_folds_absent_neighbours_into_its_own_weight():
+    """Unit level: the consensus row is restricted to the agents of the round."""
+    from cmarl.keys import Keys
+    from cmarl.runner import build_agent, build_game
+    from cmarl.transport import LoopbackBus, LoopbackTransport
+
+    cfg = load_config("paper", None, {"transport": "loopback"})
+    game = build_game(cfg)
+    bus = LoopbackBus()
+    agent = build_agent(cfg, game, LoopbackTransport(bus), Keys("u"), 1)
+    from agent.learner import AgentState, LocalResult
+    from agent.role import _Mixing
+
+    st = AgentState.initial(game.actor_dim, game.critic_dim, 1, 0.0)
+    agent.rows[5] = ((0, 1, 2, 3), np.array([0.25, 0.25, 0.25, 0.25]))
+    agent.dead = {3}
+    agent.mixing = _Mixing(5, LocalResult(st, st.constraint_avg), frozenset({1, 2, 3}))
+    agent._start_mixing()
+    ids, w = agent.mixing.row
+    assert list(ids) == [1, 2] and np.allclose(w, [0.75, 0.25])  # 0 not in the market, 3 dead
