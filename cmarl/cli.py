@@ -86,10 +86,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh config file (TLS, ACL, ...)")
 
     for name, text in (("env", "the environment server"), ("topology", "the topology service"),
-                       ("agent", "one agent"), ("status", "print the state of a running run")):
+                       ("agent", "one agent"), ("status", "print the state of a running run"),
+                       ("recorder", "the recorder: writes the run directory")):
         p = sub.add_parser(name, help=text)
         _zenoh_args(p)
-        if name in ("env", "topology"):
+        if name == "recorder":
+            p.add_argument("--out", required=True, metavar="DIR", help="run directory to write")
+        if name in ("env", "topology", "recorder"):
             p.add_argument("--config", required=True, metavar="FILE",
                            help="the run's resolved config (config.toml of the run directory)")
         if name == "agent":
@@ -101,6 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
                            help="write checkpoints here and resume from one if it exists")
             p.add_argument("--detached", action="store_true",
                            help="keep running when the process that started it exits")
+            p.add_argument("--id-file", metavar="FILE",
+                           help="remember the granted id here; ask for it again on restart")
     return parser
 
 
@@ -294,7 +299,7 @@ def _role(name):
 
 
 COMMANDS = {"run": cmd_run, "bound": cmd_bound, "plot": cmd_plot, "config": cmd_config,
-            **{n: _role(n) for n in ("router", "env", "topology", "agent", "status")}}
+            **{n: _role(n) for n in ("router", "env", "topology", "agent", "status", "recorder")}}
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -16,7 +16,8 @@ import time
 
 from .config import Config, ConfigError, load_config
 from .keys import Keys
-from .messages import Document, JoinReply, JoinRequest, MessageError, decode
+from .messages import Document, JoinReply, JoinRequest, MessageError, Stop, decode
+from .results import atomic_write
 from .transport import TransportError
 from .zenoh_transport import ZenohTransport, make_config
 
@@ -35,9 +36,29 @@ def _install_signals(flag: dict) -> None:
     signal.signal(signal.SIGINT, on_signal)
 
 
-def serve(role, transport: ZenohTransport, flag: dict, watch_parent: bool = True) -> str:
+class Health:
+    """Touches $CMARL_HEALTH_FILE at most once a second while the loop runs (a container
+    healthcheck reads its age)."""
+
+    def __init__(self):
+        self.path = os.environ.get("CMARL_HEALTH_FILE")
+        self.last = 0.0
+
+    def beat(self) -> None:
+        if self.path:
+            now = time.monotonic()
+            if now - self.last >= 1.0:
+                self.last = now
+                with open(self.path, "a"):
+                    os.utime(self.path)
+
+
+def serve(role, transport: ZenohTransport, flag: dict, watch_parent: bool = True,
+          until=None) -> str:
     """The loop of every role process. Returns why it ended."""
     parent = os.getppid()
+    health = Health()
+    done = until or (lambda: role.finished)
     role.start()
     profile = os.environ.get("CMARL_PROFILE")  # a path prefix: write cProfile stats per process
     if profile:
@@ -46,9 +67,10 @@ def serve(role, transport: ZenohTransport, flag: dict, watch_parent: bool = True
         prof = cProfile.Profile()
         prof.enable()
     try:
-        while not role.finished:
+        while not done():
             transport.pump(POLL)
             role.poll(time.monotonic())
+            health.beat()
             if flag.get("stop"):
                 return flag["stop"]
             if watch_parent and parent != 1 and os.getppid() != parent:
@@ -122,8 +144,10 @@ def router_main(args) -> int:
         return 1
     try:
         print(f"cmarl router: ready on {', '.join(listen)}", flush=True)
+        health = Health()
         while not flag.get("stop"):
             time.sleep(0.2)  # the router works on Zenoh's threads; this thread waits for a signal
+            health.beat()
         return 0
     finally:
         session.close()
@@ -185,12 +209,18 @@ def agent_main(args) -> int:
             t = session_for(args)
             cfg = fetch_config(t, keys, args.connect_timeout)
         game = build_game(cfg)
+        wanted = args.id
+        if wanted is None and args.id_file and os.path.exists(args.id_file):
+            with open(args.id_file) as fh:  # a restarted container asks for its id again
+                wanted = int(fh.read().strip())
         saved = None
-        if args.id is not None and args.checkpoint_dir:
-            saved = ckpt.load(args.checkpoint_dir, args.id,
+        if wanted is not None and args.checkpoint_dir:
+            saved = ckpt.load(args.checkpoint_dir, wanted,
                               (game.actor_dim, game.critic_dim, game.n_constraints))
-        reply = ask_to_join(t, keys, args.id, args.connect_timeout)
+        reply = ask_to_join(t, keys, wanted, args.connect_timeout)
         n = reply.agent
+        if args.id_file:
+            atomic_write(args.id_file, f"{n}\n".encode())
         t.use_inbox(keys.agent_inbox(n))
         state = rng = None
         if saved is not None:
@@ -205,7 +235,7 @@ def agent_main(args) -> int:
 
         role = build_agent(cfg, game, t, keys, n, state=state, rng=rng,
                            first_gossip_round=reply.round, checkpoint=checkpoint)
-        if args.id is None:
+        if wanted is None:
             role.log(f"joined with id {n}; in the consensus weights from round {reply.round}")
         why = serve(role, t, flag, watch_parent=not args.detached)
         if why != "finished" and checkpoint is not None and role.round is not None:
@@ -218,6 +248,46 @@ def agent_main(args) -> int:
     finally:
         if t is not None:
             t.close()
+    return 0
+
+
+def recorder_main(args) -> int:
+    """The recorder as its own process (Docker): writes the run directory, and when the last
+    round is in, the summary and figures, then tells every role to stop."""
+    from .runner import build_game, build_recorder, finish_run, lp_bound
+
+    flag, keys = _role_setup(args)
+    cfg = load_config(None, args.config)
+    game = build_game(cfg)
+    lp = lp_bound(cfg, game)
+    os.makedirs(args.out, exist_ok=True)
+    atomic_write(os.path.join(args.out, "config.toml"), cfg.as_toml().encode())
+    t = session_for(args, lease_ms=cfg.lease_ms)
+    try:
+        t.use_inbox(f"{keys.prefix}/metrics/**")
+        role = build_recorder(cfg, game, t, keys, args.out)
+        clock = {}
+
+        def complete():
+            if "start" not in clock and role.last_row >= 0:
+                clock["start"] = time.perf_counter()
+            return role.complete
+
+        why = serve(role, t, flag, watch_parent=False, until=complete)
+        if why != "finished":
+            role.flush_all()
+            role.log(f"exits: {why} at round {role.last_row}")
+            return 1
+        wall = time.perf_counter() - clock["start"]
+        t.put(keys.stop, Stop("run complete").encode())
+        events = [(e["round"], e["agent"], e["event"], e["reason"]) for e in role.events]
+        summary = finish_run(cfg, args.out, game, lp, role, wall, transport="zenoh",
+                             live=role.final["ids"], events=events,
+                             dropped=sum(role.dropped.values()), extra={"run_id": args.run})
+        role.log(f"run complete: J = {summary['J']:.6g}, G - b = {summary['G_minus_b']}, "
+                 f"live {summary['live_agents']}, {summary['steps_per_s']:.0f} rounds/s")
+    finally:
+        t.close()
     return 0
 
 

@@ -34,6 +34,7 @@ class TopologyService(Role):
         self.members: list[int] = sorted(initial_agents)
         self.max_agents = max_agents
         self.live: set[int] = set()
+        self.granted: set[int] = set()  # ids handed out whose liveliness token is not up yet
         self.sent_until = 0  # rows of rounds < sent_until are out
         self.env_round = 0
         self.batch = max(1, cfg.weights_ahead // 2)
@@ -80,6 +81,7 @@ class TopologyService(Role):
             return
         if alive:
             self.live.add(n)
+            self.granted.discard(n)
             self._resend(n)  # its rows may have gone out before it subscribed
         else:
             self.live.discard(n)
@@ -101,12 +103,15 @@ class TopologyService(Role):
             if n in self.live:
                 return JoinReply(n, False, f"agent {n} is live already", self.env_round).encode()
         else:
-            taken = set(self.members) | self.live
-            free = [i for i in range(self.max_agents) if i not in taken]
+            # first the start-up slots still waiting for their agent, then ids never used
+            taken = self.live | self.granted
+            free = [i for i in self.members if i not in taken] + \
+                [i for i in range(self.max_agents) if i not in self.members and i not in taken]
             if not free:
                 return JoinReply(0, False, f"no free id below max_agents={self.max_agents}",
                                  self.env_round).encode()
             n = free[0]
+        self.granted.add(n)  # until its token appears, nobody else gets this id
         if n in self.members:
             first = 0  # listed in every row sent so far: a member from the start
         else:

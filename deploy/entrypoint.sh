@@ -1,0 +1,41 @@
+#!/bin/sh
+# Entry point of the cmarl image: `ROLE [extra cmarl flags]`, configured by environment:
+#   CMARL_RUN      run id (key prefix cmarl/<run>/, and the folder /runs/<run>)   [compose]
+#   CMARL_CONNECT  the router's endpoint                                          [tcp/router:7447]
+#   CMARL_PRESET, CMARL_AGENTS, CMARL_STEPS, CMARL_SEED   the experiment          [paper, 5, 20000, 0]
+#   CMARL_SET      extra "key=value key=value" config overrides
+#   /config/cmarl.toml   optional config file (mounted); /config/zenoh.json5 optional Zenoh config
+set -eu
+role="${1:-agent}"
+[ $# -gt 0 ] && shift
+RUN="${CMARL_RUN:-compose}"
+CONNECT="${CMARL_CONNECT:-tcp/router:7447}"
+if [ -z "${CMARL_ZENOH_CONFIG:-}" ] && [ -f /config/zenoh.json5 ]; then
+  export CMARL_ZENOH_CONFIG=/config/zenoh.json5
+fi
+config() {
+  set -- --preset "${CMARL_PRESET:-paper}" --agents "${CMARL_AGENTS:-5}" \
+    --steps "${CMARL_STEPS:-20000}" --seed "${CMARL_SEED:-0}"
+  [ -f /config/cmarl.toml ] && set -- "$@" --config /config/cmarl.toml
+  for kv in ${CMARL_SET:-}; do set -- "$@" --set "$kv"; done
+  cmarl config "$@" > /tmp/cmarl-config.toml
+}
+common="--connect $CONNECT --run $RUN --listen ${CMARL_LISTEN:-tcp/0.0.0.0:0}"
+case "$role" in
+  router)
+    exec cmarl router --listen "${CMARL_ROUTER_LISTEN:-tcp/0.0.0.0:7447}" "$@" ;;
+  topology|env)
+    config
+    exec cmarl "$role" $common --config /tmp/cmarl-config.toml "$@" ;;
+  recorder)
+    config
+    exec cmarl recorder $common --config /tmp/cmarl-config.toml --out "/runs/$RUN" "$@" ;;
+  agent)
+    mkdir -p "/runs/$RUN/checkpoints"
+    exec cmarl agent $common --checkpoint-dir "/runs/$RUN/checkpoints" \
+      --id-file /var/lib/cmarl/id --detached "$@" ;;
+  status)
+    exec cmarl status --connect "$CONNECT" --run "$RUN" "$@" ;;
+  *)
+    exec "$role" "$@" ;;
+esac
