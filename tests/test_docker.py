@@ -1,0 +1,178 @@
+"""docker compose: build the images, run the experiment as containers, kill one agent
+container, add one, and check what the recorder wrote. Skips only where no Docker engine (or no
+Compose) is reachable; tears everything down even on failure."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import time
+import uuid
+
+import pytest
+
+from cmarl.keys import Keys
+from cmarl.messages import Event, MessageError, Tick, decode
+from zhelpers import REPO, pump_until
+
+pytestmark = pytest.mark.docker
+DEPLOY = os.path.join(REPO, "deploy")
+
+
+def _compose_cmd():
+    if shutil.which("docker") is None:
+        return None, "no docker client on PATH"
+    if subprocess.run(["docker", "info"], capture_output=True).returncode != 0:
+        return None, "no Docker engine reachable (docker info failed)"
+    if subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0:
+        return ["docker", "compose"], None
+    if shutil.which("docker-compose") and subprocess.run(
+            ["docker-compose", "version"], capture_output=True).returncode == 0:
+        return ["docker-compose"], None
+    return None, "neither `docker compose` nor `docker-compose` is installed"
+
+
+COMPOSE, WHY_NOT = _compose_cmd()
+
+
+@pytest.fixture(scope="module")
+def images():
+    if COMPOSE is None:
+        pytest.skip(WHY_NOT)
+    # the base image is cached by tag across runs; the wheelhouse is cached in deploy/
+    r = subprocess.run(["bash", os.path.join(DEPLOY, "build.sh")], cwd=REPO,
+                       capture_output=True, text=True, timeout=1800)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return "cmarl:latest"
+
+
+class Compose:
+    def __init__(self, tmp_path, steps: int, agents: int):
+        from cmarl.launcher import free_port
+
+        self.project = f"cmarltest{uuid.uuid4().hex[:8]}"
+        self.run_id = f"dockertest-{uuid.uuid4().hex[:6]}"
+        self.port = free_port()
+        self.runs = str(tmp_path / "runs")
+        os.makedirs(self.runs)
+        self.env = dict(os.environ, CMARL_RUN=self.run_id, CMARL_STEPS=str(steps),
+                        CMARL_AGENTS=str(agents), CMARL_ROUTER_PORT=str(self.port),
+                        CMARL_RUNS_DIR=self.runs)
+
+    def __call__(self, *args, timeout=300, check=True):
+        r = subprocess.run([*COMPOSE, "-p", self.project, "-f", "compose.yaml", *args],
+                           cwd=DEPLOY, env=self.env, capture_output=True, text=True,
+                           timeout=timeout)
+        if check:
+            assert r.returncode == 0, f"compose {' '.join(args)}: {r.stdout}{r.stderr}"
+        return r
+
+    def ids(self, service: str) -> list[str]:
+        return self("ps", "-q", service).stdout.split()
+
+    def down(self):
+        self("down", "--remove-orphans", "--timeout", "5", check=False, timeout=180)
+
+
+def _client(endpoint: str):
+    from cmarl.zenoh_transport import ZenohTransport, make_config
+
+    return ZenohTransport.open(make_config("client", [endpoint], [], 2000), retry_for=60.0)
+
+
+def test_compose_run_survives_a_kill_and_an_add(images, tmp_path):
+    steps = 12000
+    c = Compose(tmp_path, steps=steps, agents=5)
+    watcher = None
+    try:
+        c("up", "-d", "--scale", "agent=5", timeout=600)
+        keys = Keys(c.run_id)
+        watcher = _client(f"tcp/127.0.0.1:{c.port}")
+        state = {"round": 0, "events": []}
+
+        def on_tick(key, payload):
+            try:
+                state["round"] = max(state["round"], decode(payload, Tick).round)
+            except MessageError:
+                pass
+
+        def on_event(key, payload):
+            try:
+                state["events"].append(decode(payload, Event))
+            except MessageError:
+                pass
+
+        watcher.subscribe(keys.tick, on_tick)
+        watcher.subscribe(keys.event, on_event)
+        pump_until(watcher, lambda: state["round"] >= 1000, 300, "round 1000")
+
+        victim = c.ids("agent")[0]
+        victim_id = int(subprocess.run(["docker", "exec", victim, "cat", "/var/lib/cmarl/id"],
+                                       capture_output=True, text=True, check=True).stdout)
+        subprocess.run(["docker", "kill", victim], check=True, capture_output=True)
+        pump_until(watcher, lambda: any(e.what == "leave" for e in state["events"]), 30,
+                   "the leave event")
+        subprocess.run(["docker", "rm", victim], check=True, capture_output=True)
+        c("up", "-d", "--no-deps", "--no-recreate", "--scale", "agent=5", "agent")
+        pump_until(watcher, lambda: any(e.what == "join" for e in state["events"]), 120,
+                   "the join event")
+        watcher.close()
+        watcher = None
+
+        (recorder,) = c.ids("recorder")
+        r = subprocess.run(["docker", "wait", recorder], capture_output=True, text=True,
+                           timeout=900)
+        assert r.stdout.strip() == "0", c("logs", "recorder", check=False).stdout[-3000:]
+        with open(os.path.join(c.runs, c.run_id, "summary.json")) as fh:
+            s = json.load(fh)
+        assert s["steps"] == steps and s["metrics_rows"] == steps // 10 + 1
+        assert len(s["live_agents"]) == 5
+        events = [(e["event"], e["agent"]) for e in s["events"]]
+        assert events == [("leave", victim_id), ("join", victim_id)]
+        assert s["events"][0]["round"] < s["events"][1]["round"]
+        assert s["lambda_spread"] < 5e-3
+        logs = c("logs", "--no-color", check=False).stdout
+        assert "Traceback" not in logs
+    finally:
+        if watcher is not None:
+            watcher.close()
+        c.down()
+    left = subprocess.run(["docker", "ps", "-a", "-q", "--filter", f"name={c.project}"],
+                          capture_output=True, text=True).stdout.split()
+    assert left == [], "compose down left containers behind"
+
+
+def test_restarted_agent_container_resumes_from_its_checkpoint(images, tmp_path):
+    steps = 10000
+    c = Compose(tmp_path, steps=steps, agents=4)
+    c.env["CMARL_SET"] = "checkpoint_every=200"
+    try:
+        c("up", "-d", "--scale", "agent=4", timeout=600)
+        keys = Keys(c.run_id)
+        w = _client(f"tcp/127.0.0.1:{c.port}")
+        state = {"round": 0, "events": []}
+        w.subscribe(keys.tick, lambda k, p: state.__setitem__(
+            "round", max(state["round"], decode(p, Tick).round)))
+        w.subscribe(keys.event, lambda k, p: state["events"].append(decode(p, Event)))
+        pump_until(w, lambda: state["round"] >= 800, 300, "round 800")
+        target = c.ids("agent")[-1]
+        agent_id = subprocess.run(["docker", "exec", target, "cat", "/var/lib/cmarl/id"],
+                                  capture_output=True, text=True, check=True).stdout.strip()
+        subprocess.run(["docker", "restart", "-t", "10", target], check=True,
+                       capture_output=True, timeout=120)
+        pump_until(w, lambda: any(e.what == "join" for e in state["events"]), 120,
+                   "the rejoin")
+        w.close()
+        logs = subprocess.run(["docker", "logs", target], capture_output=True, text=True).stderr
+        assert f"[agent {agent_id}] resumes from its checkpoint of round" in logs
+        (recorder,) = c.ids("recorder")
+        subprocess.run(["docker", "wait", recorder], capture_output=True, timeout=900)
+        with open(os.path.join(c.runs, c.run_id, "summary.json")) as fh:
+            s = json.load(fh)
+        assert s["steps"] == steps and len(s["live_agents"]) == 4
+        assert [(e["event"], e["agent"]) for e in s["events"]] == \
+            [("leave", int(agent_id)), ("join", int(agent_id))]
+    finally:
+        c.down()
