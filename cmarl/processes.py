@@ -83,7 +83,13 @@ def serve(role, transport: ZenohTransport, flag: dict, watch_parent: bool = True
         role.close()
 
 
-def session_for(args, mode: str = "peer", lease_ms: int = 2000, listen=None) -> ZenohTransport:
+def session_for(args, mode: str | None = None, lease_ms: int = 2000, listen=None
+                ) -> ZenohTransport:
+    mode = mode or os.environ.get("CMARL_ZENOH_MODE", "peer")
+    if mode not in ("peer", "client"):
+        raise TransportError(f"CMARL_ZENOH_MODE must be peer or client, got {mode!r}")
+    if mode == "client":
+        listen = []  # a client reaches everyone through the router
     listen = listen if listen is not None else (args.listen or ["tcp/127.0.0.1:0"])
     conf = make_config(mode, [args.connect], listen, lease_ms, args.zenoh_config)
     return ZenohTransport.open(conf, retry_for=args.connect_timeout)
