@@ -1,0 +1,52 @@
+"""Speed of the multi-process runtime against the loopback run and the raw Zenoh round trip,
+measured in one script on one machine at one time:
+
+    python3 -m bench.zenoh_bench [--agents 5] [--steps 4000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import tempfile
+import time
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--agents", type=int, default=5)
+    ap.add_argument("--steps", type=int, default=4000)
+    ap.add_argument("--preset", default="paper")
+    args = ap.parse_args(argv)
+
+    from cmarl.bench_zenoh import measure, raw_round_trip
+    from cmarl.config import load_config
+    from cmarl.runner import run_loopback
+
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python "
+          f"{platform.python_version()}, {time.strftime('%Y-%m-%d %H:%M')}")
+    rtt = raw_round_trip()
+    print(f"raw Zenoh round trip (2 processes, peers via a router): {rtt:,.0f}/s = "
+          f"{1e6 / rtt:.0f} us")
+    cfg = load_config(args.preset, None, {"agents": args.agents, "steps": args.steps,
+                                          "transport": "loopback"})
+    with tempfile.TemporaryDirectory() as out:
+        loop = run_loopback(cfg, out, quiet=True)["steps_per_s"]
+    print(f"loopback, {args.agents} agents in one process: {loop:,.0f} rounds/s")
+    z = measure(args.agents, args.steps, args.preset)
+    per_round_us = 1e6 / z["rounds_per_s"]
+    print(f"zenoh, {z['processes']} processes ({args.agents} agents): "
+          f"{z['rounds_per_s']:,.0f} rounds/s = {per_round_us:.0f} us a round = "
+          f"{per_round_us * rtt / 1e6:.1f} raw round trips")
+    print(f"  CPU of all processes per round (start-up included): "
+          f"{z['cpu_ms_per_round_all_processes']:.2f} ms; peak memory of one process "
+          f"{z['peak_rss_mb_per_process']:.0f} MB")
+    print(f"  target 1000 rounds/s: {'met' if z['rounds_per_s'] >= 1000 else 'NOT met'}; "
+          f"target <= 5 round trips a round: "
+          f"{'met' if per_round_us * rtt / 1e6 <= 5 else 'NOT met'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
