@@ -25,7 +25,7 @@ import numpy as np
 
 from cmarl.config import Config
 from cmarl.keys import Keys
-from cmarl.messages import Action, Gossip, Observation, Report, Stop, Weights
+from cmarl.messages import Action, Gossip, Observation, Report, Weights
 from cmarl.role import Role
 from cmarl.transport import Transport
 
@@ -94,7 +94,6 @@ class AgentRole(Role):
         self.last_action = None
         self.rounds_done = 0
         self._alts_cache = None
-        self._handles = []
 
     # -- wiring -----------------------------------------------------------------------------------
 
@@ -106,15 +105,6 @@ class AgentRole(Role):
             t.watch_liveliness(self.keys.alive_agents, self.on_liveliness),
             t.declare_token(self.keys.alive_agent(self.id)),
         ]
-
-    def close(self) -> None:
-        for h in reversed(self._handles):
-            h.close()
-        self._handles = []
-
-    def on_stop(self, key: str, payload: bytes) -> None:
-        if self.decode(payload, Stop) is not None:
-            self.finished = True
 
     def on_message(self, key: str, payload: bytes) -> None:
         if self.finished:

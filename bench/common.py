@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import os
-import subprocess
-import sys
 
 
 @contextlib.contextmanager
@@ -14,20 +11,11 @@ def router(endpoint: str | None = None):
     if endpoint:
         yield endpoint
         return
-    from cmarl.launcher import free_port
+    from cmarl.launcher import free_port, start_router, stop_process
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen([sys.executable, "-m", "cmarl.cli", "router", "--listen", endpoint],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    proc = start_router(endpoint)
     try:
-        line = proc.stdout.readline().decode()
-        if "ready" not in line:
-            raise RuntimeError(f"router did not start: {line}")
         yield endpoint
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_process(proc)

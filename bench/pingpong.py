@@ -12,47 +12,35 @@ import time
 
 
 def _session(endpoint, lease_ms):
-    import zenoh
-
     from cmarl.zenoh_transport import make_config, open_session
 
     return open_session(make_config("peer", [endpoint], ["tcp/127.0.0.1:0"], lease_ms))
 
 
-def ponger(endpoint, run, ready, lease_ms, mode):
+def ponger(endpoint, run, lease_ms):
+    """Echo every ping from the role's own thread (a FIFO channel, as cmarl's roles read)."""
     import zenoh
 
     s = _session(endpoint, lease_ms)
     pub = s.declare_publisher(f"{run}/pong", congestion_control=zenoh.CongestionControl.BLOCK)
-    if mode == "callback":
-        sub = s.declare_subscriber(f"{run}/ping", lambda smp: pub.put(smp.payload.to_bytes()))
-        tok = s.liveliness().declare_token(f"{run}/alive/ponger")
-        ready.wait()
-        ready2 = None
-        while True:
-            time.sleep(0.5)
-            if not mp.parent_process().is_alive():
-                break
-    else:
-        sub = s.declare_subscriber(f"{run}/ping", zenoh.handlers.FifoChannel(1024))
-        tok = s.liveliness().declare_token(f"{run}/alive/ponger")
-        while True:
-            smp = sub.recv()
-            b = smp.payload.to_bytes()
-            if b == b"stop":
-                break
-            pub.put(b)
+    sub = s.declare_subscriber(f"{run}/ping", zenoh.handlers.FifoChannel(1024))
+    token = s.liveliness().declare_token(f"{run}/alive/ponger")  # after the subscription
+    while True:
+        payload = sub.recv().payload.to_bytes()
+        if payload == b"stop":
+            break
+        pub.put(payload)
+    token.undeclare()
     s.close()
 
 
-def measure(endpoint: str, n: int = 5000, lease_ms: int = 2000, mode: str = "channel") -> float:
+def measure(endpoint: str, n: int = 5000, lease_ms: int = 2000) -> float:
     """Round trips per second between this process and a spawned ponger."""
     import zenoh
 
     run = f"pingpong{int(time.time() * 1000) % 100000}"
     ctx = mp.get_context("spawn")
-    ready = ctx.Event()
-    p = ctx.Process(target=ponger, args=(endpoint, run, ready, lease_ms, mode), daemon=True)
+    p = ctx.Process(target=ponger, args=(endpoint, run, lease_ms), daemon=True)
     p.start()
     s = _session(endpoint, lease_ms)
     try:
@@ -77,7 +65,6 @@ def measure(endpoint: str, n: int = 5000, lease_ms: int = 2000, mode: str = "cha
         rate = n / (time.perf_counter() - t0)
         pub.put(b"stop")
     finally:
-        ready.set()
         s.close()
         p.join(timeout=5)
         if p.is_alive():

@@ -40,7 +40,7 @@ def _config_args(p: argparse.ArgumentParser, run: bool = True) -> None:
         p.add_argument("--eval-every", type=int, metavar="E", help="rounds between exact evals")
 
 
-def _load(args) -> "Config":  # noqa: F821
+def _load(args):
     overrides = dict(parse_override(s) for s in args.set)
     for name in ("agents", "steps", "seed", "transport", "eval_every"):
         value = getattr(args, name, None)

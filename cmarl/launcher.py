@@ -32,6 +32,31 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def start_router(endpoint: str, lease_ms: int = 2000) -> subprocess.Popen:
+    """A `cmarl router` child, returned once it has printed its ready line."""
+    proc = subprocess.Popen([sys.executable, "-m", "cmarl.cli", "router", "--listen", endpoint,
+                             "--lease-ms", str(lease_ms)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    line = proc.stdout.readline().decode()
+    if "ready" not in line:
+        stop_process(proc)
+        raise RuntimeError(f"the router did not start on {endpoint}: {line.strip()}")
+    return proc
+
+
+def stop_process(proc: subprocess.Popen, grace: float = 5.0) -> None:
+    """SIGTERM, then SIGKILL after ``grace`` seconds; by the Popen's own pid."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=grace)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    if proc.stdout:
+        proc.stdout.close()
+
+
 class Children:
     """Child processes, ended by their pid and nothing else."""
 

@@ -14,7 +14,7 @@ import signal
 import sys
 import time
 
-from .config import Config, ConfigError, load_config
+from .config import Config, load_config
 from .keys import Keys
 from .messages import Document, JoinReply, JoinRequest, MessageError, Stop, decode
 from .results import atomic_write
@@ -23,9 +23,6 @@ from .zenoh_transport import ZenohTransport, make_config
 
 POLL = 0.05  # seconds the loop waits for a message before giving the role the clock
 
-
-class Stopping(Exception):
-    pass
 
 
 def _install_signals(flag: dict) -> None:
@@ -95,17 +92,22 @@ def session_for(args, mode: str | None = None, lease_ms: int = 2000, listen=None
     return ZenohTransport.open(conf, retry_for=args.connect_timeout)
 
 
-def fetch_config(transport: ZenohTransport, keys: Keys, timeout: float) -> Config:
-    """The run's resolved config, from the topology service (for agents that join by hand)."""
+def _ask(transport: ZenohTransport, key: str, request: bytes, expected, timeout: float, what: str):
+    """Query ``key`` until a valid ``expected`` reply comes (the answering role may still be
+    starting); TransportError after ``timeout`` seconds."""
     deadline = time.monotonic() + timeout
     while True:
         try:
-            reply = transport.query(keys.config, b"", timeout=2.0)
-            doc = decode(reply, Document)
-            break
+            return decode(transport.query(key, request, timeout=2.0), expected)
         except (TransportError, MessageError) as exc:
             if time.monotonic() >= deadline:
-                raise TransportError(f"no run {keys.run_id!r} answers at this endpoint ({exc})")
+                raise TransportError(f"{what} ({exc})") from None
+
+
+def fetch_config(transport: ZenohTransport, keys: Keys, timeout: float) -> Config:
+    """The run's resolved config, from the topology service (for agents that join by hand)."""
+    doc = _ask(transport, keys.config, b"", Document, timeout,
+               f"no run {keys.run_id!r} answers at this endpoint")
     import tempfile
 
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as fh:
@@ -118,16 +120,8 @@ def fetch_config(transport: ZenohTransport, keys: Keys, timeout: float) -> Confi
 
 
 def ask_to_join(transport: ZenohTransport, keys: Keys, agent_id, timeout: float) -> JoinReply:
-    deadline = time.monotonic() + timeout
-    request = JoinRequest(agent_id, None).encode()
-    while True:
-        try:
-            reply = decode(transport.query(keys.join, request, timeout=2.0), JoinReply)
-            break
-        except (TransportError, MessageError) as exc:
-            if time.monotonic() >= deadline:
-                raise TransportError(f"the topology service of run {keys.run_id!r} did not "
-                                     f"answer the join request ({exc})")
+    reply = _ask(transport, keys.join, JoinRequest(agent_id, None).encode(), JoinReply, timeout,
+                 f"the topology service of run {keys.run_id!r} did not answer the join request")
     if not reply.accepted:
         raise TransportError(f"join refused: {reply.reason}")
     return reply
@@ -231,13 +225,14 @@ def agent_main(args) -> int:
         state = rng = None
         if saved is not None:
             state, rng, done = saved
-            print(f"[agent {n}] resumes from its checkpoint of round {done}", file=sys.stderr,
-                  flush=True)
+            print(f"[agent {n}] resumes from its checkpoint of round {done} (lambda = "
+                  + ", ".join(repr(float(x)) for x in state.multiplier) + ")",
+                  file=sys.stderr, flush=True)
 
-        checkpoint = None
-        if args.checkpoint_dir:
-            def checkpoint(agent):
-                ckpt.save(args.checkpoint_dir, agent.id, agent.state, agent.rng, agent.round or 0)
+        def save_checkpoint(agent):
+            ckpt.save(args.checkpoint_dir, agent.id, agent.state, agent.rng, agent.round or 0)
+
+        checkpoint = save_checkpoint if args.checkpoint_dir else None
 
         role = build_agent(cfg, game, t, keys, n, state=state, rng=rng,
                            first_gossip_round=reply.round, checkpoint=checkpoint)

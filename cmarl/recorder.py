@@ -18,7 +18,7 @@ import os
 import numpy as np
 
 from .keys import Keys
-from .messages import Document, Event, Report, Stop, Tick
+from .messages import Document, Event, Report, Tick
 from .role import Role
 from .transport import Transport
 
@@ -64,7 +64,6 @@ class Recorder(Role):
         self.events: list[dict] = []
         self.last_eval = None  # (round, J, G)
         self.tick_round = 0
-        self._handles = []
         self._fd = None
         self.header = self._header()
 
@@ -95,18 +94,16 @@ class Recorder(Role):
         ]
 
     def close(self) -> None:
-        for h in reversed(self._handles):
-            h.close()
-        self._handles = []
+        super().close()
         if self._fd is not None:
             os.fsync(self._fd)
             os.close(self._fd)
             self._fd = None
 
     def on_stop(self, key: str, payload: bytes) -> None:
-        if self.decode(payload, Stop) is not None:
+        super().on_stop(key, payload)
+        if self.finished:
             self.flush_all()
-            self.finished = True
 
     def on_event(self, key: str, payload: bytes) -> None:
         msg = self.decode(payload, Event)

@@ -11,7 +11,7 @@ import sys
 from collections import Counter
 
 from .keys import Keys
-from .messages import MessageError, decode
+from .messages import MessageError, Stop, decode
 from .transport import Transport
 
 
@@ -24,6 +24,7 @@ class Role:
         self.dropped: Counter = Counter()  # reason -> messages refused
         self.finished = False
         self._log = log if log is not None else _stderr_log
+        self._handles: list = []  # what start() declared on the transport, closed by close()
 
     def log(self, text: str) -> None:
         self._log(f"[{self.name}] {text}")
@@ -46,8 +47,16 @@ class Role:
     def poll(self, now: float) -> None:
         """Deadlines; the default role has none."""
 
+    def on_stop(self, key: str, payload: bytes) -> None:
+        """The explicit stop message ends the role's loop."""
+        if self.decode(payload, Stop) is not None:
+            self.finished = True
+
     def close(self) -> None:
         """Release what the role declared on the transport."""
+        for h in reversed(self._handles):
+            h.close()
+        self._handles = []
 
 
 def _stderr_log(text: str) -> None:

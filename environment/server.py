@@ -14,7 +14,7 @@ import numpy as np
 
 from cmarl.config import Config
 from cmarl.keys import Keys
-from cmarl.messages import Action, Event, Observation, Stop, Tick
+from cmarl.messages import Action, Event, Observation, Tick
 from cmarl.role import Role
 from cmarl.transport import Transport
 
@@ -41,7 +41,6 @@ class EnvironmentServer(Role):
         self.actions: dict[int, int] = {}
         self.step_started = 0.0
         self.events: list[tuple[int, int, str, str]] = []
-        self._handles = []
 
     def start(self) -> None:
         t = self.transport
@@ -51,15 +50,6 @@ class EnvironmentServer(Role):
             t.watch_liveliness(self.keys.alive_agents, self.on_liveliness),
             t.declare_token(self.keys.alive_role("env")),
         ]
-
-    def close(self) -> None:
-        for h in reversed(self._handles):
-            h.close()
-        self._handles = []
-
-    def on_stop(self, key: str, payload: bytes) -> None:
-        if self.decode(payload, Stop) is not None:
-            self.finished = True
 
     # -- membership -------------------------------------------------------------------------------
 

@@ -2,30 +2,19 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import pytest
 
-from zhelpers import REPO, free_endpoint
+from zhelpers import free_endpoint
 
 
 @pytest.fixture(scope="session")
 def router():
     """A `cmarl router` child; yields its endpoint once it has printed its ready line."""
+    from cmarl.launcher import start_router, stop_process
+
     endpoint = free_endpoint()
-    proc = subprocess.Popen([sys.executable, "-m", "cmarl.cli", "router", "--listen", endpoint],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO)
+    proc = start_router(endpoint)
     try:
-        line = proc.stdout.readline().decode()
-        assert "ready" in line, f"router did not start: {line!r}"
         yield endpoint
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
+        stop_process(proc, grace=10.0)

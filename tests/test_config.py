@@ -46,8 +46,10 @@ def test_paper_preset_is_the_spec():
 def test_tuned_preset_loads():
     cfg = load_config("tuned")
     assert cfg.features == "structured"
-    assert (cfg.beta0, cfg.beta_exp, cfg.gamma_exp, cfg.theta_max) == (2.0, 0.7, 0.8, 50.0)
-    assert cfg.alpha_t0 == cfg.beta_t0 == cfg.gamma_t0 == 100.0
+    assert cfg.alpha_exp < cfg.beta_exp < cfg.gamma_exp  # three timescales, critic fastest
+    for key, value in PRESETS["tuned"].items():  # exactly the preset's values, nothing else
+        assert getattr(cfg, key) == (tuple(value) if isinstance(value, list) else value)
+    check_lambda_max(cfg, [12.332183])  # well above the LP multiplier of the seed game
     assert cfg.agents == 5  # untouched keys keep their defaults
     for name in PRESETS:
         validate(load_config(name))
@@ -231,7 +233,7 @@ def test_as_toml_reloads_to_an_equal_config(tmp_path):
     text = Config().as_toml()
     assert "theta_max = inf" in text
     assert "m = [0.1, 0.3, 0.5, 0.1, 0.0]" in text
-    assert 'transport = "loopback"' in text
+    assert 'transport = "zenoh"' in text
     # one documented line per field
     names = [f.name for f in dataclasses.fields(Config)]
     keys = [ln.split(" = ")[0] for ln in text.splitlines() if ln and not ln.startswith("#")]

@@ -8,7 +8,6 @@ import json
 import os
 import shutil
 import subprocess
-import time
 import uuid
 
 import pytest

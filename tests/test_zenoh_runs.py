@@ -182,16 +182,16 @@ def test_an_agent_restarted_with_its_id_resumes_from_its_checkpoint(tmp_path):
         w.close()
     assert run.wait() == 0
     log = restarted.communicate(timeout=60)[0].decode()
-    assert f"resumes from its checkpoint of round {saved_round}" in log
+    # it came back with the state it had saved, not lambda_init = 0
+    assert f"resumes from its checkpoint of round {saved_round} (lambda = {saved_lam!r})" in log
+    assert saved_lam > 0.1
     s = run.summary()
     assert s["live_agents"] == [0, 1, 2, 3, 4]
     assert [(e["event"], e["agent"]) for e in s["events"]] == [("leave", 3), ("join", 3)]
     body = rows(out)
-    rejoin = s["events"][1]["round"]
-    back = next(r for r in body if int(r["round"]) > rejoin + 2 and 3 in lambdas(r))
-    # it came back with its learned multiplier, not lambda_init = 0
-    assert abs(lambdas(back)[3] - saved_lam) < 0.05 and saved_lam > 0.1
     assert body[-1]["live"] == "5"
+    final = lambdas(body[-1])
+    assert max(final.values()) - min(final.values()) < 5e-3
 
 
 def _hostile_burst(t, keys: Keys, r: int, rng) -> int:

@@ -15,7 +15,7 @@ import numpy as np
 
 from cmarl.config import Config
 from cmarl.keys import Keys
-from cmarl.messages import JoinReply, JoinRequest, MessageError, Stop, Tick, Weights, decode
+from cmarl.messages import JoinReply, JoinRequest, MessageError, Tick, Weights, decode
 from cmarl.role import Role
 from cmarl.transport import Transport
 
@@ -40,7 +40,6 @@ class TopologyService(Role):
         self.batch = max(1, cfg.weights_ahead // 2)
         self.sent: dict[int, dict[int, tuple]] = {}  # agent -> round -> (ids, weights) not stale
         self.matrices_checked = 0
-        self._handles = []
 
     def start(self) -> None:
         t = self.transport
@@ -52,15 +51,6 @@ class TopologyService(Role):
             t.declare_token(self.keys.alive_role("topology")),
         ]
         self._send_ahead()
-
-    def close(self) -> None:
-        for h in reversed(self._handles):
-            h.close()
-        self._handles = []
-
-    def on_stop(self, key: str, payload: bytes) -> None:
-        if self.decode(payload, Stop) is not None:
-            self.finished = True
 
     def on_tick(self, key: str, payload: bytes) -> None:
         msg = self.decode(payload, Tick)
