@@ -138,17 +138,19 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
     transport = None
     recorder = None
     try:
+        # Every child first, our own session after: no process is forked once a session
+        # exists here. The environment starts the game only when the recorder's token is up.
         children.start("router", ["router", "--listen", endpoint, "--lease-ms", str(cfg.lease_ms)])
-        conf = make_config("peer", [endpoint], ["tcp/127.0.0.1:0"], cfg.lease_ms)
-        transport = ZenohTransport.open(conf, retry_for=30.0, inbox=f"{keys.prefix}/metrics/**")
-        log = (lambda text: None) if quiet else None
-        recorder = build_recorder(cfg, game, transport, keys, out_dir, log=log)
-        recorder.start()
         children.start("topology", ["topology", *common, "--config", config_path])
         children.start("env", ["env", *common, "--config", config_path])
         for n in range(cfg.agents):
             children.start("agent", ["agent", *common, "--config", config_path, "--id", str(n),
                                      "--checkpoint-dir", ckpt_dir], agent=n)
+        conf = make_config("peer", [endpoint], ["tcp/127.0.0.1:0"], cfg.lease_ms)
+        transport = ZenohTransport.open(conf, retry_for=30.0, inbox=f"{keys.prefix}/metrics/**")
+        log = (lambda text: None) if quiet else None
+        recorder = build_recorder(cfg, game, transport, keys, out_dir, log=log)
+        recorder.start()
         started = None
         ready = False
         live_roles: set[str] = set()

@@ -36,6 +36,7 @@ class EnvironmentServer(Role):
         self.market: list[int] = []  # ascending ids expected to act at step k
         self.joining: set[int] = set()
         self.started = False
+        self.recorder_live = False
         self.k = 0
         self.s = None
         self.actions: dict[int, int] = {}
@@ -48,8 +49,15 @@ class EnvironmentServer(Role):
             t.subscribe(self.keys.actions, self.on_action),
             t.subscribe(self.keys.stop, self.on_stop),
             t.watch_liveliness(self.keys.alive_agents, self.on_liveliness),
+            t.watch_liveliness(self.keys.alive_role("recorder"), self.on_recorder),
             t.declare_token(self.keys.alive_role("env")),
         ]
+
+    def on_recorder(self, key: str, alive: bool) -> None:
+        """No round runs before the recorder listens: its metrics would be lost."""
+        self.recorder_live = alive
+        if alive and not self.started and self.initial <= self.live:
+            self._begin()
 
     # -- membership -------------------------------------------------------------------------------
 
@@ -60,7 +68,7 @@ class EnvironmentServer(Role):
         if alive:
             self.live.add(n)
             if not self.started:
-                if self.initial <= self.live:
+                if self.initial <= self.live and self.recorder_live:
                     self._begin()
             elif n not in self.market:
                 self.joining.add(n)

@@ -252,9 +252,10 @@ def test_independent_learners_do_not_reach_consensus(baselines):
     dist, _ = baselines["distributed"]
     spread_ind = float(ind[-1]["lambda_spread"])
     lam = lam_of(ind[-1])
-    # agent 4 has m = 0: its own constraint cost is always below b, its multiplier stays at 0;
-    # agent 2 (m = 0.5) sees the largest constraint costs and the largest multiplier
-    assert lam[4] == 0.0 and lam[2] == lam.max() > 0
+    lam_init = load_config("tuned").lambda_init
+    # agent 4 has m = 0: its own constraint cost is always below b, so its multiplier only
+    # falls; agent 2 (m = 0.5) sees the largest constraint costs and the largest multiplier
+    assert lam[4] == lam.min() < lam_init < lam[2] == lam.max()
     spread_dist = float(dist[-1]["lambda_spread"])
     assert spread_ind > 100 * spread_dist
     assert spread_ind > 0.5

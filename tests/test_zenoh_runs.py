@@ -260,3 +260,22 @@ def test_hostile_messages_leave_the_run_unharmed(tmp_path):
                    for f in os.listdir(os.path.join(run.out_dir, "logs")))
     assert "Traceback" not in logs
     assert "dropped a message" in logs
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_launcher_stops_every_child_on_a_signal(tmp_path, sig):
+    run = Launched(str(tmp_path / "run"), "--steps", "1000000")
+    w = Watcher(run)
+    try:
+        w.until_round(100)
+    finally:
+        w.close()
+    pids = [p["pid"] for p in run.processes()]
+    assert len(pids) == 8
+    run.proc.send_signal(sig)
+    code = run.proc.wait(timeout=60)
+    assert code == 130, code
+    # no orphans: every child of the run is gone (reaped by the launcher, so no zombie either)
+    alive = [pid for pid in pids if run.owns(pid)]
+    assert alive == []
+    run.stop()

@@ -59,6 +59,16 @@ class Launched:
         with open(os.path.join(self.out_dir, "summary.json")) as fh:
             return json.load(fh)
 
+    def owns(self, pid: int) -> bool:
+        """A pid still running a process of this run (its command line names the run directory
+        or the run's endpoint), not a recycled pid of someone else."""
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as fh:
+                cmdline = fh.read()
+        except OSError:
+            return False
+        return self.out_dir.encode() in cmdline or self.endpoint.encode() in cmdline
+
     def stop(self) -> None:
         if self.proc.poll() is None:
             self.proc.terminate()
@@ -73,21 +83,11 @@ class Launched:
         except (OSError, ValueError):
             procs = []
         for p in procs:
-            if _is_ours(p["pid"], self.out_dir):
+            if self.owns(p["pid"]):
                 os.kill(p["pid"], 9)
         for stream in (self.proc.stdout, self.proc.stderr):
             if stream:
                 stream.close()
-
-
-def _is_ours(pid: int, marker: str) -> bool:
-    """A pid still running a process of this run (its command line names the run directory)
-    and not a recycled pid of someone else."""
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as fh:
-            return marker.encode() in fh.read()
-    except OSError:
-        return False
 
 
 def pump_until(transport, predicate, timeout: float, what: str):
