@@ -34,6 +34,7 @@ class Launched:
              "--out", out_dir, *args],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO)
         self.timeout = timeout
+        self.endpoint = self.run_id = "\0"  # until the ready line names them
         line = self.proc.stdout.readline().decode()
         if not line.startswith("cmarl: ready"):
             err = self.proc.stderr.read().decode()[-2000:] if self.proc.poll() is not None else ""
