@@ -279,3 +279,25 @@ def test_launcher_stops_every_child_on_a_signal(tmp_path, sig):
     alive = [pid for pid in pids if run.owns(pid)]
     assert alive == []
     run.stop()
+
+
+def test_a_frozen_agent_is_dropped_after_its_lease(tmp_path):
+    """SIGSTOP: the process lives but its session falls silent; the 2 s lease ends it."""
+    steps = 3000
+    run = Launched(str(tmp_path / "run"), "--steps", str(steps))
+    w = Watcher(run)
+    pid = run.pid_of_agent(1)
+    try:
+        w.until_round(500)
+        frozen_at = time.monotonic()
+        os.kill(pid, signal.SIGSTOP)
+        left_at = w.until_event("leave", 1, timeout=20.0)
+        # the lease (2 s) plus the time its expiry takes to spread
+        assert left_at - frozen_at < 5.0, f"dropped after {left_at - frozen_at:.2f} s"
+    finally:
+        w.close()
+        os.kill(pid, signal.SIGKILL)  # never resumed: it is out of the market for good
+    assert run.wait() == 0
+    s = run.summary()
+    assert s["live_agents"] == [0, 2, 3, 4]
+    assert int(rows(run.out_dir)[-1]["round"]) == steps
