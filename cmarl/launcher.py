@@ -161,8 +161,15 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         transport.watch_liveliness(f"{keys.prefix}/alive/**", on_alive)
         wanted = {"env", "topology", *(f"agent/{n}" for n in range(cfg.agents))}
         core = children.role("env") + children.role("topology") + children.role("router")
+        stall_limit = max(60.0, 3 * cfg.round_deadline)
+        last_row, last_progress = recorder.last_row, time.monotonic()
         while not recorder.complete:
             transport.pump(POLL)
+            if recorder.last_row != last_row:
+                last_row, last_progress = recorder.last_row, time.monotonic()
+            elif time.monotonic() - last_progress > stall_limit:
+                raise RuntimeError(f"no progress for {stall_limit:.0f} s at round {last_row} "
+                                   f"(see {out_dir}/logs/)")
             if not ready and wanted <= live_roles:
                 ready = True  # one line a script or test can wait on (no sleeps)
                 print(f"cmarl: ready endpoint={endpoint} run={run_id} dir={out_dir}", flush=True)
@@ -172,11 +179,15 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
                 progress(max(recorder.last_row, 0))
             if stop:
                 raise KeyboardInterrupt(stop["why"])
-            dead = [p for p in core if p["proc"].poll() is not None]
+            # before the game starts every agent is needed (the environment waits for all of
+            # them); after, agents may come and go, but the core roles may not
+            watched = core if ready else children.procs
+            dead = [p for p in watched if p["proc"].poll() is not None]
             if dead:
                 p = dead[0]
-                raise RuntimeError(f"the {p['role']} process exited with code "
-                                   f"{p['proc'].returncode} (see {out_dir}/logs/{p['role']}.log)")
+                name = p["role"] if p["agent"] is None else f"agent-{p['agent']}"
+                raise RuntimeError(f"the {name} process exited with code "
+                                   f"{p['proc'].returncode} (see {out_dir}/logs/{name}.log)")
         wall = time.perf_counter() - (started or time.perf_counter())
         transport.put(keys.stop, Stop("run complete").encode())
         live = recorder.final["ids"]  # who finished the last round (tokens go as agents exit)

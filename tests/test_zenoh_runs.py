@@ -301,3 +301,23 @@ def test_a_frozen_agent_is_dropped_after_its_lease(tmp_path):
     s = run.summary()
     assert s["live_agents"] == [0, 2, 3, 4]
     assert int(rows(run.out_dir)[-1]["round"]) == steps
+
+
+def test_an_agent_that_cannot_start_fails_the_run_cleanly(tmp_path):
+    out = tmp_path / "run"
+    (out / "checkpoints").mkdir(parents=True)
+    (out / "checkpoints" / "agent-0.npz").write_bytes(b"not a checkpoint")
+    r = subprocess.run([sys.executable, "-m", "cmarl.cli", "run", "--transport", "zenoh",
+                        "--steps", "500", "--quiet", "--out", str(out)],
+                       capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert r.returncode == 1
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and "agent-0" in err[0] and "Traceback" not in r.stderr
+    assert "is not a readable checkpoint" in (out / "logs" / "agent-0.log").read_text()
+    with open(out / "processes.json") as fh:
+        import json
+
+        pids = [p["pid"] for p in json.load(fh)]
+    for pid in pids:  # every child ended and reaped
+        assert not os.path.exists(f"/proc/{pid}") or \
+            str(out).encode() not in open(f"/proc/{pid}/cmdline", "rb").read()
