@@ -21,7 +21,7 @@ def test_readme_starts_with_the_two_commands():
     block = re.search(r"```sh\n(.*?)```", text, re.S)
     assert block and text.index(block.group(0)) < 20, "the first thing after the title"
     lines = block.group(1).strip().splitlines()
-    assert lines == ["python3 -m pip install . && cmarl run",
+    assert lines == ["python3 -m pip install . && python3 -m cmarl run",
                      "python3 -m pip install '.[test]' && python3 -m pytest"]
 
 
