@@ -67,7 +67,7 @@ class AgentRole(Role):
     def __init__(self, agent_id: int, cfg: Config, game, transport: Transport, keys: Keys,
                  rng: np.random.Generator, state: AgentState | None = None,
                  first_gossip_round: int = 0, log=None, clock=time.monotonic,
-                 checkpoint=None):
+                 checkpoint=None, max_agents: int = 1 << 16):
         super().__init__(transport, keys, log)
         self.name = f"agent {agent_id}"
         self.id = agent_id
@@ -93,6 +93,10 @@ class AgentRole(Role):
         self.round = None  # index t of the next local update
         self.last_action = None
         self.rounds_done = 0
+        # the state after the last completed round: what a checkpoint saves (mid-round, the
+        # live state holds an unmixed critic and a multiplier not yet stepped)
+        self.committed = (self.state, first_gossip_round)
+        self.max_agents = max_agents
         self._alts_cache = None
 
     # -- wiring -----------------------------------------------------------------------------------
@@ -211,7 +215,7 @@ class AgentRole(Role):
         local = local_update(self.state, x, t, self.steps, self.b, self.cfg.theta_max)
         self.state = local.state  # theta^{t+1} already; critic is w~ until the mixing
         participants = frozenset(members_now) & frozenset(members_next)
-        self.mixing = _Mixing(t, local, participants, started=self.clock())
+        self.mixing = _Mixing(t, local, participants)
         self.round = t + 1
 
     def _alternatives(self, s, members, actions, i):
@@ -228,10 +232,14 @@ class AgentRole(Role):
         if msg.agent != self.id:
             return self.drop("weights for another agent")
         floor = self.mixing.round if self.mixing is not None else (self.round or 0)
+        ceiling = floor + 4 * self.cfg.weights_ahead  # the service is never further ahead
         for i, (ids, w) in enumerate(zip(msg.ids, msg.weights)):
             r = msg.first_round + i
-            if r >= floor:
+            if floor <= r < ceiling:
                 self.rows[r] = (ids, w)
+            elif r >= ceiling:
+                self.drop("weights too far ahead", f"round {r}")
+                break
         if self.mixing is not None and self.mixing.row is None:
             self._start_mixing()
 
@@ -245,6 +253,8 @@ class AgentRole(Role):
             return self.drop("gossip of a past round")
         if msg.round > current + GOSSIP_WINDOW:
             return self.drop("gossip too far ahead")
+        if msg.sender >= self.max_agents:
+            return self.drop("gossip from an id beyond max_agents")
         box = self.inbox.setdefault(msg.round, {})
         if msg.sender in box:
             return self.drop("duplicate gossip")
@@ -282,6 +292,7 @@ class AgentRole(Role):
         keep_w.insert(pos, own)
         m.row = (keep_ids, keep_w)
         m.expected = set(keep_ids) - {self.id}
+        m.started = self.clock()  # the deadline counts from when we could first gossip
         self._try_finish_mixing()
 
     def _try_finish_mixing(self) -> None:
@@ -306,6 +317,7 @@ class AgentRole(Role):
                 lams.append(box[j][1])
         self.state = consensus_update(m.local, m.round, np.asarray(weights), critics, lams,
                                       self.steps, self.b, self.cfg.lambda_max)
+        self.committed = (self.state, m.round + 1)
         self.inbox.pop(m.round, None)
         for r in [r for r in self.inbox if r <= m.round]:
             del self.inbox[r]

@@ -103,15 +103,17 @@ PRESETS: dict[str, dict] = {
     "tuned": {
         "features": "structured",
         "alpha0": 1.0,
-        "alpha_exp": 0.6,
+        "alpha_exp": 0.55,
         "alpha_t0": 100.0,
-        "beta0": 2.0,
-        "beta_exp": 0.7,
-        "beta_t0": 100.0,
-        "gamma0": 2.0,
-        "gamma_exp": 0.8,
-        "gamma_t0": 100.0,
-        "theta_max": 50.0,
+        "beta0": 4.0,
+        "beta_exp": 0.65,
+        "beta_t0": 1000.0,
+        "gamma0": 1.0,
+        "gamma_exp": 0.75,
+        "gamma_t0": 1000.0,
+        "theta_max": 2.5,
+        "lambda_max": 25.0,
+        "lambda_init": 13.4,
     },
 }
 
@@ -251,12 +253,14 @@ def validate(cfg: Config) -> Config:
     )
     need(cfg.topology in GENERATORS, f"topology must be one of {', '.join(GENERATORS)}")
     need(0 < cfg.edge_prob <= 1, f"edge_prob must lie in (0, 1], got {cfg.edge_prob}")
-    need(cfg.weights_ahead >= 2, f"weights_ahead must be at least 2, got {cfg.weights_ahead}")
+    # the environment ticks every 8 steps and an agent needs the row of round k-3 at step k
+    need(cfg.weights_ahead >= 16, f"weights_ahead must be at least 16, got {cfg.weights_ahead}")
     need(
         math.isfinite(cfg.round_deadline) and cfg.round_deadline > 0,
         f"round_deadline must be a positive number of seconds, got {cfg.round_deadline}",
     )
-    need(cfg.lease_ms >= 100, f"lease_ms must be at least 100, got {cfg.lease_ms}")
+    need(100 <= cfg.lease_ms <= 600_000,
+         f"lease_ms must lie in [100, 600000] milliseconds, got {cfg.lease_ms}")
     need(cfg.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {cfg.checkpoint_every}")
     return cfg
 

@@ -39,7 +39,7 @@ from agent.role import step_sizes
 from environment.batched import BatchedCournot
 
 from .config import Config, check_lambda_max
-from .recorder import _fmt, critic_disagreement, multiplier_spread
+from .recorder import _fmt, critic_disagreement
 from .runner import (ROLE_AGENT, ROLE_ENV, ROLE_TOPOLOGY, build_game, finish_run, lp_bound,
                      max_agents, role_rng)
 
@@ -236,28 +236,33 @@ class MetricsWriter:
         self.fh = open(os.path.join(out_dir, "metrics.csv"), "w")
         self.fh.write(",".join(self.header) + "\n")
         self.rows_written = 0
+        self.steps = cfg.steps
         self.final = None
         self.last_row = -1
 
     def row(self, r: int, state: BatchState, tables: np.ndarray | None) -> None:
         lams = state.multiplier
         cells = [""] * (self.max_agents * self.K)
+        values = lams.tolist()
         for i, n in enumerate(self.ids):
             for k in range(self.K):
-                cells[n * self.K + k] = _fmt(lams[i, k])
+                cells[n * self.K + k] = repr(values[i][k])
+        spread = max(max(v[k] for v in values) - min(v[k] for v in values)
+                     for k in range(self.K))  # recorder.multiplier_spread
         J = G = None
         if tables is not None:
             J, G = self.evaluate(tables, tuple(self.ids))
-        row = [str(r), str(len(self.ids)), *cells, _fmt(lams.mean()),
-               _fmt(multiplier_spread(lams)), _fmt(critic_disagreement(state.critic)), _fmt(J)]
+        row = [str(r), str(len(self.ids)), *cells, _fmt(lams.mean()), repr(float(spread)),
+               _fmt(critic_disagreement(state.critic)), _fmt(J)]
         row += [_fmt(None if G is None else G[k]) for k in range(self.K)]
         self.fh.write(",".join(row) + "\n")
         self.rows_written += 1
         self.last_row = r
-        self.final = {"round": r, "live": len(self.ids), "ids": self.ids,
-                      "multipliers": lams.copy(), "J": J,
-                      "G": None if G is None else np.asarray(G, dtype=float),
-                      "policy": tables if J is not None else None}
+        if tables is not None or r == self.steps:
+            self.final = {"round": r, "live": len(self.ids), "ids": self.ids,
+                          "multipliers": lams.copy(), "J": J,
+                          "G": None if G is None else np.asarray(G, dtype=float),
+                          "policy": tables if J is not None else None}
 
     def close(self) -> None:
         self.fh.close()

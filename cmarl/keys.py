@@ -27,6 +27,7 @@ from __future__ import annotations
 import re
 
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+_ID = re.compile(r"0|[1-9][0-9]{0,8}", re.ASCII)
 
 
 def check_run_id(run_id: str) -> str:
@@ -107,4 +108,5 @@ class Keys:
     def agent_of(self, key: str) -> int | None:
         """The agent id at the end of an alive/agent/<n> or action/<n> key, or None."""
         tail = key.rsplit("/", 1)[-1]
-        return int(tail) if tail.isdigit() and len(tail) < 10 else None
+        # canonical decimal only: "01" or "²" would alias or crash the roles that watch keys
+        return int(tail) if _ID.fullmatch(tail) else None

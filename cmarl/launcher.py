@@ -17,7 +17,7 @@ import sys
 import time
 import uuid
 
-from .config import Config, check_lambda_max
+from .config import Config, ConfigError, check_lambda_max
 from .keys import Keys
 from .processes import POLL
 from .results import atomic_write, write_json
@@ -121,11 +121,15 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
     run_id = run_id or f"run-{uuid.uuid4().hex[:8]}"
     endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
     keys = Keys(run_id)
+    ckpt_dir = os.path.join(out_dir, "checkpoints")
+    if os.path.isdir(ckpt_dir) and os.listdir(ckpt_dir):
+        # the agents would resume from them: a new run must not warm-start silently
+        raise ConfigError(f"{out_dir} holds the checkpoints of an earlier run; choose another "
+                          f"--out (or remove {ckpt_dir})")
     os.makedirs(out_dir, exist_ok=True)
     config_path = os.path.join(out_dir, "config.toml")
     atomic_write(config_path, cfg.as_toml().encode())
     write_json(os.path.join(out_dir, "endpoint.json"), {"endpoint": endpoint, "run": run_id})
-    ckpt_dir = os.path.join(out_dir, "checkpoints")
     common = ["--connect", endpoint, "--run", run_id]
 
     stop = {}

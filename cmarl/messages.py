@@ -94,6 +94,8 @@ def _vector_list(value, name):
 def _ints_list(value, name):
     if not isinstance(value, (list, tuple)) or len(value) > MAX_LIST:
         raise MessageError(f"field {name!r} must be a list of integer lists")
+    if sum(len(v) for v in value if isinstance(v, (list, tuple))) > MAX_LIST:
+        raise MessageError(f"field {name!r} holds more than {MAX_LIST} integers in all")
     return tuple(_ints(v, name) for v in value)
 
 
@@ -324,10 +326,12 @@ def decode(payload: bytes, expected: type[Message] | tuple[type[Message], ...] |
     """Bytes -> validated message. Raises MessageError on anything else, never another error."""
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise MessageError("payload is not bytes")
-    if len(payload) > MAX_BYTES * 4:
+    if len(payload) > MAX_BYTES:
         raise MessageError("payload too large")
     try:
-        body = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, use_list=True)
+        body = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, use_list=True,
+                               max_bin_len=MAX_BYTES, max_str_len=MAX_DOCUMENT,
+                               max_array_len=MAX_LIST, max_map_len=64, max_ext_len=0)
     except Exception as exc:  # msgpack raises several types on garbage; all mean the same here
         raise MessageError(f"not msgpack: {type(exc).__name__}") from None
     if not isinstance(body, list) or len(body) < 2:

@@ -22,6 +22,7 @@ from .transport import TransportError
 from .zenoh_transport import ZenohTransport, make_config
 
 POLL = 0.05  # seconds the loop waits for a message before giving the role the clock
+LINGER = 30.0  # seconds a finished agent waits for the run's Stop before it exits anyway
 
 
 
@@ -145,9 +146,12 @@ def router_main(args) -> int:
     try:
         print(f"cmarl router: ready on {', '.join(listen)}", flush=True)
         health = Health()
+        parent = os.getppid()
         while not flag.get("stop"):
             time.sleep(0.2)  # the router works on Zenoh's threads; this thread waits for a signal
             health.beat()
+            if parent != 1 and os.getppid() != parent:
+                break  # the launcher that started us is gone: do not hold the port forever
         return 0
     finally:
         session.close()
@@ -208,11 +212,19 @@ def agent_main(args) -> int:
         else:
             t = session_for(args)
             cfg = fetch_config(t, keys, args.connect_timeout)
+            if cfg.lease_ms != 2000:  # the run's lease, on this process too (SPEC 6)
+                t.close()
+                t = session_for(args, lease_ms=cfg.lease_ms)
         game = build_game(cfg)
         wanted = args.id
         if wanted is None and args.id_file and os.path.exists(args.id_file):
             with open(args.id_file) as fh:  # a restarted container asks for its id again
-                wanted = int(fh.read().strip())
+                text = fh.read().strip()
+            if not text.isdigit():
+                print(f"cmarl agent: {args.id_file} must hold an agent id, got {text[:20]!r}",
+                      file=sys.stderr)
+                return 2
+            wanted = int(text)
         saved = None
         if wanted is not None and args.checkpoint_dir:
             saved = ckpt.load(args.checkpoint_dir, wanted,
@@ -230,7 +242,8 @@ def agent_main(args) -> int:
                   file=sys.stderr, flush=True)
 
         def save_checkpoint(agent):
-            ckpt.save(args.checkpoint_dir, agent.id, agent.state, agent.rng, agent.round or 0)
+            state, done = agent.committed
+            ckpt.save(args.checkpoint_dir, agent.id, state, agent.rng, done)
 
         checkpoint = save_checkpoint if args.checkpoint_dir else None
 
@@ -238,14 +251,26 @@ def agent_main(args) -> int:
                            first_gossip_round=reply.round, checkpoint=checkpoint)
         if wanted is None:
             role.log(f"joined with id {n}; in the consensus weights from round {reply.round}")
-        why = serve(role, t, flag, watch_parent=not args.detached)
-        if why != "finished" and checkpoint is not None and role.round is not None:
+        linger = {}
+
+        def done() -> bool:
+            # Finished learning, stay live until the run's Stop: if our token went before the
+            # recorder had our last report, it would write the last row without us.
+            if role.stopped or not role.finished:
+                return role.stopped
+            return time.monotonic() > linger.setdefault("until", time.monotonic() + LINGER)
+
+        why = serve(role, t, flag, watch_parent=not args.detached, until=done)
+        if why != "finished" and checkpoint is not None:
             checkpoint(role)
         role.log(f"exits: {why} after {role.rounds_done} rounds; dropped "
                  f"{dict(role.dropped) or 'nothing'}")
     except (TransportError, ckpt.CheckpointError) as exc:
         print(f"cmarl agent: {exc}", file=sys.stderr)
         return 1
+    except OSError as exc:
+        print(f"cmarl agent: {exc.filename}: {exc.strerror}", file=sys.stderr)
+        return 2
     finally:
         if t is not None:
             t.close()
@@ -261,8 +286,13 @@ def recorder_main(args) -> int:
     cfg = load_config(None, args.config)
     game = build_game(cfg)
     lp = lp_bound(cfg, game)
-    os.makedirs(args.out, exist_ok=True)
-    atomic_write(os.path.join(args.out, "config.toml"), cfg.as_toml().encode())
+    try:
+        os.makedirs(args.out, exist_ok=True)
+        atomic_write(os.path.join(args.out, "config.toml"), cfg.as_toml().encode())
+    except OSError as exc:
+        print(f"cmarl recorder: cannot write the run directory {args.out}: {exc.strerror}",
+              file=sys.stderr)
+        return 2
     t = session_for(args, lease_ms=cfg.lease_ms)
     try:
         t.use_inbox(f"{keys.prefix}/metrics/**")

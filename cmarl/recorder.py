@@ -22,9 +22,6 @@ from .messages import Document, Event, Report, Tick
 from .role import Role
 from .transport import Transport
 
-LAG_ROWS = 3  # a row waits for late reporters until reports this many log rounds later arrive
-
-
 def critic_disagreement(critics: np.ndarray) -> float:
     """sqrt(mean_n ||w_n - w_bar||^2): how far the critics are from consensus."""
     critics = np.asarray(critics, dtype=float)
@@ -46,7 +43,7 @@ class Recorder(Role):
 
     def __init__(self, transport: Transport, keys: Keys, out_dir: str, max_agents: int,
                  n_constraints: int, b, steps: int, log_every: int, evaluate, initial_agents,
-                 log=None):
+                 shapes: tuple[int, int, int], log=None):
         super().__init__(transport, keys, log)
         self.out_dir = out_dir
         self.max_agents = max_agents
@@ -57,6 +54,8 @@ class Recorder(Role):
         self.evaluate = evaluate  # (policy tables (N,S,A), agent ids) -> (J, G)
         self.pending: dict[int, dict[int, Report]] = {}
         self.market: set[int] = set(initial_agents)  # who acts, as the environment's ticks say
+        self.joined_at: dict[int, int] = {n: -1 for n in initial_agents}  # step it entered
+        self.n_states, self.n_actions, self.critic_dim = shapes
         self.dead: set[int] = set()
         self.last_row = -1
         self.rows_written = 0
@@ -119,6 +118,11 @@ class Recorder(Role):
             return self.drop("tick of a past step")
         self.tick_round = msg.round
         self.market = set(msg.members)
+        for n in self.market:
+            self.joined_at.setdefault(n, msg.round)
+        for n in list(self.joined_at):
+            if n not in self.market:
+                del self.joined_at[n]  # a later return is a new join
         self._flush_ready()
 
     def status(self) -> dict:
@@ -164,24 +168,31 @@ class Recorder(Role):
             return self.drop("report from an id beyond max_agents")
         if msg.agent not in self.market:
             return self.drop("report from an agent outside the market")
-        if msg.multiplier.shape != (self.K,):
-            return self.drop("report multiplier of the wrong size")
+        if msg.multiplier.shape != (self.K,) or msg.critic.shape != (self.critic_dim,):
+            return self.drop("report vectors of the wrong size")
+        if msg.policy is not None and (msg.n_states, msg.n_actions) != (self.n_states,
+                                                                         self.n_actions):
+            return self.drop("report policy of the wrong shape")
         if msg.round <= self.last_row or msg.round > self.steps or (
                 msg.round % self.log_every and msg.round != self.steps):
             return self.drop("report of a round that is not pending", f"round {msg.round}, last row {self.last_row}")
-        self.pending.setdefault(msg.round, {})[msg.agent] = msg
+        box = self.pending.setdefault(msg.round, {})
+        if msg.agent in box:
+            return self.drop("duplicate report")
+        box[msg.agent] = msg
         self._flush_ready()
 
     def _flush_ready(self) -> None:
         while self.pending:
             r = min(self.pending)
             got = self.pending[r]
-            expected = self.market - self.dead
-            newest = max(self.pending)
-            if expected <= got.keys() or newest >= r + LAG_ROWS * self.log_every:
-                self._write_row(r, self.pending.pop(r))
-            else:
+            # an agent that entered at step k reports rounds after k only
+            expected = {n for n in self.market - self.dead if self.joined_at.get(n, -1) < r}
+            # No timing rule: a row waits for every agent of the market, however late its
+            # report (the run's determinism rests on it); one that leaves stops being waited for.
+            if not expected <= got.keys():
                 return
+            self._write_row(r, self.pending.pop(r))
 
     def flush_all(self) -> None:
         while self.pending:

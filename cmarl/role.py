@@ -23,6 +23,7 @@ class Role:
         self.keys = keys
         self.dropped: Counter = Counter()  # reason -> messages refused
         self.finished = False
+        self.stopped = False  # a Stop message arrived (finished may also mean: work done)
         self._log = log if log is not None else _stderr_log
         self._handles: list = []  # what start() declared on the transport, closed by close()
 
@@ -50,7 +51,7 @@ class Role:
     def on_stop(self, key: str, payload: bytes) -> None:
         """The explicit stop message ends the role's loop."""
         if self.decode(payload, Stop) is not None:
-            self.finished = True
+            self.stopped = self.finished = True
 
     def close(self) -> None:
         """Release what the role declared on the transport."""

@@ -50,7 +50,8 @@ def build_agent(cfg: Config, game, transport, keys: Keys, agent_id: int, state=N
 
     rng = rng if rng is not None else role_rng(cfg.seed, ROLE_AGENT, agent_id)
     return AgentRole(agent_id, cfg, game, transport, keys, rng, state=state,
-                     first_gossip_round=first_gossip_round, log=log, checkpoint=checkpoint)
+                     first_gossip_round=first_gossip_round, log=log, checkpoint=checkpoint,
+                     max_agents=max_agents(cfg))
 
 
 def build_env(cfg: Config, game, transport, keys: Keys, log=None):
@@ -72,7 +73,8 @@ def build_topology(cfg: Config, transport, keys: Keys, log=None):
 
 def build_recorder(cfg: Config, game, transport, keys: Keys, out_dir: str, log=None):
     return Recorder(transport, keys, out_dir, max_agents(cfg), game.n_constraints, game.b,
-                    cfg.steps, cfg.log_every, game.exact, range(cfg.agents), log=log)
+                    cfg.steps, cfg.log_every, game.exact, range(cfg.agents),
+                    (game.n_states, game.n_actions, game.critic_dim), log=log)
 
 
 def rho_estimate(cfg: Config, n: int | None = None, samples: int = 2000) -> float:
@@ -85,8 +87,13 @@ def rho_estimate(cfg: Config, n: int | None = None, samples: int = 2000) -> floa
 
 
 def default_out_dir() -> str:
+    """runs/<timestamp>, made unique: two runs started in the same second get two folders."""
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return os.path.join("runs", stamp)
+    path, n = os.path.join("runs", stamp), 1
+    while os.path.exists(path):
+        n += 1
+        path = os.path.join("runs", f"{stamp}-{n}")
+    return path
 
 
 class LoopbackRun:

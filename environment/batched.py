@@ -30,6 +30,13 @@ class BatchedCournot:
         self.state_values = [float(v) for v in game.state_values]
         self.rows = np.arange(self.n)
         self._alt_offsets = np.arange(self.n_actions)
+        if self.structured:
+            # phi(s, q) for every state and integer action total 0..9N, computed as
+            # critic_features_alternatives does: q = total / (9 N), then (1, q, q^2) at state s
+            totals = np.arange(N_LEVELS * self.n + 1)
+            q = totals.astype(np.float64) / (N_LEVELS * self.n)
+            self._phi_by_total = np.stack([game._structured_critic(s, q)
+                                           for s in range(self.n_states)])
         if not self.structured:
             # term(id, a) of every member, (N, A) uint64: the critic key of a joint action is a
             # modular sum of these (environment/cournot.py), so all N alternatives at once are
@@ -68,12 +75,7 @@ class BatchedCournot:
         ``critic_features_alternatives(s, ids, actions, n)`` for every n."""
         if self.structured:
             rest = int(_sum(actions)) - actions
-            q = (rest[:, None] + self._alt_offsets[None, :]).astype(np.float64) / (N_LEVELS * self.n)
-            out = np.zeros((self.n, self.n_actions, self.critic_dim))
-            out[:, :, 3 * state] = 1.0
-            out[:, :, 3 * state + 1] = q
-            out[:, :, 3 * state + 2] = q * q
-            return out
+            return self._phi_by_total[state][rest[:, None] + self._alt_offsets[None, :]]
         own = self.terms[self.rows, actions]  # (N,)
         total = own.sum(dtype=np.uint64)  # modular: uint64 array sums wrap
         rest = total - own

@@ -36,7 +36,7 @@ class EnvironmentServer(Role):
         self.market: list[int] = []  # ascending ids expected to act at step k
         self.joining: set[int] = set()
         self.started = False
-        self.recorder_live = False
+        self.roles_live: set[str] = set()
         self.k = 0
         self.s = None
         self.actions: dict[int, int] = {}
@@ -49,15 +49,21 @@ class EnvironmentServer(Role):
             t.subscribe(self.keys.actions, self.on_action),
             t.subscribe(self.keys.stop, self.on_stop),
             t.watch_liveliness(self.keys.alive_agents, self.on_liveliness),
-            t.watch_liveliness(self.keys.alive_role("recorder"), self.on_recorder),
+            t.watch_liveliness(self.keys.alive_role("recorder"), self.on_role),
+            t.watch_liveliness(self.keys.alive_role("topology"), self.on_role),
             t.declare_token(self.keys.alive_role("env")),
         ]
 
-    def on_recorder(self, key: str, alive: bool) -> None:
-        """No round runs before the recorder listens: its metrics would be lost."""
-        self.recorder_live = alive
-        if alive and not self.started and self.initial <= self.live:
+    def on_role(self, key: str, alive: bool) -> None:
+        """No round runs before the recorder listens (its metrics would be lost) and the
+        topology service is up (agents would wait for weights past the round deadline)."""
+        role = key.rsplit("/", 1)[-1]
+        (self.roles_live.add if alive else self.roles_live.discard)(role)
+        if alive and not self.started and self._ready():
             self._begin()
+
+    def _ready(self) -> bool:
+        return self.initial <= self.live and {"recorder", "topology"} <= self.roles_live
 
     # -- membership -------------------------------------------------------------------------------
 
@@ -68,7 +74,7 @@ class EnvironmentServer(Role):
         if alive:
             self.live.add(n)
             if not self.started:
-                if self.initial <= self.live and self.recorder_live:
+                if self._ready():
                     self._begin()
             elif n not in self.market:
                 self.joining.add(n)

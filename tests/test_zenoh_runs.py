@@ -303,17 +303,31 @@ def test_a_frozen_agent_is_dropped_after_its_lease(tmp_path):
     assert int(rows(run.out_dir)[-1]["round"]) == steps
 
 
-def test_an_agent_that_cannot_start_fails_the_run_cleanly(tmp_path):
+def test_a_run_directory_with_checkpoints_is_not_reused(tmp_path):
     out = tmp_path / "run"
     (out / "checkpoints").mkdir(parents=True)
-    (out / "checkpoints" / "agent-0.npz").write_bytes(b"not a checkpoint")
+    (out / "checkpoints" / "agent-0.npz").write_bytes(b"an earlier run's")
     r = subprocess.run([sys.executable, "-m", "cmarl.cli", "run", "--transport", "zenoh",
                         "--steps", "500", "--quiet", "--out", str(out)],
                        capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert r.returncode == 2
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and "checkpoints of an earlier run" in err[0]
+    assert not (out / "processes.json").exists()  # refused before any process started
+
+
+def test_a_role_that_cannot_start_fails_the_run_cleanly(tmp_path):
+    out = tmp_path / "run"
+    env = dict(os.environ, CMARL_ZENOH_CONFIG=str(tmp_path / "missing.json5"))
+    r = subprocess.run([sys.executable, "-m", "cmarl.cli", "run", "--transport", "zenoh",
+                        "--steps", "500", "--quiet", "--out", str(out)],
+                       capture_output=True, text=True, timeout=120, cwd=REPO, env=env)
     assert r.returncode == 1
     err = r.stderr.strip().splitlines()
-    assert len(err) == 1 and "agent-0" in err[0] and "Traceback" not in r.stderr
-    assert "is not a readable checkpoint" in (out / "logs" / "agent-0.log").read_text()
+    assert len(err) == 1 and "process exited with code" in err[0], r.stderr
+    assert "Traceback" not in r.stderr
+    logs = "".join(f.read_text() for f in (out / "logs").iterdir())
+    assert "cannot load Zenoh config" in logs
     with open(out / "processes.json") as fh:
         import json
 

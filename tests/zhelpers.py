@@ -52,7 +52,9 @@ class Launched:
 
     def wait(self) -> int:
         try:
-            return self.proc.wait(timeout=self.timeout)
+            code = self.proc.wait(timeout=self.timeout)
+            self.stderr_text = self.proc.stderr.read().decode(errors="replace")
+            return code
         finally:
             self.stop()
 
