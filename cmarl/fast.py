@@ -34,7 +34,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.learner import StepSizes
 from agent.role import step_sizes
 from environment.batched import BatchedCournot
 
@@ -298,22 +297,8 @@ def run_fast(cfg: Config, out_dir: str, mode: str = "distributed", progress=None
         writer.close()
     wall = time.perf_counter() - started
     extra = {"engine": "fast", "mode": mode}
-    if figures:
-        return finish_run(cfg, out_dir, game, lp, writer, wall, transport="fast", live=ids,
-                          events=[], dropped=0, extra=extra)
-    return _finish_without_figures(cfg, out_dir, game, lp, writer, wall, extra)
-
-
-def _finish_without_figures(cfg, out_dir, game, lp, writer, wall, extra):
-    import cmarl.plots as plots
-
-    draw = plots.draw_figures
-    plots.draw_figures = lambda run_dir: []
-    try:
-        return finish_run(cfg, out_dir, game, lp, writer, wall, transport="fast",
-                          live=writer.ids, events=[], dropped=0, extra=extra)
-    finally:
-        plots.draw_figures = draw
+    return finish_run(cfg, out_dir, game, lp, writer, wall, transport="fast", live=ids,
+                      events=[], dropped=0, extra=extra, figures=figures)
 
 
 def _loop(cfg: Config, bg: BatchedCournot, writer: MetricsWriter, mode: str, progress) -> None:

@@ -460,12 +460,10 @@ def _bench_child(conn, engine: str, cfg_dict: dict, out_dir: str):
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             writer.close()
         else:
-            from . import plots
             from .runner import run_loopback
 
-            plots.draw_figures = lambda run_dir: []  # this child only: time the run, not plots
             c0 = time.process_time()
-            s = run_loopback(cfg, out_dir, quiet=True)
+            s = run_loopback(cfg, out_dir, quiet=True, figures=False)  # time the run, not plots
             wall, cpu = s["wall_s"], time.process_time() - c0  # cpu includes the LP and setup
         rss_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         conn.send({"wall_s": wall, "cpu_s": cpu, "rounds_per_s": cfg.steps / wall,

@@ -157,7 +157,7 @@ class LoopbackRun:
     def roles(self):
         return [self.recorder, *self.agents, self.topology, self.env]
 
-    def finish(self) -> dict:
+    def finish(self, figures: bool = True) -> dict:
         self.recorder.flush_all()
         for r in self.roles():
             r.close()
@@ -167,20 +167,22 @@ class LoopbackRun:
         dropped = sum(sum(r.dropped.values()) for r in self.roles())
         return finish_run(self.cfg, self.out_dir, self.game, self.lp, self.recorder, self.wall,
                           transport="loopback", live=self.recorder.final["ids"],
-                          events=self.env.events, dropped=dropped)
+                          events=self.env.events, dropped=dropped, figures=figures)
 
 
-def run_loopback(cfg: Config, out_dir: str, progress=None, quiet: bool = False) -> dict:
+def run_loopback(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
+                 figures: bool = True) -> dict:
     """Every role on one in-process bus; deterministic for a given config."""
     run = LoopbackRun(cfg, out_dir, quiet=quiet)
     run.start()
     run.advance(progress=progress)
-    return run.finish()
+    return run.finish(figures=figures)
 
 
 def finish_run(cfg: Config, out_dir: str, game, lp, recorder: Recorder, wall: float,
-               transport: str, live, events, dropped: int, extra: dict | None = None) -> dict:
-    """config.toml, summary.json, policy.npy and the two figures."""
+               transport: str, live, events, dropped: int, extra: dict | None = None,
+               figures: bool = True) -> dict:
+    """config.toml, summary.json, policy.npy and (unless ``figures`` is off) the two figures."""
     final = recorder.final
     lams = final["multipliers"]
     J, G = final["J"], final["G"]
@@ -212,7 +214,8 @@ def finish_run(cfg: Config, out_dir: str, game, lp, recorder: Recorder, wall: fl
     if final.get("policy") is not None:
         write_npy(os.path.join(out_dir, "policy.npy"), final["policy"])
     write_json(os.path.join(out_dir, "summary.json"), summary)
-    from .plots import draw_figures
+    if figures:
+        from .plots import draw_figures
 
-    draw_figures(out_dir)
+        draw_figures(out_dir)
     return summary
