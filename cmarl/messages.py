@@ -99,35 +99,71 @@ def _ints_list(value, name):
     return tuple(_ints(v, name) for v in value)
 
 
-def _optional(check):
-    def optional(value, name):
-        return None if value is None else check(value, name)
-
-    return optional
-
-
-_ENCODERS = {
-    _vector: lambda v: np.ascontiguousarray(v, dtype="<f8").tobytes(),
-    _vector_list: lambda vs: [np.ascontiguousarray(v, dtype="<f8").tobytes() for v in vs],
-    _ints: lambda v: [int(x) for x in v],
-    _ints_list: lambda vs: [[int(x) for x in v] for v in vs],
-    _int: int,
-    _float: float,
-}
-
-
-def _encoder(check):
-    inner = getattr(check, "inner", None)
-    if inner is not None:
-        enc = _ENCODERS.get(inner, lambda v: v)
-        return lambda v: None if v is None else enc(v)
-    return _ENCODERS.get(check, lambda v: v)
+def _bad(name, value, what):
+    raise MessageError(f"field {name!r} must be {what}, got {type(value).__name__}")
 
 
 def optional(check):
-    f = _optional(check)
-    f.inner = check
-    return f
+    """A field that may also be None (msgpack nil)."""
+
+    def optional_check(value, name):
+        return None if value is None else check(value, name)
+
+    optional_check.inner = check
+    return optional_check
+
+
+def _f8(v) -> bytes:
+    return np.ascontiguousarray(v, dtype="<f8").tobytes()
+
+
+# Each field kind as inline source: the decoder and encoder of every message kind are compiled
+# from its schema once, so that a message costs a few type tests, not a call per field (the
+# codec was a third of a role's CPU before).
+_CHECK_SRC = {
+    _int: "if type({v}) is not int or not 0 <= {v} < MAX_INT: _bad({n!r}, {v}, "
+          "'an integer in [0, 2**53)')",
+    _bool: "if type({v}) is not bool: _bad({n!r}, {v}, 'a boolean')",
+    _text: "if type({v}) is not str or len({v}) > MAX_TEXT: _bad({n!r}, {v}, "
+           "'a string of at most %d characters')" % MAX_TEXT,
+    _document: "if type({v}) is not str or len({v}) > MAX_DOCUMENT: _bad({n!r}, {v}, "
+               "'a string of at most %d characters')" % MAX_DOCUMENT,
+    _float: "if type({v}) is float:\n    if not isfinite({v}): _bad({n!r}, {v}, 'finite')\n"
+            "elif type({v}) is int: {v} = float({v})\nelse: _bad({n!r}, {v}, 'a number')",
+    _ints: "{v} = _ints({v}, {n!r})",
+    _vector: "{v} = _vector({v}, {n!r})",
+    _vector_list: "{v} = _vector_list({v}, {n!r})",
+    _ints_list: "{v} = _ints_list({v}, {n!r})",
+}
+_ENCODE_SRC = {
+    _int: "int({x})",
+    _float: "float({x})",
+    _vector: "_f8({x})",
+    _vector_list: "[_f8(a) for a in {x}]",
+    _ints: "[int(i) for i in {x}]",
+    _ints_list: "[[int(i) for i in r] for r in {x}]",
+}
+
+
+def _compile(kind: str, schema: list[tuple[str, object]]):
+    """(decode_fields(values) -> args, encode_body(msg) -> list) for one message kind."""
+    names = [f"v{i}" for i in range(len(schema))]
+    lines = ["def decode_fields(values):", f"    {', '.join(names)}, = values"]
+    enc = []
+    for v, (name, check) in zip(names, schema):
+        inner = getattr(check, "inner", None)
+        src = _CHECK_SRC[inner or check].format(v=v, n=name)
+        body = src.replace("\n", "\n" + "    " * (2 if inner else 1))
+        lines.append(f"    if {v} is not None:\n        {body}" if inner else f"    {body}")
+        x = f"m.{name}"
+        e = _ENCODE_SRC.get(inner or check, "{x}").format(x=x)
+        enc.append(f"(None if {x} is None else {e})" if inner else e)
+    lines.append(f"    return ({', '.join(names)},)")
+    lines.append("def encode_body(m):")
+    lines.append(f"    return [VERSION, {kind!r}, {', '.join(enc)}]")
+    scope = dict(globals(), isfinite=math.isfinite)
+    exec("\n".join(lines), scope)  # noqa: S102 - source built above from our own schema
+    return scope["decode_fields"], scope["encode_body"]
 
 
 # -- the messages ---------------------------------------------------------------------------------
@@ -155,7 +191,9 @@ def message(kind: str, **schema):
         if set(names) != set(schema):
             raise TypeError(f"schema of {kind} does not match its fields")
         cls.KIND = kind
-        cls.SCHEMA = tuple((n, schema[n], _encoder(schema[n])) for n in names)
+        cls.SCHEMA = tuple((n, schema[n]) for n in names)
+        dec, enc = _compile(kind, list(cls.SCHEMA))
+        cls._decode_fields, cls._encode_body = staticmethod(dec), staticmethod(enc)
         _REGISTRY[kind] = cls
         return cls
 
@@ -316,10 +354,7 @@ class Document(Message):
 
 
 def encode(msg: Message) -> bytes:
-    body = [VERSION, msg.KIND]
-    for name, _check, enc in msg.SCHEMA:
-        body.append(enc(getattr(msg, name)))
-    return msgpack.packb(body, use_bin_type=True)
+    return msgpack.packb(msg._encode_body(msg), use_bin_type=True)
 
 
 def decode(payload: bytes, expected: type[Message] | tuple[type[Message], ...] | None = None):
@@ -350,7 +385,7 @@ def decode(payload: bytes, expected: type[Message] | tuple[type[Message], ...] |
     if len(values) != len(cls.SCHEMA):
         raise MessageError(f"{kind}: expected {len(cls.SCHEMA)} fields, got {len(values)}")
     try:
-        args = [check(v, name) for (name, check, _enc), v in zip(cls.SCHEMA, values)]
+        args = cls._decode_fields(values)
     except MessageError as exc:
         raise MessageError(f"{kind}: {exc}") from None
     msg = cls(*args)

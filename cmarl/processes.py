@@ -62,7 +62,7 @@ def serve(role, transport: ZenohTransport, flag: dict, watch_parent: bool = True
     if profile:
         import cProfile
 
-        prof = cProfile.Profile()
+        prof = cProfile.Profile(time.thread_time)  # CPU of this thread, not wall time
         prof.enable()
     try:
         while not done():

@@ -114,7 +114,7 @@ def test_round_trip_bit_identical(msg):
     assert payload == M.encode(msg)
     out = decode(payload)
     assert type(out) is type(msg)
-    for name, _check, _enc in msg.SCHEMA:
+    for name, _check in msg.SCHEMA:
         assert same_value(getattr(out, name), getattr(msg, name)), name
     # typed decode, bytearray and memoryview payloads give the same
     assert type(decode(bytearray(payload), expected=type(msg))) is type(msg)
@@ -280,7 +280,7 @@ def test_every_field_refuses_wrong_types():
     tried = 0
     for msg in all_samples():
         good = body(msg)
-        for i, (name, check, _enc) in enumerate(msg.SCHEMA):
+        for i, (name, check) in enumerate(msg.SCHEMA):
             values = bad_values(check)
             assert values, (msg.KIND, name)
             for v in values:
