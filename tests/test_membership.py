@@ -135,3 +135,22 @@ def test_agent_mixing_folds_absent_neighbours_into_its_own_weight():
     agent._start_mixing()
     ids, w = agent.mixing.row
     assert list(ids) == [1, 2] and np.allclose(w, [0.75, 0.25])  # 0 not in the market, 3 dead
+
+
+def test_a_granted_id_whose_agent_never_comes_is_freed(tmp_path):
+    from cmarl.messages import JoinReply, JoinRequest, decode
+    from cmarl.transport import LoopbackTransport
+
+    run, now = make(tmp_path, "g", steps=300, round_deadline=5.0)
+    run.topology.clock = lambda: now[0]
+    run.advance(until=50)
+    t = LoopbackTransport(run.bus)
+    reply = decode(t.query(run.keys.join, JoinRequest(None, None).encode(), 1.0), JoinReply)
+    assert reply.accepted and reply.agent == 5 and 5 in run.topology.members
+    now[0] += 6.0
+    run.topology.poll(now[0])
+    assert 5 not in run.topology.members and 5 not in run.topology.granted
+    again = decode(t.query(run.keys.join, JoinRequest(None, None).encode(), 1.0), JoinReply)
+    assert again.agent == 5, "the id is free again"
+    run.advance()
+    assert run.finish()["live_agents"] == [0, 1, 2, 3, 4]

@@ -11,6 +11,8 @@ smallest free one, and answers with the first round whose rows list the joiner.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from cmarl.config import Config
@@ -26,15 +28,18 @@ class TopologyService(Role):
     name = "topology"
 
     def __init__(self, cfg: Config, generator: WeightGenerator, transport: Transport, keys: Keys,
-                 rng: np.random.Generator, initial_agents, max_agents: int, log=None):
+                 rng: np.random.Generator, initial_agents, max_agents: int, log=None,
+                 clock=time.monotonic):
         super().__init__(transport, keys, log)
         self.cfg = cfg
         self.generator = generator
         self.rng = rng
         self.members: list[int] = sorted(initial_agents)
+        self.initial = frozenset(initial_agents)
         self.max_agents = max_agents
         self.live: set[int] = set()
-        self.granted: set[int] = set()  # ids handed out whose liveliness token is not up yet
+        self.granted: dict[int, float] = {}  # id -> when granted, until its token is up
+        self.clock = clock
         self.sent_until = 0  # rows of rounds < sent_until are out
         self.env_round = 0
         self.batch = max(1, cfg.weights_ahead // 2)
@@ -71,7 +76,7 @@ class TopologyService(Role):
             return
         if alive:
             self.live.add(n)
-            self.granted.discard(n)
+            self.granted.pop(n, None)
             self._resend(n)  # its rows may have gone out before it subscribed
         else:
             self.live.discard(n)
@@ -94,14 +99,14 @@ class TopologyService(Role):
                 return JoinReply(n, False, f"agent {n} is live already", self.env_round).encode()
         else:
             # first the start-up slots still waiting for their agent, then ids never used
-            taken = self.live | self.granted
+            taken = self.live | self.granted.keys()
             free = [i for i in self.members if i not in taken] + \
                 [i for i in range(self.max_agents) if i not in self.members and i not in taken]
             if not free:
                 return JoinReply(0, False, f"no free id below max_agents={self.max_agents}",
                                  self.env_round).encode()
             n = free[0]
-        self.granted.add(n)  # until its token appears, nobody else gets this id
+        self.granted[n] = self.clock()  # until its token appears, nobody else gets this id
         if n in self.members:
             first = 0  # listed in every row sent so far: a member from the start
         else:
@@ -109,6 +114,17 @@ class TopologyService(Role):
             first = self.sent_until
             self.log(f"agent {n} joins: in the weights from round {first}")
         return JoinReply(n, True, "", first).encode()
+
+    def poll(self, now: float) -> None:
+        """A granted id whose agent never declared its token is freed again, and leaves the
+        weights not sent yet (it would be a neighbour that never gossips)."""
+        for n, since in list(self.granted.items()):
+            if n not in self.live and now - since > self.cfg.round_deadline:
+                del self.granted[n]
+                if n in self.members and n not in self.initial:  # start-up slots stay
+                    self.members.remove(n)
+                    self.log(f"agent {n} was granted its id but never came: out of the weights "
+                             f"from round {self.sent_until}")
 
     def _send_ahead(self) -> None:
         """Keep rows out for every round below env_round + weights_ahead."""
