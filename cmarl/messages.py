@@ -43,31 +43,12 @@ def _int(value, name):
     return value
 
 
-def _float(value, name):
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise MessageError(f"field {name!r} must be a number, got {type(value).__name__}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise MessageError(f"field {name!r} is not finite")
-    return value
 
 
-def _bool(value, name):
-    if not isinstance(value, bool):
-        raise MessageError(f"field {name!r} must be a boolean")
-    return value
 
 
-def _text(value, name):
-    if not isinstance(value, str) or len(value) > MAX_TEXT:
-        raise MessageError(f"field {name!r} must be a string of at most {MAX_TEXT} characters")
-    return value
 
 
-def _document(value, name):
-    if not isinstance(value, str) or len(value) > MAX_DOCUMENT:
-        raise MessageError(f"field {name!r} must be a string of at most {MAX_DOCUMENT} characters")
-    return value
 
 
 def _ints(value, name):
@@ -99,18 +80,19 @@ def _ints_list(value, name):
     return tuple(_ints(v, name) for v in value)
 
 
+# Scalar field kinds: checked inline by each kind's compiled decoder (below).
+_FLOAT, _BOOL, _TEXT, _DOCUMENT = "float", "bool", "text", "document"
+
+
 def _bad(name, value, what):
     raise MessageError(f"field {name!r} must be {what}, got {type(value).__name__}")
 
 
-def optional(check):
+class optional:  # noqa: N801 - reads as a field kind in the schemas below
     """A field that may also be None (msgpack nil)."""
 
-    def optional_check(value, name):
-        return None if value is None else check(value, name)
-
-    optional_check.inner = check
-    return optional_check
+    def __init__(self, inner):
+        self.inner = inner
 
 
 def _f8(v) -> bytes:
@@ -123,12 +105,12 @@ def _f8(v) -> bytes:
 _CHECK_SRC = {
     _int: "if type({v}) is not int or not 0 <= {v} < MAX_INT: _bad({n!r}, {v}, "
           "'an integer in [0, 2**53)')",
-    _bool: "if type({v}) is not bool: _bad({n!r}, {v}, 'a boolean')",
-    _text: "if type({v}) is not str or len({v}) > MAX_TEXT: _bad({n!r}, {v}, "
+    _BOOL: "if type({v}) is not bool: _bad({n!r}, {v}, 'a boolean')",
+    _TEXT: "if type({v}) is not str or len({v}) > MAX_TEXT: _bad({n!r}, {v}, "
            "'a string of at most %d characters')" % MAX_TEXT,
-    _document: "if type({v}) is not str or len({v}) > MAX_DOCUMENT: _bad({n!r}, {v}, "
+    _DOCUMENT: "if type({v}) is not str or len({v}) > MAX_DOCUMENT: _bad({n!r}, {v}, "
                "'a string of at most %d characters')" % MAX_DOCUMENT,
-    _float: "if type({v}) is float:\n    if not isfinite({v}): _bad({n!r}, {v}, 'finite')\n"
+    _FLOAT: "if type({v}) is float:\n    if not isfinite({v}): _bad({n!r}, {v}, 'finite')\n"
             "elif type({v}) is int: {v} = float({v})\nelse: _bad({n!r}, {v}, 'a number')",
     _ints: "{v} = _ints({v}, {n!r})",
     _vector: "{v} = _vector({v}, {n!r})",
@@ -137,7 +119,7 @@ _CHECK_SRC = {
 }
 _ENCODE_SRC = {
     _int: "int({x})",
-    _float: "float({x})",
+    _FLOAT: "float({x})",
     _vector: "_f8({x})",
     _vector_list: "[_f8(a) for a in {x}]",
     _ints: "[int(i) for i in {x}]",
@@ -151,7 +133,7 @@ def _compile(kind: str, schema: list[tuple[str, object]]):
     lines = ["def decode_fields(values):", f"    {', '.join(names)}, = values"]
     enc = []
     for v, (name, check) in zip(names, schema):
-        inner = getattr(check, "inner", None)
+        inner = check.inner if isinstance(check, optional) else None
         src = _CHECK_SRC[inner or check].format(v=v, n=name)
         body = src.replace("\n", "\n" + "    " * (2 if inner else 1))
         lines.append(f"    if {v} is not None:\n        {body}" if inner else f"    {body}")
@@ -207,7 +189,7 @@ def message(kind: str, **schema):
     members=optional(_ints),
     actions=optional(_ints),
     state=optional(_int),
-    cost=optional(_float),
+    cost=optional(_FLOAT),
     constraint_costs=optional(_vector),
 )
 class Observation(Message):
@@ -306,7 +288,7 @@ class Report(Message):
         return self.policy.reshape(self.n_states, self.n_actions)
 
 
-@message("event", round=_int, agent=_int, what=_text, reason=_text)
+@message("event", round=_int, agent=_int, what=_TEXT, reason=_TEXT)
 class Event(Message):
     """Membership event (``join`` or ``leave``) as the topology service or environment saw it."""
 
@@ -316,7 +298,7 @@ class Event(Message):
     reason: str
 
 
-@message("stop", reason=_text)
+@message("stop", reason=_TEXT)
 class Stop(Message):
     """Ends every role's loop."""
 
@@ -331,7 +313,7 @@ class JoinRequest(Message):
     resume_round: int | None
 
 
-@message("join_reply", agent=_int, accepted=_bool, reason=_text, round=_int)
+@message("join_reply", agent=_int, accepted=_BOOL, reason=_TEXT, round=_int)
 class JoinReply(Message):
     """The id granted (or the refusal) and the first round whose consensus weights list it
     (before that round the joiner mixes with nobody but itself)."""
@@ -342,7 +324,7 @@ class JoinReply(Message):
     round: int
 
 
-@message("document", what=_text, body=_document)
+@message("document", what=_TEXT, body=_DOCUMENT)
 class Document(Message):
     """A text document: the run's resolved config (TOML) or a status snapshot (JSON)."""
 

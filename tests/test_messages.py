@@ -256,17 +256,16 @@ def test_expected_kind_enforced():
 # Values that each field check must refuse (beyond those it accepts).
 BAD = {
     M._int: ["3", True, False, -1, MAX_INT, 2**64 - 1, 1.0, None, [1], b"\x01", {"a": 1}],
-    M._float: ["1.0", True, None, math.nan, math.inf, -math.inf, [1.0], b"\x00" * 8, {"a": 1}],
-    M._bool: [1, 0, "true", None, 1.0, [True]],
-    M._text: [5, None, b"abc", "x" * 4097, [""], True],
+    M._FLOAT: ["1.0", True, None, math.nan, math.inf, -math.inf, [1.0], b"\x00" * 8, {"a": 1}],
+    M._BOOL: [1, 0, "true", None, 1.0, [True]],
+    M._TEXT: [5, None, b"abc", "x" * 4097, [""], True],
     M._ints: [5, "abc", [1, "a"], [True], [-1], [MAX_INT], None, [1.5], b"\x01", [[1]], {1: 2}],
     M._vector: ["abc", [1.0], b"\x00" * 7, b"\x00" * 9, nan_bytes(), nan_bytes(value=math.inf),
                 nan_bytes(value=-math.inf), None, 1.0, 0, [b"\x00" * 8]],
     M._vector_list: [b"\x00" * 8, [b"\x00" * 7], ["a"], [nan_bytes()], None, [[1.0]], 5],
     M._ints_list: [[1, 2], [[1, "a"]], [[-1]], None, "x", [b"\x01"], 3],
 }
-if hasattr(M, "_document"):
-    BAD[M._document] = [5, None, b"abc", "x" * (M.MAX_DOCUMENT + 1), [""], True]
+BAD[M._DOCUMENT] = [5, None, b"abc", "x" * (M.MAX_DOCUMENT + 1), [""], True]
 
 
 def bad_values(check):
