@@ -231,7 +231,12 @@ class AgentRole(Role):
     def on_weights(self, msg: Weights) -> None:
         if msg.agent != self.id:
             return self.drop("weights for another agent")
-        floor = self.mixing.round if self.mixing is not None else (self.round or 0)
+        if self.mixing is not None:
+            floor = self.mixing.round
+        elif self.round is not None:
+            floor = self.round
+        else:  # not started yet: the rows we need begin where the service put us in
+            floor = self.first_gossip_round
         ceiling = floor + 4 * self.cfg.weights_ahead  # the service is never further ahead
         for i, (ids, w) in enumerate(zip(msg.ids, msg.weights)):
             r = msg.first_round + i

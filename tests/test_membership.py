@@ -154,3 +154,26 @@ def test_a_granted_id_whose_agent_never_comes_is_freed(tmp_path):
     assert again.agent == 5, "the id is free again"
     run.advance()
     assert run.finish()["live_agents"] == [0, 1, 2, 3, 4]
+
+
+def test_a_joiner_keeps_the_rows_sent_before_its_first_observation():
+    """Regression: rows resent when a joiner's token appears come before it knows the round;
+    they begin at its first round in the weights, far beyond round 0, and must be kept."""
+    from agent.role import AgentRole  # noqa: F401 - the class under test
+    from cmarl.keys import Keys
+    from cmarl.messages import Weights
+    from cmarl.runner import build_agent, build_game
+    from cmarl.transport import LoopbackBus, LoopbackTransport
+
+    cfg = load_config("paper", None, {"transport": "loopback"})
+    game = build_game(cfg)
+    agent = build_agent(cfg, game, LoopbackTransport(LoopbackBus()), Keys("u"), 5,
+                        first_gossip_round=3808)
+    rows = Weights(5, 3808, tuple((4, 5) for _ in range(16)),
+                   tuple(np.array([0.5, 0.5]) for _ in range(16)))
+    agent.on_weights(rows)
+    assert sorted(agent.rows) == list(range(3808, 3824))
+    assert not agent.dropped
+    far = Weights(5, 3808 + 10 * cfg.weights_ahead, ((4, 5),), (np.array([0.5, 0.5]),))
+    agent.on_weights(far)
+    assert agent.dropped["weights too far ahead"] == 1
