@@ -153,10 +153,9 @@ class WeightStream:
     matrices topology/service.py would emit for a market that never changes."""
 
     def __init__(self, cfg: Config, n: int, rng: np.random.Generator):
-        from topology import make_generator
+        from .runner import weight_generator
 
-        params = {"edge_prob": cfg.edge_prob} if cfg.topology == "erdos_renyi" else {}
-        self.generator = make_generator(cfg.topology, **params)
+        self.generator = weight_generator(cfg)
         self.er = cfg.topology == "erdos_renyi"
         self.p = cfg.edge_prob
         self.n, self.rng = n, rng

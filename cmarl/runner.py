@@ -61,12 +61,18 @@ def build_env(cfg: Config, game, transport, keys: Keys, log=None):
                              range(cfg.agents), log=log)
 
 
-def build_topology(cfg: Config, transport, keys: Keys, log=None):
+def weight_generator(cfg: Config):
+    """The configured consensus-weight generator (the one the topology service uses)."""
     from topology import make_generator
-    from topology.service import TopologyService
 
     params = {"edge_prob": cfg.edge_prob} if cfg.topology == "erdos_renyi" else {}
-    return TopologyService(cfg, make_generator(cfg.topology, **params), transport, keys,
+    return make_generator(cfg.topology, **params)
+
+
+def build_topology(cfg: Config, transport, keys: Keys, log=None):
+    from topology.service import TopologyService
+
+    return TopologyService(cfg, weight_generator(cfg), transport, keys,
                            role_rng(cfg.seed, ROLE_TOPOLOGY), range(cfg.agents),
                            max_agents(cfg), log=log)
 
@@ -79,11 +85,10 @@ def build_recorder(cfg: Config, game, transport, keys: Keys, out_dir: str, log=N
 
 def rho_estimate(cfg: Config, n: int | None = None, samples: int = 2000) -> float:
     """SPEC: the spectral norm of E[Xi^T (I - 11^T/N) Xi] for the configured generator."""
-    from topology import estimate_rho, make_generator
+    from topology import estimate_rho
 
-    params = {"edge_prob": cfg.edge_prob} if cfg.topology == "erdos_renyi" else {}
-    gen = make_generator(cfg.topology, **params)
-    return float(estimate_rho(gen, n or cfg.agents, np.random.default_rng(12345), samples))
+    return float(estimate_rho(weight_generator(cfg), n or cfg.agents,
+                              np.random.default_rng(12345), samples))
 
 
 def default_out_dir() -> str:

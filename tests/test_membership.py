@@ -159,7 +159,6 @@ def test_a_granted_id_whose_agent_never_comes_is_freed(tmp_path):
 def test_a_joiner_keeps_the_rows_sent_before_its_first_observation():
     """Regression: rows resent when a joiner's token appears come before it knows the round;
     they begin at its first round in the weights, far beyond round 0, and must be kept."""
-    from agent.role import AgentRole  # noqa: F401 - the class under test
     from cmarl.keys import Keys
     from cmarl.messages import Weights
     from cmarl.runner import build_agent, build_game
