@@ -17,6 +17,7 @@ from topology.weights import (
     WeightError,
     WeightGenerator,
     check_doubly_stochastic,
+    check_doubly_stochastic_batch,
     estimate_rho,
     make_generator,
     metropolis_weights,
@@ -80,6 +81,47 @@ def test_draw_count_depends_only_on_n(gen_name):
             assert rng.bit_generator.state == ref.bit_generator.state
             # subsequent draws agree as well
             assert rng.random() == ref.random()
+
+
+@pytest.mark.parametrize("gen_name", list(GENERATORS))
+def test_batch_is_bit_identical_to_consecutive_calls(gen_name):
+    # the topology service sends weights in batches; the trajectory must not depend on it
+    gen = GENERATORS[gen_name]
+    for seed, n, count in itertools.product(range(20), SIZES, (1, 3, 16)):
+        one, many = np.random.default_rng(seed), np.random.default_rng(seed)
+        expected = [gen(n, one) for _ in range(count)]
+        got = gen.batch(n, count, many)
+        assert got.shape == (count, n, n)
+        for k in range(count):
+            assert np.array_equal(got[k], expected[k]), (seed, n, count, k)
+            assert got[k].tobytes() == expected[k].tobytes()
+        assert one.random() == many.random()  # the generator ends in the same state
+
+
+@pytest.mark.parametrize("count", [0, -1, 1.5, True, "3"])
+def test_batch_rejects_bad_count(count):
+    with pytest.raises(ValueError, match="count"):
+        ErdosRenyiMetropolis(0.5).batch(4, count, np.random.default_rng(0))
+
+
+def test_batch_check_accepts_valid_and_names_the_bad_matrix():
+    xis = ErdosRenyiMetropolis(0.5).batch(6, 8, np.random.default_rng(3))
+    check_doubly_stochastic_batch(xis)
+    for k, fault, match in [(5, "negative", "negative"), (2, "row", "row stochastic"),
+                            (7, "diag", "diagonal"), (0, "nan", "non-finite")]:
+        bad = xis.copy()
+        if fault == "negative":
+            bad[k, 0, 1], bad[k, 0, 0] = -0.1, bad[k, 0, 0] + 0.1 + bad[k, 0, 1]
+        elif fault == "row":
+            bad[k, 1, 1] += 0.5
+        elif fault == "diag":
+            bad[k] = np.eye(6)[[1, 0, 2, 3, 4, 5]]
+        else:
+            bad[k, 3, 3] = np.nan
+        with pytest.raises(WeightError, match=rf"matrix {k} of the batch: .*{match}"):
+            check_doubly_stochastic_batch(bad)
+    with pytest.raises(WeightError, match="count, n, n"):
+        check_doubly_stochastic_batch(np.eye(3))
 
 
 def test_sequence_of_calls_is_reproducible():

@@ -21,7 +21,7 @@ from cmarl.messages import JoinReply, JoinRequest, MessageError, Tick, Weights, 
 from cmarl.role import Role
 from cmarl.transport import Transport
 
-from .weights import WeightGenerator, check_doubly_stochastic
+from .weights import WeightGenerator, check_doubly_stochastic_batch
 
 
 class TopologyService(Role):
@@ -138,14 +138,19 @@ class TopologyService(Role):
         if not members:
             return
         rows: dict[int, tuple[list, list]] = {n: ([], []) for n in members}
-        for _ in range(count):
-            xi = self.generator(len(members), self.rng)
-            check_doubly_stochastic(xi, tol=1e-9)
-            self.matrices_checked += 1
-            for i, n in enumerate(members):
-                nz = np.flatnonzero(xi[i] > 0)
-                rows[n][0].append([members[j] for j in nz])
-                rows[n][1].append(xi[i, nz])
+        xis = self.generator.batch(len(members), count, self.rng)
+        check_doubly_stochastic_batch(xis, tol=1e-9)
+        self.matrices_checked += count
+        positive = xis > 0
+        for i, n in enumerate(members):
+            ids, ws = rows[n]
+            flat = xis[:, i][positive[:, i]]  # the positive weights of every round, in order
+            at = 0
+            for pos in positive[:, i].tolist():
+                row = [m for m, p in zip(members, pos) if p]
+                ids.append(row)
+                ws.append(flat[at:at + len(row)])
+                at += len(row)
         for n in members:
             ids, ws = rows[n]
             cache = self.sent.setdefault(n, {})

@@ -32,6 +32,7 @@ __all__ = [
     "WeightError",
     "WeightGenerator",
     "check_doubly_stochastic",
+    "check_doubly_stochastic_batch",
     "estimate_rho",
     "make_generator",
     "metropolis_weights",
@@ -116,6 +117,11 @@ class WeightGenerator(ABC):
     def __call__(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """Return the ``n x n`` weight matrix for one round."""
 
+    def batch(self, n: int, count: int, rng: np.random.Generator) -> np.ndarray:
+        """``count`` consecutive rounds at once, shape ``(count, n, n)``: bit for bit the
+        matrices, and the generator state, of ``count`` calls in a row."""
+        return np.stack([self(n, rng) for _ in range(_check_count(count))])
+
 
 @dataclass(frozen=True)
 class ErdosRenyiMetropolis(WeightGenerator):
@@ -140,6 +146,23 @@ class ErdosRenyiMetropolis(WeightGenerator):
         adj[iu[present], ju[present]] = True
         adj |= adj.T
         return metropolis_weights(adj)
+
+    def batch(self, n: int, count: int, rng: np.random.Generator) -> np.ndarray:
+        # One draw for all rounds: a Generator's uniforms come one double at a time, so
+        # random(count * m) is the concatenation of count calls of random(m). The weights are
+        # those of metropolis_weights, row sums taken along the same contiguous axis.
+        n, count = _check_n(n), _check_count(count)
+        iu, ju = np.triu_indices(n, k=1)
+        u = rng.random(count * iu.size).reshape(count, iu.size)
+        adj = np.zeros((count, n, n), dtype=bool)
+        adj[:, iu, ju] = u < self.edge_prob
+        adj |= adj.transpose(0, 2, 1)
+        deg = adj.sum(axis=2)
+        pair_max = np.maximum(deg[:, :, None], deg[:, None, :])
+        xi = np.where(adj, 1.0 / (1.0 + pair_max), 0.0)
+        diag = np.arange(n)
+        xi[:, diag, diag] = 1.0 - xi.sum(axis=2)
+        return xi
 
 
 @dataclass(frozen=True)
@@ -188,6 +211,12 @@ class PairwiseGossip(WeightGenerator):
         i, j = _pair_from_index(n, k)
         xi[i, i] = xi[j, j] = xi[i, j] = xi[j, i] = 0.5
         return xi
+
+
+def _check_count(count: object) -> int:
+    if isinstance(count, bool) or not isinstance(count, numbers.Integral) or count < 1:
+        raise ValueError(f"count must be an integer >= 1 (rounds in a batch), got {count!r}")
+    return int(count)
 
 
 def _pair_from_index(n: int, k: int) -> tuple[int, int]:
@@ -304,6 +333,27 @@ def check_doubly_stochastic(xi: np.ndarray, tol: float = 1e-12) -> None:
         raise WeightError(
             f"weight matrix diagonal must be strictly positive: xi[{i}, {i}] = {diag[i]!r}"
         )
+
+
+def check_doubly_stochastic_batch(xis: np.ndarray, tol: float = 1e-12) -> None:
+    """:func:`check_doubly_stochastic` for a stack ``(count, n, n)`` of matrices at once; on a
+    failure, the per-matrix check names the first bad matrix and its fault."""
+    a = np.asarray(xis)
+    if a.ndim != 3 or a.shape[1] != a.shape[2] or a.shape[0] < 1 or a.shape[1] < 1:
+        raise WeightError(f"a batch of weight matrices must be (count, n, n), got {a.shape}")
+    if a.dtype == bool or not np.issubdtype(a.dtype, np.number) or np.iscomplexobj(a):
+        raise WeightError(f"weight matrix must be real-valued, got dtype {a.dtype}")
+    with np.errstate(invalid="ignore"):
+        ok = (np.isfinite(a).all() and (a >= 0).all()
+              and (np.abs(a.sum(axis=2) - 1.0) <= tol).all()
+              and (np.abs(a.sum(axis=1) - 1.0) <= tol).all()
+              and (np.diagonal(a, axis1=1, axis2=2) > 0).all())
+    if not ok:
+        for k, xi in enumerate(a):
+            try:
+                check_doubly_stochastic(xi, tol)
+            except WeightError as exc:
+                raise WeightError(f"matrix {k} of the batch: {exc}") from None
 
 
 def neighbours(xi: np.ndarray, i: int) -> list[int]:
