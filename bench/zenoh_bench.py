@@ -42,6 +42,9 @@ def main(argv=None) -> int:
     print(f"  CPU of all processes per round (start-up included): "
           f"{z['cpu_ms_per_round_all_processes']:.2f} ms; peak memory of one process "
           f"{z['peak_rss_mb_per_process']:.0f} MB")
+    if z["steal_share"] is not None:
+        print(f"  of the machine's CPU time during the run: {100 * z['steal_share']:.0f}% "
+              f"stolen by the hypervisor, {100 * z['idle_share']:.0f}% idle")
     print(f"  target 1000 rounds/s: {'met' if z['rounds_per_s'] >= 1000 else 'NOT met'}; "
           f"target <= 5 round trips a round: "
           f"{'met' if per_round_us * rtt / 1e6 <= 5 else 'NOT met'}")

@@ -1,0 +1,31 @@
+"""The benchmark's machine figures: CPU shares from /proc/stat."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from cmarl.bench_zenoh import cpu_times, share
+
+
+def test_share_of_synthetic_times():
+    before = {"busy": 10.0, "idle": 5.0, "steal": 1.0}
+    after = {"busy": 16.0, "idle": 7.0, "steal": 3.0}
+    assert share(before, after, "steal") == pytest.approx(2.0 / 10.0)
+    assert share(before, after, "idle") == pytest.approx(2.0 / 10.0)
+    assert share(before, after, "busy") == pytest.approx(6.0 / 10.0)
+    assert share(before, before, "steal") is None  # no time passed: no share
+    assert share(None, after, "steal") is None
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/stat"), reason="no /proc/stat on this system")
+def test_cpu_times_grow_with_work():
+    a = cpu_times()
+    assert set(a) == {"busy", "idle", "steal"} and all(v >= 0 for v in a.values())
+    x = 0
+    while sum(cpu_times().values()) - sum(a.values()) < 0.05:  # until 5 ticks have passed
+        x += sum(range(1000))
+    b = cpu_times()
+    assert all(b[k] >= a[k] for k in a)
+    assert 0.0 <= share(a, b, "steal") <= 1.0
