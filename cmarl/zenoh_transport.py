@@ -30,16 +30,12 @@ from .transport import (
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
-# All of Zenoh's runtime pools handed over to one pool of one worker thread: a cmarl process
-# handles one message at a time, and on a 2-core machine with 8 processes every extra thread a
-# message crosses costs a wake-up. Measured: one pool per kind with one thread each took agent
-# CPU per round from 1.2 to 0.8 ms against Zenoh's defaults; handing them all to one thread
-# took the raw round trip from 87-102 to 66-70 us and 5-agent runs from 305-348 to 388-432
-# rounds/s. Read when the first session opens; a user's own ZENOH_RUNTIME wins. Nothing cmarl
-# runs on Zenoh's thread may block on Zenoh: callbacks only queue work (the one put they make,
-# a wake-up, is local and DROP), and every BLOCK put is made on a role's own thread.
-SMALL_RUNTIME = ("(app: (worker_threads: 1), acc: (handover: app), "
-                 "net: (handover: app), tx: (handover: app), rx: (handover: app))")
+# One worker thread per Zenoh runtime pool: a cmarl process handles one message at a time, and
+# on a 2-core machine with 8 processes the default pools cost more in wake-ups than they give
+# (measured: agent CPU per round 1.2 ms -> 0.8 ms). Read when the first session opens; a user's
+# own ZENOH_RUNTIME wins.
+SMALL_RUNTIME = ("(app: (worker_threads: 1), acc: (worker_threads: 1), net: (worker_threads: 1), "
+                 "tx: (max_blocking_threads: 1, worker_threads: 1), rx: (worker_threads: 1))")
 os.environ.setdefault("ZENOH_RUNTIME", SMALL_RUNTIME)
 
 
