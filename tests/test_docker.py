@@ -111,8 +111,13 @@ def test_compose_run_survives_a_kill_and_an_add(images, tmp_path):
         victim_id = int(subprocess.run(["docker", "exec", victim, "cat", "/var/lib/cmarl/id"],
                                        capture_output=True, text=True, check=True).stdout)
         subprocess.run(["docker", "kill", victim], check=True, capture_output=True)
-        pump_until(watcher, lambda: any(e.what == "leave" for e in state["events"]), 30,
-                   "the leave event")
+        try:
+            pump_until(watcher, lambda: any(e.what == "leave" for e in state["events"]), 30,
+                       "the leave event")
+        except AssertionError as exc:
+            logs = c("logs", "--no-color", "--tail", "40", "env", "topology", check=False)
+            raise AssertionError(f"{exc} (killed {victim_id}, watcher at round "
+                                 f"{state['round']})\n{logs.stdout[-6000:]}") from None
         subprocess.run(["docker", "rm", victim], check=True, capture_output=True)
         c("up", "-d", "--no-deps", "--no-recreate", "--scale", "agent=5", "agent")
         pump_until(watcher, lambda: any(e.what == "join" for e in state["events"]), 120,
