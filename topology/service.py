@@ -137,13 +137,12 @@ class TopologyService(Role):
         members = self.members
         if not members:
             return
-        rows: dict[int, tuple[list, list]] = {n: ([], []) for n in members}
         xis = self.generator.batch(len(members), count, self.rng)
         check_doubly_stochastic_batch(xis, tol=1e-9)
         self.matrices_checked += count
         positive = xis > 0
         for i, n in enumerate(members):
-            ids, ws = rows[n]
+            ids, ws = [], []
             flat = xis[:, i][positive[:, i]]  # the positive weights of every round, in order
             at = 0
             for pos in positive[:, i].tolist():
@@ -151,11 +150,9 @@ class TopologyService(Role):
                 ids.append(row)
                 ws.append(flat[at:at + len(row)])
                 at += len(row)
-        for n in members:
-            ids, ws = rows[n]
             cache = self.sent.setdefault(n, {})
-            for i in range(count):
-                cache[first + i] = (ids[i], ws[i])
+            for k in range(count):
+                cache[first + k] = (ids[k], ws[k])
             self.transport.put(self.keys.weights(n), Weights(n, first, ids, ws).encode())
 
     def _resend(self, n: int) -> None:

@@ -92,10 +92,17 @@ def metropolis_weights(adjacency: np.ndarray) -> np.ndarray:
     if not np.array_equal(adj, adj.T):
         raise ValueError("adjacency must be symmetric (an undirected graph)")
 
-    deg = adj.sum(axis=1)
-    pair_max = np.maximum(deg[:, None], deg[None, :])
+    return _metropolis(adj)
+
+
+def _metropolis(adj: np.ndarray) -> np.ndarray:
+    """The weights of :func:`metropolis_weights` for a checked boolean adjacency, or for a
+    stack ``(..., n, n)`` of them; row sums along the last (contiguous) axis either way."""
+    deg = adj.sum(axis=-1)
+    pair_max = np.maximum(deg[..., :, None], deg[..., None, :])
     xi = np.where(adj, 1.0 / (1.0 + pair_max), 0.0)
-    np.fill_diagonal(xi, 1.0 - xi.sum(axis=1))
+    diag = np.arange(adj.shape[-1])
+    xi[..., diag, diag] = 1.0 - xi.sum(axis=-1)
     return xi
 
 
@@ -138,31 +145,18 @@ class ErdosRenyiMetropolis(WeightGenerator):
         object.__setattr__(self, "edge_prob", _check_edge_prob(self.edge_prob))
 
     def __call__(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        n = _check_n(n)
-        iu, ju = np.triu_indices(n, k=1)
-        u = rng.random(iu.size)
-        adj = np.zeros((n, n), dtype=bool)
-        present = u < self.edge_prob
-        adj[iu[present], ju[present]] = True
-        adj |= adj.T
-        return metropolis_weights(adj)
+        return self.batch(n, 1, rng)[0]
 
     def batch(self, n: int, count: int, rng: np.random.Generator) -> np.ndarray:
         # One draw for all rounds: a Generator's uniforms come one double at a time, so
-        # random(count * m) is the concatenation of count calls of random(m). The weights are
-        # those of metropolis_weights, row sums taken along the same contiguous axis.
+        # random(count * m) is the concatenation of count calls of random(m).
         n, count = _check_n(n), _check_count(count)
         iu, ju = np.triu_indices(n, k=1)
         u = rng.random(count * iu.size).reshape(count, iu.size)
         adj = np.zeros((count, n, n), dtype=bool)
         adj[:, iu, ju] = u < self.edge_prob
         adj |= adj.transpose(0, 2, 1)
-        deg = adj.sum(axis=2)
-        pair_max = np.maximum(deg[:, :, None], deg[:, None, :])
-        xi = np.where(adj, 1.0 / (1.0 + pair_max), 0.0)
-        diag = np.arange(n)
-        xi[:, diag, diag] = 1.0 - xi.sum(axis=2)
-        return xi
+        return _metropolis(adj)
 
 
 @dataclass(frozen=True)
@@ -303,8 +297,7 @@ def check_doubly_stochastic(xi: np.ndarray, tol: float = 1e-12) -> None:
     a = np.asarray(xi)
     if a.ndim != 2 or a.shape[0] != a.shape[1] or a.shape[0] < 1:
         raise WeightError(f"weight matrix must be non-empty and square, got shape {a.shape}")
-    if a.dtype == bool or not np.issubdtype(a.dtype, np.number) or np.iscomplexobj(a):
-        raise WeightError(f"weight matrix must be real-valued, got dtype {a.dtype}")
+    _check_real(a)
     if not np.all(np.isfinite(a)):
         bad = np.argwhere(~np.isfinite(a))[0]
         raise WeightError(f"weight matrix has a non-finite entry at {tuple(int(x) for x in bad)}")
@@ -341,8 +334,7 @@ def check_doubly_stochastic_batch(xis: np.ndarray, tol: float = 1e-12) -> None:
     a = np.asarray(xis)
     if a.ndim != 3 or a.shape[1] != a.shape[2] or a.shape[0] < 1 or a.shape[1] < 1:
         raise WeightError(f"a batch of weight matrices must be (count, n, n), got {a.shape}")
-    if a.dtype == bool or not np.issubdtype(a.dtype, np.number) or np.iscomplexobj(a):
-        raise WeightError(f"weight matrix must be real-valued, got dtype {a.dtype}")
+    _check_real(a)
     with np.errstate(invalid="ignore"):
         ok = (np.isfinite(a).all() and (a >= 0).all()
               and (np.abs(a.sum(axis=2) - 1.0) <= tol).all()
@@ -354,6 +346,12 @@ def check_doubly_stochastic_batch(xis: np.ndarray, tol: float = 1e-12) -> None:
                 check_doubly_stochastic(xi, tol)
             except WeightError as exc:
                 raise WeightError(f"matrix {k} of the batch: {exc}") from None
+        raise WeightError("a batch of weight matrices failed its check")  # not reached
+
+
+def _check_real(a: np.ndarray) -> None:
+    if a.dtype == bool or not np.issubdtype(a.dtype, np.number) or np.iscomplexobj(a):
+        raise WeightError(f"weight matrix must be real-valued, got dtype {a.dtype}")
 
 
 def neighbours(xi: np.ndarray, i: int) -> list[int]:
