@@ -68,6 +68,12 @@ class Watcher:
         pump_until(self.t, seen, timeout, f"{what} of agent {agent}")
         return next(ts for ts, e in self.events if e.what == what and e.agent == agent)
 
+    def signal_until_leave(self, pid: int, agent: int, sig, timeout: float) -> float:
+        """Send ``sig`` to the agent's process; seconds until its leave event arrived."""
+        sent_at = time.monotonic()
+        os.kill(pid, sig)
+        return self.until_event("leave", agent, timeout=timeout) - sent_at
+
     def close(self):
         self.t.close()
 
@@ -97,11 +103,8 @@ def test_sigkill_of_an_agent_mid_run(tmp_path):
     w = Watcher(run)
     try:
         w.until_round(800)
-        pid = run.pid_of_agent(2)
-        killed_at = time.monotonic()
-        os.kill(pid, signal.SIGKILL)
-        left_at = w.until_event("leave", 2, timeout=10.0)
-        assert left_at - killed_at < 2.0, f"dropped after {left_at - killed_at:.2f} s"
+        delay = w.signal_until_leave(run.pid_of_agent(2), 2, signal.SIGKILL, timeout=10.0)
+        assert delay < 2.0, f"dropped after {delay:.2f} s"
     finally:
         w.close()
     assert run.wait() == 0
@@ -289,11 +292,9 @@ def test_a_frozen_agent_is_dropped_after_its_lease(tmp_path):
     pid = run.pid_of_agent(1)
     try:
         w.until_round(500)
-        frozen_at = time.monotonic()
-        os.kill(pid, signal.SIGSTOP)
-        left_at = w.until_event("leave", 1, timeout=20.0)
+        delay = w.signal_until_leave(pid, 1, signal.SIGSTOP, timeout=20.0)
         # the lease (2 s) plus the time its expiry takes to spread
-        assert left_at - frozen_at < 5.0, f"dropped after {left_at - frozen_at:.2f} s"
+        assert delay < 5.0, f"dropped after {delay:.2f} s"
     finally:
         w.close()
         os.kill(pid, signal.SIGKILL)  # never resumed: it is out of the market for good
