@@ -43,14 +43,6 @@ def _int(value, name):
     return value
 
 
-
-
-
-
-
-
-
-
 def _ints(value, name):
     if not isinstance(value, (list, tuple)) or len(value) > MAX_LIST:
         raise MessageError(f"field {name!r} must be a list of at most {MAX_LIST} integers")

@@ -25,7 +25,6 @@ POLL = 0.05  # seconds the loop waits for a message before giving the role the c
 LINGER = 30.0  # seconds a finished agent waits for the run's Stop before it exits anyway
 
 
-
 def _install_signals(flag: dict) -> None:
     def on_signal(signum, _frame):
         flag["stop"] = signal.Signals(signum).name
