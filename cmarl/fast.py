@@ -38,7 +38,7 @@ from agent.role import step_sizes
 from environment.batched import BatchedCournot
 
 from .config import Config, check_lambda_max
-from .recorder import _fmt, critic_disagreement
+from .recorder import _fmt, critic_disagreement, multiplier_spread
 from .runner import (ROLE_AGENT, ROLE_ENV, ROLE_TOPOLOGY, build_game, finish_run, lp_bound,
                      max_agents, role_rng)
 
@@ -245,12 +245,10 @@ class MetricsWriter:
         for i, n in enumerate(self.ids):
             for k in range(self.K):
                 cells[n * self.K + k] = repr(values[i][k])
-        spread = max(max(v[k] for v in values) - min(v[k] for v in values)
-                     for k in range(self.K))  # recorder.multiplier_spread
         J = G = None
         if tables is not None:
             J, G = self.evaluate(tables, tuple(self.ids))
-        row = [str(r), str(len(self.ids)), *cells, _fmt(lams.mean()), repr(float(spread)),
+        row = [str(r), str(len(self.ids)), *cells, _fmt(lams.mean()), _fmt(multiplier_spread(lams)),
                _fmt(critic_disagreement(state.critic)), _fmt(J)]
         row += [_fmt(None if G is None else G[k]) for k in range(self.K)]
         self.fh.write(",".join(row) + "\n")

@@ -22,6 +22,7 @@ from .messages import Document, Event, Report, Tick
 from .role import Role
 from .transport import Transport
 
+
 def critic_disagreement(critics: np.ndarray) -> float:
     """sqrt(mean_n ||w_n - w_bar||^2): how far the critics are from consensus."""
     critics = np.asarray(critics, dtype=float)
