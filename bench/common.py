@@ -19,3 +19,13 @@ def router(endpoint: str | None = None):
         yield endpoint
     finally:
         stop_process(proc)
+
+
+def peer_listen(endpoint: str) -> list[str]:
+    """Where a peer of the router at ``endpoint`` listens: the same kind of link."""
+    import os
+    import tempfile
+
+    if endpoint.startswith("unixsock-stream/"):
+        return [f"unixsock-stream/{tempfile.gettempdir()}/cmarl-bench-{os.getpid()}.sock"]
+    return ["tcp/127.0.0.1:0"]

@@ -11,10 +11,11 @@ import multiprocessing as mp
 import time
 
 
-def _session(endpoint, lease_ms):
+def _session(endpoint, lease_ms=2000):
+    from bench.common import peer_listen
     from cmarl.zenoh_transport import make_config, open_session
 
-    return open_session(make_config("peer", [endpoint], ["tcp/127.0.0.1:0"], lease_ms))
+    return open_session(make_config("peer", [endpoint], peer_listen(endpoint), lease_ms))
 
 
 def ponger(endpoint, run, lease_ms):

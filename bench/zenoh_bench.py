@@ -1,5 +1,7 @@
-"""Speed of the multi-process runtime against the loopback run and the raw Zenoh round trip,
-measured in one script on one machine at one time:
+"""Speed of the multi-process runtime against the loopback run, the raw Zenoh round trip and
+the bare lockstep prototype (bench/lockstep.py: cmarl's message pattern without cmarl's
+runtime, with and without its learning code), measured in one script on one machine at one
+time:
 
     python3 -m bench.zenoh_bench [--agents 5] [--steps 4000]
 """
@@ -29,6 +31,15 @@ def main(argv=None) -> int:
     rtt = raw_round_trip()
     print(f"raw Zenoh round trip (2 processes, peers via a router): {rtt:,.0f}/s = "
           f"{1e6 / rtt:.0f} us")
+    from bench.common import router
+    from bench.lockstep import measure as lockstep
+
+    with router() as endpoint:
+        for learn, what in ((False, "no work"), (True, "cmarl's learning code, no runtime")):
+            p = lockstep(endpoint, args.agents, args.steps, learn=learn)
+            print(f"bare lockstep prototype, {args.agents} agents, {what}: "
+                  f"{p['rounds_per_s']:,.0f} rounds/s; CPU a round: environment "
+                  f"{p['env_us']:.0f} us, one agent {p['agent_us']:.0f} us")
     cfg = load_config(args.preset, None, {"agents": args.agents, "steps": args.steps,
                                           "transport": "loopback"})
     with tempfile.TemporaryDirectory() as out:

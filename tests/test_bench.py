@@ -29,3 +29,25 @@ def test_cpu_times_grow_with_work():
     b = cpu_times()
     assert all(b[k] >= a[k] for k in a)
     assert 0.0 <= share(a, b, "steal") <= 1.0
+
+
+@pytest.mark.parametrize("learn", [False, True], ids=["no-work", "learning-code"])
+def test_lockstep_prototype_runs_its_rounds(router, learn):
+    """The floor benchmark runs every step of its lockstep to the end, in both modes, and
+    leaves no process behind."""
+    import multiprocessing as mp
+
+    from bench.lockstep import measure
+
+    m = measure(router, agents=3, steps=150, learn=learn)
+    assert m["rounds_per_s"] > 0 and m["env_us"] > 0 and m["agent_us"] > 0
+    assert m["env_switches"] >= 0 and m["agent_switches"] >= 0
+    assert not mp.active_children()
+
+
+def test_lockstep_prototype_refuses_impossible_settings(router):
+    from bench.lockstep import measure
+
+    for kw in ({"agents": 1}, {"steps": 0}, {"degree": 3, "agents": 3}, {"degree": 0}):
+        with pytest.raises(ValueError):
+            measure(router, **kw)
