@@ -46,13 +46,19 @@ def _int(value, name):
 def _ints(value, name):
     if not isinstance(value, (list, tuple)) or len(value) > MAX_LIST:
         raise MessageError(f"field {name!r} must be a list of at most {MAX_LIST} integers")
-    return tuple(_int(v, name) for v in value)
+    for v in value:
+        if type(v) is not int or not 0 <= v < MAX_INT:
+            _int(v, name)  # raises the error that names the fault
+    return tuple(value)
+
+
+_F8 = np.dtype("<f8")
 
 
 def _vector(value, name):
-    if not isinstance(value, bytes) or len(value) % 8 or len(value) > MAX_BYTES:
+    if type(value) is not bytes or len(value) % 8 or len(value) > MAX_BYTES:
         raise MessageError(f"field {name!r} must be float64 bytes")
-    arr = np.frombuffer(value, dtype="<f8")
+    arr = np.frombuffer(value, dtype=_F8)
     if not np.isfinite(arr).all():
         raise MessageError(f"field {name!r} holds a NaN or an infinity")
     return arr
