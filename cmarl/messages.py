@@ -53,13 +53,14 @@ def _ints(value, name):
 
 
 _F8 = np.dtype("<f8")
+_isfinite, _count_nonzero = np.isfinite, np.count_nonzero
 
 
 def _vector(value, name):
     if type(value) is not bytes or len(value) % 8 or len(value) > MAX_BYTES:
         raise MessageError(f"field {name!r} must be float64 bytes")
     arr = np.frombuffer(value, dtype=_F8)
-    if not np.isfinite(arr).all():
+    if _count_nonzero(_isfinite(arr)) != arr.size:
         raise MessageError(f"field {name!r} holds a NaN or an infinity")
     return arr
 
@@ -339,28 +340,29 @@ def encode(msg: Message) -> bytes:
 
 def decode(payload: bytes, expected: type[Message] | tuple[type[Message], ...] | None = None):
     """Bytes -> validated message. Raises MessageError on anything else, never another error."""
-    if not isinstance(payload, (bytes, bytearray, memoryview)):
-        raise MessageError("payload is not bytes")
+    if type(payload) is not bytes:
+        if not isinstance(payload, (bytes, bytearray, memoryview)):
+            raise MessageError("payload is not bytes")
+        payload = bytes(payload)
     if len(payload) > MAX_BYTES:
         raise MessageError("payload too large")
     try:
-        body = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, use_list=True,
+        body = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True,
                                max_bin_len=MAX_BYTES, max_str_len=MAX_DOCUMENT,
                                max_array_len=MAX_LIST, max_map_len=64, max_ext_len=0)
     except Exception as exc:  # msgpack raises several types on garbage; all mean the same here
         raise MessageError(f"not msgpack: {type(exc).__name__}") from None
-    if not isinstance(body, list) or len(body) < 2:
+    if type(body) is not list or len(body) < 2:
         raise MessageError("not a cmarl message")
     version, kind = body[0], body[1]
     if type(version) is not int or version != VERSION:
         raise MessageError(f"unsupported message version {version!r} (this build speaks {VERSION})")
-    cls = _REGISTRY.get(kind) if isinstance(kind, str) else None
+    cls = _REGISTRY.get(kind) if type(kind) is str else None
     if cls is None:
         raise MessageError(f"unknown message kind {kind!r}")
-    if expected is not None:
-        allowed = expected if isinstance(expected, tuple) else (expected,)
-        if cls not in allowed:
-            raise MessageError(f"unexpected message kind {kind!r}")
+    if expected is not None and cls is not expected and (
+            type(expected) is not tuple or cls not in expected):
+        raise MessageError(f"unexpected message kind {kind!r}")
     values = body[2:]
     if len(values) != len(cls.SCHEMA):
         raise MessageError(f"{kind}: expected {len(cls.SCHEMA)} fields, got {len(values)}")
@@ -369,54 +371,71 @@ def decode(payload: bytes, expected: type[Message] | tuple[type[Message], ...] |
     except MessageError as exc:
         raise MessageError(f"{kind}: {exc}") from None
     msg = cls(*args)
-    _check_consistency(msg)
+    check = _CONSISTENCY.get(cls)
+    if check is not None:
+        check(msg)
     return msg
 
 
-def _check_consistency(msg: Message) -> None:
-    """Cross-field checks that hold for every receiver."""
-    if isinstance(msg, Observation):
-        if (msg.members is None) != (msg.actions is None):
-            raise MessageError("observation: members and actions go together")
-        if msg.members is not None:
-            if len(msg.members) != len(msg.actions) or not msg.members:
-                raise MessageError("observation: members and actions differ in length")
-            if list(msg.members) != sorted(set(msg.members)):
-                raise MessageError("observation: members must be ascending and distinct")
-            if msg.agent not in msg.members:
-                raise MessageError("observation: the joint action does not include its recipient")
-        if (msg.cost is None) != (msg.constraint_costs is None):
-            raise MessageError("observation: cost and constraint costs go together")
-        if msg.cost is not None and (msg.state is None or msg.members is None):
-            raise MessageError("observation: costs come with a state and a joint action")
-        if msg.members is not None and msg.state is not None and msg.cost is None:
-            raise MessageError("observation: a step with a state must carry its costs")
-        if msg.members is None and msg.state is None:
-            raise MessageError("observation: neither a joint action nor a state")
-    elif isinstance(msg, Weights):
-        if len(msg.ids) != len(msg.weights) or not msg.ids:
-            raise MessageError("weights: ids and weights differ in length")
-        for ids, w in zip(msg.ids, msg.weights):
-            if len(ids) != len(w) or list(ids) != sorted(set(ids)) or msg.agent not in ids:
-                raise MessageError("weights: a row must list distinct ascending ids incl. its agent")
-            if np.any(w < 0) or abs(float(w.sum()) - 1.0) > 1e-9:
-                raise MessageError("weights: a row must be nonnegative and sum to 1")
-    elif isinstance(msg, Tick):
+# -- cross-field checks that hold for every receiver, one function per kind that has any ---------
+
+
+def _check_observation(msg: Observation) -> None:
+    if (msg.members is None) != (msg.actions is None):
+        raise MessageError("observation: members and actions go together")
+    if msg.members is not None:
+        if len(msg.members) != len(msg.actions) or not msg.members:
+            raise MessageError("observation: members and actions differ in length")
         if list(msg.members) != sorted(set(msg.members)):
-            raise MessageError("tick: members must be ascending and distinct")
-    elif isinstance(msg, Report):
-        if msg.policy is not None:
-            if msg.policy.size != msg.n_states * msg.n_actions or msg.policy.size == 0:
-                raise MessageError("report: policy size does not match its shape")
-            table = msg.policy.reshape(msg.n_states, msg.n_actions)
-            if np.any(table < 0) or np.any(np.abs(table.sum(axis=1) - 1.0) > 1e-6):
-                raise MessageError("report: policy rows must be distributions")
-    elif isinstance(msg, Gossip):
-        if msg.sender == msg.recipient:
-            raise MessageError("gossip: sender and recipient are the same agent")
-    elif isinstance(msg, Event):
-        if msg.what not in ("join", "leave"):
-            raise MessageError("event: what must be 'join' or 'leave'")
+            raise MessageError("observation: members must be ascending and distinct")
+        if msg.agent not in msg.members:
+            raise MessageError("observation: the joint action does not include its recipient")
+    if (msg.cost is None) != (msg.constraint_costs is None):
+        raise MessageError("observation: cost and constraint costs go together")
+    if msg.cost is not None and (msg.state is None or msg.members is None):
+        raise MessageError("observation: costs come with a state and a joint action")
+    if msg.members is not None and msg.state is not None and msg.cost is None:
+        raise MessageError("observation: a step with a state must carry its costs")
+    if msg.members is None and msg.state is None:
+        raise MessageError("observation: neither a joint action nor a state")
+
+
+def _check_weights(msg: Weights) -> None:
+    if len(msg.ids) != len(msg.weights) or not msg.ids:
+        raise MessageError("weights: ids and weights differ in length")
+    for ids, w in zip(msg.ids, msg.weights):
+        if len(ids) != len(w) or list(ids) != sorted(set(ids)) or msg.agent not in ids:
+            raise MessageError("weights: a row must list distinct ascending ids incl. its agent")
+        if np.any(w < 0) or abs(float(w.sum()) - 1.0) > 1e-9:
+            raise MessageError("weights: a row must be nonnegative and sum to 1")
+
+
+def _check_tick(msg: Tick) -> None:
+    if list(msg.members) != sorted(set(msg.members)):
+        raise MessageError("tick: members must be ascending and distinct")
+
+
+def _check_report(msg: Report) -> None:
+    if msg.policy is not None:
+        if msg.policy.size != msg.n_states * msg.n_actions or msg.policy.size == 0:
+            raise MessageError("report: policy size does not match its shape")
+        table = msg.policy.reshape(msg.n_states, msg.n_actions)
+        if np.any(table < 0) or np.any(np.abs(table.sum(axis=1) - 1.0) > 1e-6):
+            raise MessageError("report: policy rows must be distributions")
+
+
+def _check_gossip(msg: Gossip) -> None:
+    if msg.sender == msg.recipient:
+        raise MessageError("gossip: sender and recipient are the same agent")
+
+
+def _check_event(msg: Event) -> None:
+    if msg.what not in ("join", "leave"):
+        raise MessageError("event: what must be 'join' or 'leave'")
+
+
+_CONSISTENCY = {Observation: _check_observation, Weights: _check_weights, Tick: _check_tick,
+                Report: _check_report, Gossip: _check_gossip, Event: _check_event}
 
 
 ALL_MESSAGES = tuple(_REGISTRY.values())

@@ -63,15 +63,20 @@ def serve(role, transport: ZenohTransport, flag: dict, watch_parent: bool = True
 
         prof = cProfile.Profile(time.thread_time)  # CPU of this thread, not wall time
         prof.enable()
+    watch_parent = watch_parent and parent != 1
+    next_parent_check = 0.0
     try:
         while not done():
             transport.pump(POLL)
-            role.poll(time.monotonic())
+            now = time.monotonic()
+            role.poll(now)
             health.beat()
             if flag.get("stop"):
                 return flag["stop"]
-            if watch_parent and parent != 1 and os.getppid() != parent:
-                return "parent exited"
+            if watch_parent and now >= next_parent_check:  # a syscall: a few times a second
+                if os.getppid() != parent:
+                    return "parent exited"
+                next_parent_check = now + POLL
         return "finished"
     finally:
         if profile:

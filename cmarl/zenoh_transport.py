@@ -266,7 +266,7 @@ class ZenohTransport(Transport):
         """Run pending work on this thread: queued callbacks, then the inbox channel (blocking
         until a sample or a wake-up arrives; without an inbox, up to ``timeout`` on the queue).
         Returns how many handlers ran."""
-        n = self._drain_queue()
+        n = self._drain_queue() if not self.queue.empty() else 0
         if self._hot is None:
             if n:
                 return n
@@ -284,7 +284,7 @@ class ZenohTransport(Transport):
             if sample is None:
                 break
             n += self._dispatch(sample)
-        return n + self._drain_queue()
+        return n + self._drain_queue() if not self.queue.empty() else n
 
     def _dispatch(self, sample) -> int:
         key = str(sample.key_expr)
