@@ -164,9 +164,16 @@ def agent(endpoint, run, n, agents, degree, dim, before_us=0.0, after_us=0.0, le
     _await_matching([act, *gossip.values()])
     gone_key = f"{run}/agent/{n}/env-gone"
     gone = s.declare_publisher(gone_key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
-    # the environment's token goes when it ends or dies: then stop, rather than wait forever
-    env_watch = s.liveliness().declare_subscriber(
-        f"{run}/alive/env", lambda sample: sample.kind == zenoh.SampleKind.DELETE and gone.put(b""))
+
+    def on_env(sample):
+        # the environment's token goes when it ends or dies: then stop, rather than wait forever
+        if sample.kind == zenoh.SampleKind.DELETE:
+            try:
+                gone.put(b"")
+            except zenoh.ZError:  # we are closing already
+                pass
+
+    env_watch = s.liveliness().declare_subscriber(f"{run}/alive/env", on_env)
     token = s.liveliness().declare_token(f"{run}/alive/agent/{n}")
     inboxes: dict[int, list] = {}  # round -> the neighbours' vectors received so far
     waiting = []  # observations held until the gossip of the current round is complete
@@ -246,7 +253,10 @@ def measure(endpoint: str, agents: int = 5, steps: int = 5000, degree: int = 2,
                 if sample.kind == zenoh.SampleKind.PUT:
                     up.add(str(sample.key_expr))
                 elif up:  # an agent that was up is gone: the lockstep would wait forever
-                    lost.put(str(sample.key_expr).encode())
+                    try:
+                        lost.put(str(sample.key_expr).encode())
+                    except zenoh.ZError:  # we are closing already
+                        pass
                 change.notify_all()
 
         watch = s.liveliness().declare_subscriber(f"{run}/alive/agent/*", on_agent, history=True)
