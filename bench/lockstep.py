@@ -1,13 +1,16 @@
-"""A bare lockstep prototype over Zenoh: cmarl's message pattern with no learning at all.
+"""A bare lockstep prototype over Zenoh: cmarl's message pattern without cmarl's runtime.
 
-One environment process and N agent processes, peers of one router, exactly the message flow of
-a cmarl round (SPEC 6) with msgpack payloads and no work in them: each step the environment puts
-one observation on each agent's key; an agent answers with its action at once, then gossips a
-vector to each of its neighbours on per-recipient keys (a ring: two neighbours) and waits for
-theirs; the environment waits for every action and steps on. It measures the floor that the
-per-message cost of Zenoh and Python sets on this machine, beside the real run:
+One environment process and N agent processes, peers of one router, the message flow of a cmarl
+round (SPEC 6) with msgpack payloads and no validation, membership or metrics: each step the
+environment puts one observation on each agent's key; an agent answers with its action, then
+gossips two vectors to each of its neighbours on per-recipient keys (the nearest on a ring) and
+waits for theirs; the environment waits for every action and steps on. The agents do no work,
+a fixed busy CPU time (``--work-before``/``--work-after``), or cmarl's own learning code on the
+seed's game (``--learn``: features, steps 1-10 before the action, step 11 after the gossip). It
+measures the floor that the per-message cost of Zenoh and Python sets on this machine, beside
+the real run:
 
-    python3 -m bench.lockstep [--agents 5] [--steps 5000] [--neighbours 2]
+    python3 -m bench.lockstep [--agents 5] [--steps 5000] [--neighbours 2] [--learn]
 """
 
 from __future__ import annotations
@@ -53,10 +56,21 @@ def _switches() -> int:
     return total
 
 
+def _offsets(agents: int, degree: int) -> list[int]:
+    """The ``degree`` nearest ring offsets +1, -1, +2, -2, ... that are distinct mod ``agents``:
+    every agent sends to n + d and receives from n - d, ``degree`` messages each way."""
+    out: list[int] = []
+    d = 1
+    while len(out) < degree:
+        for step in (d, -d):
+            if len(out) < degree and step % agents and step % agents not in out:
+                out.append(step % agents)
+        d += 1
+    return out
+
+
 def _neighbours(n: int, agents: int, degree: int) -> list[int]:
-    half = degree // 2
-    out = {(n + d) % agents for d in range(-half, half + 1) if d} - {n}
-    return sorted(out)
+    return sorted((n + d) % agents for d in _offsets(agents, degree))
 
 
 def _spin(us: float) -> None:
@@ -307,7 +321,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--agents", type=int, default=5)
     ap.add_argument("--steps", type=int, default=5000)
-    ap.add_argument("--neighbours", type=int, default=2)
+    ap.add_argument("--neighbours", type=int, default=2, help="gossip recipients of each agent")
     ap.add_argument("--dim", type=int, default=16)
     ap.add_argument("--work-before", type=float, default=0.0, metavar="US",
                     help="busy CPU microseconds an agent spends before its action")

@@ -51,3 +51,15 @@ def test_lockstep_prototype_refuses_impossible_settings(router):
     for kw in ({"agents": 1}, {"steps": 0}, {"degree": 3, "agents": 3}, {"degree": 0}):
         with pytest.raises(ValueError):
             measure(router, **kw)
+
+
+def test_lockstep_neighbours_send_and_receive_the_same_count():
+    """Each agent waits for as many gossip messages as it receives: out-degree = in-degree."""
+    from bench.lockstep import _neighbours
+
+    for agents in range(2, 9):
+        for degree in range(1, agents):
+            nb = [_neighbours(n, agents, degree) for n in range(agents)]
+            for n in range(agents):
+                assert len(set(nb[n])) == degree and n not in nb[n]
+                assert sum(n in other for other in nb) == degree
