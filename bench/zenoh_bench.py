@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import sys
 import tempfile
 import time
 
@@ -21,10 +22,21 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=4000)
     ap.add_argument("--preset", default="paper")
     args = ap.parse_args(argv)
+    try:
+        return _bench(args)
+    except (RuntimeError, ValueError) as exc:  # a bad setting (ConfigError) or a failed run
+        print(f"zenoh_bench: {exc}", file=sys.stderr)
+        return 1
+
+
+def _bench(args) -> int:
 
     from cmarl.bench_zenoh import measure, raw_round_trip
     from cmarl.config import load_config
     from cmarl.runner import run_loopback
+
+    cfg = load_config(args.preset, None, {"agents": args.agents, "steps": args.steps,
+                                          "transport": "loopback"})  # refuses bad settings first
 
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}, {time.strftime('%Y-%m-%d %H:%M')}")
@@ -36,12 +48,13 @@ def main(argv=None) -> int:
 
     with router() as endpoint:
         for learn, what in ((False, "no work"), (True, "cmarl's learning code, no runtime")):
+            if args.agents < 2:
+                print("bare lockstep prototype: needs at least 2 agents (skipped)")
+                break
             p = lockstep(endpoint, args.agents, args.steps, learn=learn)
             print(f"bare lockstep prototype, {args.agents} agents, {what}: "
                   f"{p['rounds_per_s']:,.0f} rounds/s; CPU a round: environment "
                   f"{p['env_us']:.0f} us, one agent {p['agent_us']:.0f} us")
-    cfg = load_config(args.preset, None, {"agents": args.agents, "steps": args.steps,
-                                          "transport": "loopback"})
     with tempfile.TemporaryDirectory() as out:
         loop = run_loopback(cfg, out, quiet=True)["steps_per_s"]
     print(f"loopback, {args.agents} agents in one process: {loop:,.0f} rounds/s")
