@@ -66,9 +66,21 @@ def _vector(value, name):
 
 
 def _vector_list(value, name):
+    """A list of float64 vectors, checked as one array (a batch of weights rows is dozens)."""
     if not isinstance(value, (list, tuple)) or len(value) > MAX_LIST:
         raise MessageError(f"field {name!r} must be a list of float64 vectors")
-    return tuple(_vector(v, name) for v in value)
+    for v in value:
+        if type(v) is not bytes or len(v) % 8 or len(v) > MAX_BYTES:
+            raise MessageError(f"field {name!r} must be float64 bytes")
+    flat = np.frombuffer(b"".join(value), dtype=_F8)
+    if _count_nonzero(_isfinite(flat)) != flat.size:
+        raise MessageError(f"field {name!r} holds a NaN or an infinity")
+    out, start = [], 0
+    for v in value:
+        end = start + (len(v) >> 3)
+        out.append(flat[start:end])
+        start = end
+    return tuple(out)
 
 
 def _ints_list(value, name):
@@ -403,11 +415,16 @@ def _check_observation(msg: Observation) -> None:
 def _check_weights(msg: Weights) -> None:
     if len(msg.ids) != len(msg.weights) or not msg.ids:
         raise MessageError("weights: ids and weights differ in length")
+    starts, start = [], 0
     for ids, w in zip(msg.ids, msg.weights):
-        if len(ids) != len(w) or list(ids) != sorted(set(ids)) or msg.agent not in ids:
+        if len(ids) != len(w) or msg.agent not in ids or any(
+                b <= a for a, b in zip(ids, ids[1:])):
             raise MessageError("weights: a row must list distinct ascending ids incl. its agent")
-        if np.any(w < 0) or abs(float(w.sum()) - 1.0) > 1e-9:
-            raise MessageError("weights: a row must be nonnegative and sum to 1")
+        starts.append(start)
+        start += len(w)
+    flat = np.concatenate(msg.weights)  # every row is non-empty: it lists its agent
+    if (flat < 0).any() or (np.abs(np.add.reduceat(flat, starts) - 1.0) > 1e-9).any():
+        raise MessageError("weights: a row must be nonnegative and sum to 1")
 
 
 def _check_tick(msg: Tick) -> None:
