@@ -17,9 +17,11 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import queue
 import sys
 import threading
 import time
+import uuid
 
 
 def _session(endpoint, lease_ms=2000):
@@ -193,10 +195,12 @@ def agent(endpoint, run, n, agents, degree, dim, before_us=0.0, after_us=0.0, le
     waiting = []  # observations held until the gossip of the current round is complete
     obs_key = f"{run}/agent/{n}/obs"
     current = None  # the round whose gossip is in progress
-    cpu0, sw0 = time.process_time(), _switches()  # every thread, after the start-up
+    marks = {}  # CPU and switches at step 1, where the environment starts its clock too
 
     def on_obs(o):
         k = o[0]
+        if k == 1:
+            marks["cpu"], marks["switches"] = time.process_time(), _switches()  # every thread
         a = work.act(k)  # the local update comes before the action (SPEC 2)
         act.put(msgpack.packb((k, n, a)))
         payload = msgpack.packb((k, n, *work.vectors))
@@ -228,7 +232,8 @@ def agent(endpoint, run, n, agents, degree, dim, before_us=0.0, after_us=0.0, le
         while complete():
             current = on_obs(waiting.pop(0)) if waiting else None
     if out is not None:
-        out.put((time.process_time() - cpu0, _switches() - sw0))
+        out.put((time.process_time() - marks["cpu"], _switches() - marks["switches"])
+                if marks else None)
     env_watch.undeclare()
     token.undeclare()
     s.close()
@@ -238,23 +243,24 @@ def measure(endpoint: str, agents: int = 5, steps: int = 5000, degree: int = 2,
             dim: int = 16, before_us: float = 0.0, after_us: float = 0.0,
             learn: bool = False, start_timeout: float = 60.0) -> dict:
     """Lockstep steps per second of the bare prototype, and the CPU a round of the environment
-    (this process) and of an agent on average, every thread counted; start-up excluded.
+    (this process) and of an agent on average, every thread counted, from step 1 on.
     Raises RuntimeError when the agents do not start or one of them goes away."""
     if agents < 2 or steps < 1 or not 1 <= degree < agents:
         raise ValueError("need at least 2 agents, 1 step and 1 <= neighbours < agents")
     import msgpack
     import zenoh
 
-    run = f"lockstep{int(time.time() * 1000) % 100000}"
+    run = f"lockstep-{uuid.uuid4().hex[:12]}"
     ctx = mp.get_context("spawn")
-    cpu = ctx.SimpleQueue()
+    cpu = ctx.Queue()
     procs = [ctx.Process(target=agent, args=(endpoint, run, n, agents, degree, dim, before_us,
                                                     after_us, learn, cpu), daemon=True)
              for n in range(agents)]
-    for p in procs:
-        p.start()
-    s = _session(endpoint)
+    s = None
     try:
+        for p in procs:
+            p.start()
+        s = _session(endpoint)
         env_token = s.liveliness().declare_token(f"{run}/alive/env")
         actions = s.declare_subscriber(f"{run}/action/*", zenoh.handlers.FifoChannel(1 << 16))
         lost_key = f"{run}/action/lost"
@@ -282,7 +288,7 @@ def measure(endpoint: str, agents: int = 5, steps: int = 5000, degree: int = 2,
                 raise RuntimeError(f"{len(up)} of {agents} agents started within "
                                    f"{start_timeout} s")
         _await_matching(obs, start_timeout)
-        t0 = None
+        t0, received = None, 0
         for k in range(steps + 1):
             if k == 1:
                 t0, env_cpu0, env_sw0 = time.perf_counter(), time.process_time(), _switches()
@@ -296,25 +302,35 @@ def measure(endpoint: str, agents: int = 5, steps: int = 5000, degree: int = 2,
                     raise RuntimeError(f"agent {who} went away at step {k}")
                 msgpack.unpackb(sample.payload.to_bytes())
                 got += 1
+            received += got
         rate = steps / (time.perf_counter() - t0)
         env_cpu, env_sw = time.process_time() - env_cpu0, _switches() - env_sw0
         for n in range(agents):
             obs[n].put(msgpack.packb((-1,)))
-        got = [cpu.get() for _ in range(agents)]
+        got = []
+        for _ in range(agents):  # an agent that dies now must not leave us waiting
+            try:
+                got.append(cpu.get(timeout=30.0))
+            except queue.Empty:
+                raise RuntimeError("an agent did not report its CPU time within 30 s") from None
+        if None in got:
+            raise RuntimeError("an agent never saw step 1")
         agent_cpu = sum(c for c, _ in got) / agents
         agent_sw = sum(w for _, w in got) / agents
         watch.undeclare()
         env_token.undeclare()
     finally:
-        s.close()  # our token goes: agents still waiting for an observation end
+        if s is not None:
+            s.close()  # our token goes: agents still waiting for an observation end
         for p in procs:
             p.join(timeout=10)
             if p.is_alive():
                 p.kill()
                 p.join()
-    return {"rounds_per_s": rate, "env_us": 1e6 * env_cpu / steps,
-            "agent_us": 1e6 * agent_cpu / steps, "env_switches": env_sw / steps,
-            "agent_switches": agent_sw / steps}
+    return {"rounds_per_s": rate, "actions_received": received,
+            "env_us": 1e6 * env_cpu / steps, "agent_us": 1e6 * agent_cpu / steps,
+            # a thread that ends mid-run takes its count along: never report below zero
+            "env_switches": max(env_sw, 0) / steps, "agent_switches": max(agent_sw, 0) / steps}
 
 
 def main(argv=None) -> int:

@@ -22,9 +22,11 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=4000)
     ap.add_argument("--preset", default="paper")
     args = ap.parse_args(argv)
+    from cmarl.config import ConfigError
+
     try:
         return _bench(args)
-    except (RuntimeError, ValueError) as exc:  # a bad setting (ConfigError) or a failed run
+    except (ConfigError, RuntimeError) as exc:  # a bad setting, or a run that failed
         print(f"zenoh_bench: {exc}", file=sys.stderr)
         return 1
 
@@ -51,7 +53,8 @@ def _bench(args) -> int:
             if args.agents < 2:
                 print("bare lockstep prototype: needs at least 2 agents (skipped)")
                 break
-            p = lockstep(endpoint, args.agents, args.steps, learn=learn)
+            p = lockstep(endpoint, args.agents, args.steps, degree=min(2, args.agents - 1),
+                         learn=learn)
             print(f"bare lockstep prototype, {args.agents} agents, {what}: "
                   f"{p['rounds_per_s']:,.0f} rounds/s; CPU a round: environment "
                   f"{p['env_us']:.0f} us, one agent {p['agent_us']:.0f} us")

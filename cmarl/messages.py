@@ -415,15 +415,14 @@ def _check_observation(msg: Observation) -> None:
 def _check_weights(msg: Weights) -> None:
     if len(msg.ids) != len(msg.weights) or not msg.ids:
         raise MessageError("weights: ids and weights differ in length")
-    starts, start = [], 0
     for ids, w in zip(msg.ids, msg.weights):
         if len(ids) != len(w) or msg.agent not in ids or any(
                 b <= a for a, b in zip(ids, ids[1:])):
             raise MessageError("weights: a row must list distinct ascending ids incl. its agent")
-        starts.append(start)
-        start += len(w)
-    flat = np.concatenate(msg.weights)  # every row is non-empty: it lists its agent
-    if (flat < 0).any() or (np.abs(np.add.reduceat(flat, starts) - 1.0) > 1e-9).any():
+    # every row is non-empty (it lists its agent); each row's sum as a sum of that row alone,
+    # so that a row at the tolerance's edge is judged the same however the batch is cut
+    if (np.concatenate(msg.weights) < 0).any() or any(
+            abs(float(w.sum()) - 1.0) > 1e-9 for w in msg.weights):
         raise MessageError("weights: a row must be nonnegative and sum to 1")
 
 

@@ -73,7 +73,7 @@ def serve(role, transport: ZenohTransport, flag: dict, watch_parent: bool = True
             health.beat()
             if flag.get("stop"):
                 return flag["stop"]
-            if watch_parent and now >= next_parent_check:  # a syscall: a few times a second
+            if watch_parent and now >= next_parent_check:  # a syscall: at most 20 times a second
                 if os.getppid() != parent:
                     return "parent exited"
                 next_parent_check = now + POLL

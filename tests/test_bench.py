@@ -40,8 +40,8 @@ def test_lockstep_prototype_runs_its_rounds(router, learn):
     from bench.lockstep import measure
 
     m = measure(router, agents=3, steps=150, learn=learn)
+    assert m["actions_received"] == 151 * 3  # steps 0..150, every agent's action each step
     assert m["rounds_per_s"] > 0 and m["env_us"] > 0 and m["agent_us"] > 0
-    assert m["env_switches"] >= 0 and m["agent_switches"] >= 0
     assert not mp.active_children()
 
 
