@@ -21,11 +21,16 @@ def router(endpoint: str | None = None):
         stop_process(proc)
 
 
-def peer_listen(endpoint: str) -> list[str]:
-    """Where a peer of the router at ``endpoint`` listens: the same kind of link."""
+def peer_session(endpoint: str, lease_ms: int = 2000):
+    """A Zenoh peer session of the router at ``endpoint``, listening on the same kind of link
+    (a free loopback port, or a socket file of its own when the router is on a Unix socket)."""
     import os
     import tempfile
 
+    from cmarl.zenoh_transport import make_config, open_session
+
     if endpoint.startswith("unixsock-stream/"):
-        return [f"unixsock-stream/{tempfile.gettempdir()}/cmarl-bench-{os.getpid()}.sock"]
-    return ["tcp/127.0.0.1:0"]
+        listen = [f"unixsock-stream/{tempfile.gettempdir()}/cmarl-bench-{os.getpid()}.sock"]
+    else:
+        listen = ["tcp/127.0.0.1:0"]
+    return open_session(make_config("peer", [endpoint], listen, lease_ms))

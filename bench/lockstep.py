@@ -23,12 +23,7 @@ import threading
 import time
 import uuid
 
-
-def _session(endpoint, lease_ms=2000):
-    from bench.common import peer_listen
-    from cmarl.zenoh_transport import make_config, open_session
-
-    return open_session(make_config("peer", [endpoint], peer_listen(endpoint), lease_ms))
+from bench.common import peer_session
 
 
 def _await_matching(publishers, timeout: float = 30.0) -> None:
@@ -108,8 +103,8 @@ class _Learner:
     def __init__(self, n: int, agents: int):
         import numpy as np
 
-        from agent.learner import AgentState, local_update, sample_action, softmax_policy
-        from agent.learner import consensus_update
+        from agent.learner import (AgentState, Transition, consensus_update, local_update,
+                                   sample_action, softmax_policy)
         from agent.role import step_sizes
         from cmarl.config import load_config
         from cmarl.runner import build_game
@@ -117,6 +112,7 @@ class _Learner:
         self.np, self.n = np, n
         self.local_update, self.consensus_update = local_update, consensus_update
         self.sample_action, self.softmax_policy = sample_action, softmax_policy
+        self.Transition = Transition
         cfg = load_config("paper", None, {"agents": agents})
         self.cfg, self.game, self.steps = cfg, build_game(cfg), step_sizes(cfg)
         self.b = np.asarray(self.game.b, dtype=float)
@@ -135,8 +131,6 @@ class _Learner:
         return st.critic.tobytes(), st.multiplier.tobytes()
 
     def act(self, k: int) -> int:
-        from agent.learner import Transition
-
         np, game = self.np, self.game
         s = k % game.n_states
         a = self.sample_action(self.softmax_policy(self.state.theta, self.psi[s]), self.rng)
@@ -144,9 +138,10 @@ class _Learner:
         alts = game.critic_features_alternatives(s, self.members, joint, self.n)
         if self.before is not None:
             s0, joint0, alts0 = self.before
-            x = Transition(cost=1.0, constraint_costs=self.g, phi_now=alts0[joint0[self.n]],
-                           phi_next=alts[a], phi_alternatives=alts0, psi_now=self.psi[s0],
-                           own_action=joint0[self.n])
+            x = self.Transition(cost=1.0, constraint_costs=self.g,
+                                phi_now=alts0[joint0[self.n]], phi_next=alts[a],
+                                phi_alternatives=alts0, psi_now=self.psi[s0],
+                                own_action=joint0[self.n])
             self.local = self.local_update(self.state, x, k, self.steps, self.b, np.inf)
             self.state = self.local.state
         self.before = (s, joint, alts)
@@ -170,7 +165,7 @@ def agent(endpoint, run, n, agents, degree, dim, before_us=0.0, after_us=0.0, le
     import zenoh
 
     work = _Learner(n, agents) if learn else _Spin(before_us, after_us, dim)
-    s = _session(endpoint)
+    s = peer_session(endpoint)
     bc = zenoh.CongestionControl.BLOCK
     inbox = s.declare_subscriber(f"{run}/agent/{n}/**", zenoh.handlers.FifoChannel(1 << 16))
     act = s.declare_publisher(f"{run}/action/{n}", congestion_control=bc, express=True)
@@ -260,7 +255,7 @@ def measure(endpoint: str, agents: int = 5, steps: int = 5000, degree: int = 2,
     try:
         for p in procs:
             p.start()
-        s = _session(endpoint)
+        s = peer_session(endpoint)
         env_token = s.liveliness().declare_token(f"{run}/alive/env")
         actions = s.declare_subscriber(f"{run}/action/*", zenoh.handlers.FifoChannel(1 << 16))
         lost_key = f"{run}/action/lost"

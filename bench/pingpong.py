@@ -10,19 +10,14 @@ import argparse
 import multiprocessing as mp
 import time
 
-
-def _session(endpoint, lease_ms=2000):
-    from bench.common import peer_listen
-    from cmarl.zenoh_transport import make_config, open_session
-
-    return open_session(make_config("peer", [endpoint], peer_listen(endpoint), lease_ms))
+from bench.common import peer_session
 
 
 def ponger(endpoint, run, lease_ms):
     """Echo every ping from the role's own thread (a FIFO channel, as cmarl's roles read)."""
     import zenoh
 
-    s = _session(endpoint, lease_ms)
+    s = peer_session(endpoint, lease_ms)
     pub = s.declare_publisher(f"{run}/pong", congestion_control=zenoh.CongestionControl.BLOCK)
     sub = s.declare_subscriber(f"{run}/ping", zenoh.handlers.FifoChannel(1024))
     token = s.liveliness().declare_token(f"{run}/alive/ponger")  # after the subscription
@@ -43,7 +38,7 @@ def measure(endpoint: str, n: int = 5000, lease_ms: int = 2000) -> float:
     ctx = mp.get_context("spawn")
     p = ctx.Process(target=ponger, args=(endpoint, run, lease_ms), daemon=True)
     p.start()
-    s = _session(endpoint, lease_ms)
+    s = peer_session(endpoint, lease_ms)
     try:
         alive = s.liveliness().declare_subscriber(f"{run}/alive/ponger",
                                                   zenoh.handlers.FifoChannel(16), history=True)

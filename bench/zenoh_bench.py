@@ -32,7 +32,6 @@ def main(argv=None) -> int:
 
 
 def _bench(args) -> int:
-
     from cmarl.bench_zenoh import measure, raw_round_trip
     from cmarl.config import load_config
     from cmarl.runner import run_loopback
@@ -48,16 +47,16 @@ def _bench(args) -> int:
     from bench.common import router
     from bench.lockstep import measure as lockstep
 
-    with router() as endpoint:
-        for learn, what in ((False, "no work"), (True, "cmarl's learning code, no runtime")):
-            if args.agents < 2:
-                print("bare lockstep prototype: needs at least 2 agents (skipped)")
-                break
-            p = lockstep(endpoint, args.agents, args.steps, degree=min(2, args.agents - 1),
-                         learn=learn)
-            print(f"bare lockstep prototype, {args.agents} agents, {what}: "
-                  f"{p['rounds_per_s']:,.0f} rounds/s; CPU a round: environment "
-                  f"{p['env_us']:.0f} us, one agent {p['agent_us']:.0f} us")
+    if args.agents < 2:
+        print("bare lockstep prototype: needs at least 2 agents (skipped)")
+    else:
+        with router() as endpoint:
+            for learn, what in ((False, "no work"), (True, "cmarl's learning code, no runtime")):
+                p = lockstep(endpoint, args.agents, args.steps,
+                             degree=min(2, args.agents - 1), learn=learn)
+                print(f"bare lockstep prototype, {args.agents} agents, {what}: "
+                      f"{p['rounds_per_s']:,.0f} rounds/s; CPU a round: environment "
+                      f"{p['env_us']:.0f} us, one agent {p['agent_us']:.0f} us")
     with tempfile.TemporaryDirectory() as out:
         loop = run_loopback(cfg, out, quiet=True)["steps_per_s"]
     print(f"loopback, {args.agents} agents in one process: {loop:,.0f} rounds/s")

@@ -56,13 +56,21 @@ _F8 = np.dtype("<f8")
 _isfinite, _count_nonzero = np.isfinite, np.count_nonzero
 
 
-def _vector(value, name):
+def _check_f8_bytes(value, name) -> None:
     if type(value) is not bytes or len(value) % 8 or len(value) > MAX_BYTES:
         raise MessageError(f"field {name!r} must be float64 bytes")
-    arr = np.frombuffer(value, dtype=_F8)
+
+
+def _finite_array(buf: bytes, name) -> np.ndarray:
+    arr = np.frombuffer(buf, dtype=_F8)
     if _count_nonzero(_isfinite(arr)) != arr.size:
         raise MessageError(f"field {name!r} holds a NaN or an infinity")
     return arr
+
+
+def _vector(value, name):
+    _check_f8_bytes(value, name)
+    return _finite_array(value, name)
 
 
 def _vector_list(value, name):
@@ -70,11 +78,8 @@ def _vector_list(value, name):
     if not isinstance(value, (list, tuple)) or len(value) > MAX_LIST:
         raise MessageError(f"field {name!r} must be a list of float64 vectors")
     for v in value:
-        if type(v) is not bytes or len(v) % 8 or len(v) > MAX_BYTES:
-            raise MessageError(f"field {name!r} must be float64 bytes")
-    flat = np.frombuffer(b"".join(value), dtype=_F8)
-    if _count_nonzero(_isfinite(flat)) != flat.size:
-        raise MessageError(f"field {name!r} holds a NaN or an infinity")
+        _check_f8_bytes(v, name)
+    flat = _finite_array(b"".join(value), name)
     out, start = [], 0
     for v in value:
         end = start + (len(v) >> 3)
