@@ -33,8 +33,9 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.optimize import linprog
-from scipy.stats import binom
+
+# scipy (the LP and the binomial pmf of exact evaluation) is imported where it is used: agents
+# and the environment server never need it, and importing it takes most of a role's start-up.
 
 __all__ = ["Cournot", "SEED_M"]
 
@@ -384,7 +385,7 @@ class Cournot:
         m_mean = float(np.mean([self.m_of(int(i)) for i in ids]))
         gbar = (m_mean * x)[:, :, None]
         p = np.clip(0.1 + 0.8 * (1.0 - q / n), 0.0, 1.0)
-        p_next = binom.pmf(np.arange(N_STATES)[None, :], N_LEVELS, p[:, None])
+        p_next = _binom_pmf(N_LEVELS, p)
         return q_int, cbar, gbar, p_next
 
     def _check_ids(self, agent_ids, n: int | None) -> tuple[int, ...]:
@@ -454,6 +455,8 @@ class Cournot:
         """
         a_eq = np.vstack([flow_out - flow_next, np.ones((1, cost.size))])
         b_eq = np.concatenate([np.zeros(N_STATES), [1.0]])
+        from scipy.optimize import linprog
+
         res = linprog(
             cost,
             A_ub=gcost,
@@ -504,7 +507,7 @@ class Cournot:
         m = np.array([self.m_of(i) for i in ids])
         gcost = (x[:, :, None] * m[None, None, :]).mean(axis=2).reshape(1, -1)
         p = np.clip(0.1 + 0.8 * (1.0 - q / n), 0.0, 1.0)
-        p_next = binom.pmf(np.arange(N_STATES)[None, :], N_LEVELS, p[:, None])  # (A, S)
+        p_next = _binom_pmf(N_LEVELS, p)  # (A, S)
         n_a = joint.shape[0]
         flow_out = np.kron(np.eye(N_STATES), np.ones((1, n_a)))
         flow_next = np.tile(p_next.T, (1, N_STATES))
@@ -517,6 +520,13 @@ def _num_like(b) -> bool:
     except (TypeError, ValueError):
         return False
     return True
+
+
+def _binom_pmf(n: int, p: np.ndarray) -> np.ndarray:
+    """P(Binomial(n, p_i) = s) for s = 0..n: rows i of an (len(p), n + 1) array."""
+    from scipy.stats import binom
+
+    return binom.pmf(np.arange(n + 1)[None, :], n, p[:, None])
 
 
 def _stationary(chain: np.ndarray) -> np.ndarray:
