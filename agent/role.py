@@ -67,7 +67,7 @@ class AgentRole(Role):
     def __init__(self, agent_id: int, cfg: Config, game, transport: Transport, keys: Keys,
                  rng: np.random.Generator, state: AgentState | None = None,
                  first_gossip_round: int = 0, log=None, clock=time.monotonic,
-                 checkpoint=None, max_agents: int = 1 << 16):
+                 checkpoint=None, max_agents: int = 1 << 16, env_timeout: float | None = None):
         super().__init__(transport, keys, log)
         self.name = f"agent {agent_id}"
         self.id = agent_id
@@ -98,6 +98,12 @@ class AgentRole(Role):
         self.committed = (self.state, first_gossip_round)
         self.max_agents = max_agents
         self._alts_cache = None
+        # A missing environment must not leave us waiting forever: with ``env_timeout`` set
+        # (process runs), give up when its token has not been seen for env_timeout seconds
+        # before our first observation, or has been gone for a round deadline mid-run.
+        self.env_timeout = env_timeout
+        self.env_up = False
+        self.env_since = clock()  # since when the environment's token has not been up
 
     # -- wiring -----------------------------------------------------------------------------------
 
@@ -109,6 +115,13 @@ class AgentRole(Role):
             t.watch_liveliness(self.keys.alive_agents, self.on_liveliness),
             t.declare_token(self.keys.alive_agent(self.id)),
         ]
+        if self.env_timeout is not None:
+            self._handles.append(t.watch_liveliness(self.keys.alive_role("env"), self.on_env))
+            self.env_since = self.clock()
+
+    def on_env(self, key: str, alive: bool) -> None:
+        self.env_up = alive
+        self.env_since = None if alive else self.clock()
 
     def on_message(self, key: str, payload: bytes) -> None:
         if self.finished:
@@ -149,6 +162,11 @@ class AgentRole(Role):
     def on_observation(self, obs: Observation) -> None:
         if obs.agent != self.id:
             return self.drop("observation for another agent")
+        if obs.round > self.cfg.steps + 1:
+            return self.drop("observation beyond the run's last step", f"step {obs.round}")
+        if obs.first and self.last_action is not None and obs.round <= self.last_action[0]:
+            # a (re)start of our pipeline comes after the last step we played, never before
+            return self.drop("first observation of a step already played", f"step {obs.round}")
         if obs.state is not None and not 0 <= obs.state < self.game.n_states:
             return self.drop("observation state out of range")
         if obs.constraint_costs is not None and obs.constraint_costs.shape != self.b.shape:
@@ -342,7 +360,16 @@ class AgentRole(Role):
 
     def poll(self, now: float) -> None:
         """A live neighbour that does not gossip within the round deadline is left out of
-        this round, like a departed one; the run must not stall on a hung peer."""
+        this round, like a departed one; the run must not stall on a hung peer. Nor on a
+        missing environment (``env_timeout``)."""
+        if self.env_timeout is not None and not self.finished and self.env_since is not None:
+            started = self.round is not None
+            limit = self.cfg.round_deadline if started else self.env_timeout
+            if now - self.env_since > limit:
+                return self.fail(
+                    f"the environment of run {self.keys.run_id!r} has been gone for "
+                    f"{limit:g} s since round {self.round}; giving up" if started else
+                    f"no environment of run {self.keys.run_id!r} within {limit:g} s; giving up")
         m = self.mixing
         if m is None or m.row is None or not m.expected:
             return

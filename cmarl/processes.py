@@ -252,7 +252,8 @@ def agent_main(args) -> int:
         checkpoint = save_checkpoint if args.checkpoint_dir else None
 
         role = build_agent(cfg, game, t, keys, n, state=state, rng=rng,
-                           first_gossip_round=reply.round, checkpoint=checkpoint)
+                           first_gossip_round=reply.round, checkpoint=checkpoint,
+                           env_timeout=args.connect_timeout)
         if wanted is None:
             role.log(f"joined with id {n}; in the consensus weights from round {reply.round}")
         linger = {}
@@ -260,15 +261,19 @@ def agent_main(args) -> int:
         def done() -> bool:
             # Finished learning, stay live until the run's Stop: if our token went before the
             # recorder had our last report, it would write the last row without us.
-            if role.stopped or not role.finished:
-                return role.stopped
+            if role.failed or role.stopped or not role.finished:
+                return role.stopped or role.failed is not None
             return time.monotonic() > linger.setdefault("until", time.monotonic() + LINGER)
 
         why = serve(role, t, flag, watch_parent=not args.detached, until=done)
+        why = "failed" if role.failed else why
         if why != "finished" and checkpoint is not None:
             checkpoint(role)
         role.log(f"exits: {why} after {role.rounds_done} rounds; dropped "
                  f"{dict(role.dropped) or 'nothing'}")
+        if role.failed:
+            print(f"cmarl agent: {role.failed}", file=sys.stderr)
+            return 1
     except (TransportError, ckpt.CheckpointError) as exc:
         print(f"cmarl agent: {exc}", file=sys.stderr)
         return 1

@@ -18,7 +18,7 @@ import os
 import numpy as np
 
 from .keys import Keys
-from .messages import Document, Event, Report, Tick
+from .messages import TICK_SLACK, Document, Event, Report, Tick
 from .role import Role
 from .transport import Transport
 
@@ -33,6 +33,11 @@ def multiplier_spread(multipliers: np.ndarray) -> float:
     """max_n lambda_n - min_n lambda_n, the largest over constraints."""
     multipliers = np.asarray(multipliers, dtype=float)
     return float(np.max(multipliers.max(axis=0) - multipliers.min(axis=0)))
+
+
+MAX_EVENTS = 100_000  # joins and leaves a run keeps (summary.json); further ones are counted
+MAX_REASON = 200  # characters of an event's reason kept
+STATUS_EVENTS = 100  # the last events a status document carries
 
 
 def _fmt(x) -> str:
@@ -107,9 +112,16 @@ class Recorder(Role):
 
     def on_event(self, key: str, payload: bytes) -> None:
         msg = self.decode(payload, Event)
-        if msg is not None:
-            self.events.append({"round": msg.round, "agent": msg.agent, "event": msg.what,
-                                "reason": msg.reason})
+        if msg is None:
+            return
+        if msg.agent >= self.max_agents:
+            return self.drop("event of an id beyond max_agents")
+        if msg.round > self.steps + 1 or msg.round > self.tick_round + TICK_SLACK:
+            return self.drop("event of a step the environment is not at", f"step {msg.round}")
+        if len(self.events) >= MAX_EVENTS:
+            return self.drop(f"event beyond the {MAX_EVENTS} a run keeps")
+        self.events.append({"round": msg.round, "agent": msg.agent, "event": msg.what,
+                            "reason": msg.reason[:MAX_REASON]})
 
     def on_tick(self, key: str, payload: bytes) -> None:
         msg = self.decode(payload, Tick)
@@ -117,6 +129,10 @@ class Recorder(Role):
             return
         if msg.round < self.tick_round:
             return self.drop("tick of a past step")
+        if msg.round > self.steps + 1 or msg.round > self.tick_round + TICK_SLACK:
+            return self.drop("tick too far ahead of the last one", f"step {msg.round}")
+        if msg.members and msg.members[-1] >= self.max_agents:
+            return self.drop("tick lists an id beyond max_agents")
         self.tick_round = msg.round
         self.market = set(msg.members)
         for n in self.market:
@@ -141,7 +157,8 @@ class Recorder(Role):
             "J": self.last_eval[1] if self.last_eval else None,
             "G": self.last_eval[2] if self.last_eval else None,
             "eval_round": self.last_eval[0] if self.last_eval else None,
-            "events": self.events,
+            "events": self.events[-STATUS_EVENTS:],
+            "events_total": len(self.events),
         }
 
     def on_status(self, request: bytes) -> bytes:

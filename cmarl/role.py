@@ -24,6 +24,7 @@ class Role:
         self.dropped: Counter = Counter()  # reason -> messages refused
         self.finished = False
         self.stopped = False  # a Stop message arrived (finished may also mean: work done)
+        self.failed: str | None = None  # why the role gave up (its process exits non-zero)
         self._log = log if log is not None else _stderr_log
         self._handles: list = []  # what start() declared on the transport, closed by close()
 
@@ -44,6 +45,12 @@ class Role:
         except MessageError as exc:
             self.drop("invalid message", str(exc))
             return None
+
+    def fail(self, reason: str) -> None:
+        """Give up for good: the role's loop ends and its process exits with an error."""
+        self.log(reason)
+        self.failed = reason
+        self.finished = True
 
     def poll(self, now: float) -> None:
         """Deadlines; the default role has none."""

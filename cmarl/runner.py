@@ -45,13 +45,14 @@ def lp_bound(cfg: Config, game=None):
 
 
 def build_agent(cfg: Config, game, transport, keys: Keys, agent_id: int, state=None,
-                rng=None, first_gossip_round: int = 0, log=None, checkpoint=None):
+                rng=None, first_gossip_round: int = 0, log=None, checkpoint=None,
+                env_timeout: float | None = None):
     from agent.role import AgentRole
 
     rng = rng if rng is not None else role_rng(cfg.seed, ROLE_AGENT, agent_id)
     return AgentRole(agent_id, cfg, game, transport, keys, rng, state=state,
                      first_gossip_round=first_gossip_round, log=log, checkpoint=checkpoint,
-                     max_agents=max_agents(cfg))
+                     max_agents=max_agents(cfg), env_timeout=env_timeout)
 
 
 def build_env(cfg: Config, game, transport, keys: Keys, log=None):

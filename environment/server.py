@@ -14,11 +14,9 @@ import numpy as np
 
 from cmarl.config import Config
 from cmarl.keys import Keys
-from cmarl.messages import Action, Event, Observation, Tick
+from cmarl.messages import TICK_EVERY, Action, Event, Observation, Tick
 from cmarl.role import Role
 from cmarl.transport import Transport
-
-TICK_EVERY = 8  # steps between Tick messages (the topology keeps its weights ahead of these)
 
 
 class EnvironmentServer(Role):

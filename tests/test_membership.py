@@ -176,3 +176,51 @@ def test_a_joiner_keeps_the_rows_sent_before_its_first_observation():
     far = Weights(5, 3808 + 10 * cfg.weights_ahead, ((4, 5),), (np.array([0.5, 0.5]),))
     agent.on_weights(far)
     assert agent.dropped["weights too far ahead"] == 1
+
+
+def test_an_agent_gives_up_when_the_environment_is_missing_or_gone():
+    """With env_timeout set (process runs): no environment within it before the first
+    observation, or gone for a round deadline mid-run, ends the agent with a reason."""
+    from cmarl.keys import Keys
+    from cmarl.messages import Observation
+    from cmarl.runner import build_agent, build_game
+    from cmarl.transport import LoopbackBus, LoopbackTransport
+
+    cfg = load_config("paper", None, {"transport": "loopback", "round_deadline": 5.0})
+    game = build_game(cfg)
+    bus = LoopbackBus()
+    now = [0.0]
+
+    def agent():
+        a = build_agent(cfg, game, LoopbackTransport(bus), Keys("u"), 0, env_timeout=30.0)
+        a.clock = lambda: now[0]
+        a.start()
+        bus.run()
+        return a
+
+    lonely = agent()
+    now[0] = 29.0
+    lonely.poll(now[0])
+    assert not lonely.finished, "still within env_timeout"
+    now[0] = 31.0
+    lonely.poll(now[0])
+    assert lonely.finished and "no environment of run 'u' within 30 s" in lonely.failed
+
+    now[0] = 0.0
+    env = LoopbackTransport(bus)
+    token = env.declare_token(Keys("u").alive_role("env"))
+    a = agent()
+    env.put(Keys("u").obs(0), Observation(0, 0, None, None, 3, None, None).encode())
+    bus.run()
+    assert a.round == 0 and a.env_up
+    now[0] = 1000.0
+    a.poll(now[0])
+    assert not a.finished, "an environment that is up is never given up on"
+    token.close()
+    bus.run()
+    now[0] = 1004.0
+    a.poll(now[0])
+    assert not a.finished, "within the round deadline"
+    now[0] = 1006.0
+    a.poll(now[0])
+    assert a.finished and "has been gone for 5 s since round 0" in a.failed

@@ -20,7 +20,7 @@ from cmarl.keys import Keys
 from cmarl.messages import (Action, Event, Gossip, MessageError, Observation, Report, Tick,
                             Weights, decode)
 from cmarl.runner import run_loopback
-from zhelpers import REPO, Launched, pump_until, zenoh_transport
+from zhelpers import REPO, Launched, free_endpoint, pump_until, zenoh_transport
 
 pytestmark = pytest.mark.zenoh
 
@@ -210,6 +210,14 @@ def _hostile_burst(t, keys: Keys, r: int, rng) -> int:
         "old_action": Action(1, 0, 3).encode(),
         "action_bad_value": Action(r, 0, 99).encode(),
         "old_tick": Tick(1, (0,)).encode(),
+        # well-formed but implausible: far past the run's last step, or than ticks can skip
+        "far_tick": Tick(2**53 - 1, ()).encode(),
+        "skipping_tick": Tick(r + 100, (0, 1, 2, 3, 4)).encode(),
+        "ghost_tick": Tick(r + 1, (0, 1, 2, 3, 4, 1000)).encode(),
+        "far_first_obs": Observation(2**53 - 2, 0, None, None, 0, None, None).encode(),
+        "replayed_first_obs": Observation(1, 0, None, None, 0, None, None).encode(),
+        "event_stranger": Event(r, 1000, "join", "x" * 4000).encode(),
+        "far_event": Event(2**53 - 1, 0, "leave", "forged").encode(),
         "report_stranger": Report(r, 9, np.zeros(1), np.zeros(20), None, 10, 10).encode(),
     }
     nan_gossip = msgpack.packb([1, "gossip", r + 1, 1, 0, np.zeros(20).tobytes(), nan.tobytes()])
@@ -217,14 +225,16 @@ def _hostile_burst(t, keys: Keys, r: int, rng) -> int:
     junk = [rng.bytes(int(n)) for n in rng.integers(0, 300, 20)] + [b"", wrong_version, nan_gossip,
                                                                      msgpack.packb({"a": 1})]
     targets = {
-        keys.obs(0): [good["obs"], good["gossip"]],
+        keys.obs(0): [good["obs"], good["gossip"], good["far_first_obs"],
+                      good["replayed_first_obs"]],
         keys.gossip(0, 1): [good["old_gossip"], good["shape_gossip"], nan_gossip],
         keys.gossip(0, 7): [good["gossip"]],
         keys.weights(0): [good["weights_other"]],
         keys.action(0): [good["old_action"], good["action_bad_value"]],
-        keys.tick: [good["old_tick"]],
+        keys.tick: [good["old_tick"], good["far_tick"], good["skipping_tick"],
+                    good["ghost_tick"]],
         keys.report(9): [good["report_stranger"]],
-        keys.event: [],
+        keys.event: [good["event_stranger"], good["far_event"]],
         keys.stop: [],
     }
     sent = 0
@@ -336,3 +346,41 @@ def test_a_role_that_cannot_start_fails_the_run_cleanly(tmp_path):
     for pid in pids:  # every child ended and reaped
         assert not os.path.exists(f"/proc/{pid}") or \
             str(out).encode() not in open(f"/proc/{pid}/cmdline", "rb").read()
+
+
+def test_an_agent_without_an_environment_gives_up_with_an_error(tmp_path):
+    """A missing peer is an error with an exit code, not a silent wait: router and topology
+    service up, no environment."""
+    from cmarl.launcher import start_router, stop_process
+
+    cfg = tmp_path / "config.toml"
+    cfg.write_text(load_config("paper", None, {}).as_toml())
+    endpoint = free_endpoint()
+    keys = Keys("noenv")
+    router = start_router(endpoint)
+    procs = []
+    t = None
+    try:
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "cmarl.cli", "topology", "--connect", endpoint, "--run",
+             keys.run_id, "--config", str(cfg)], cwd=REPO, stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL))
+        t = zenoh_transport(endpoint)
+        up = set()
+        t.watch_liveliness(keys.alive_role("topology"), lambda key, alive: up.add(alive))
+        pump_until(t, lambda: True in up, 60.0, "the topology service's token")
+        agent = subprocess.Popen(
+            [sys.executable, "-m", "cmarl.cli", "agent", "--connect", endpoint, "--run",
+             keys.run_id, "--config", str(cfg), "--connect-timeout", "3"], cwd=REPO,
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        procs.append(agent)
+        _, err = agent.communicate(timeout=90)
+        assert agent.returncode == 1, err
+        assert "no environment of run 'noenv' within 3 s; giving up" in err
+        assert "Traceback" not in err
+    finally:
+        if t is not None:
+            t.close()
+        for p in procs:
+            stop_process(p)
+        stop_process(router)
