@@ -18,6 +18,7 @@ mixing stays doubly stochastic among those who take part.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -307,6 +308,12 @@ class AgentRole(Role):
             else:
                 own += xi  # absent neighbour: its weight folds into ours (SPEC 6)
         critic, lam = m.local.state.critic, m.local.state.multiplier
+        if not math.isfinite(float(critic.sum()) + float(lam.sum())
+                             + float(m.local.state.theta.sum())):
+            # gossip of it would be refused by every neighbour: say why, rather than stall
+            return self.fail(f"the learning diverged at round {m.round}: the critic, the "
+                             f"multiplier or the policy parameters are no longer finite "
+                             f"(step sizes alpha0, beta0 or gamma0 too large?)")
         for j in keep_ids:
             self.transport.put(self.keys.gossip(j, self.id),
                                Gossip(m.round, self.id, j, critic, lam).encode())

@@ -22,6 +22,25 @@ class UsageError(Exception):
     pass
 
 
+def _number_in(lo, hi, kind=float, low_open: bool = False):
+    """An argparse type: a finite number of ``kind`` in [lo, hi] ((lo, hi] if low_open)."""
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {'an integer' if kind is int else 'a number'}"
+                                             f", got {text!r}") from None
+        import math
+
+        if not math.isfinite(value) or not (lo < value if low_open else lo <= value) \
+                or value > hi:
+            raise argparse.ArgumentTypeError(
+                f"must lie in {'(' if low_open else '['}{lo}, {hi}], got {text}")
+        return value
+
+    return parse
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line and exit 2, like every other usage error here
         raise UsageError(f"{self.prog}: {message}")
@@ -82,7 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("router", help="a Zenoh router: the rendezvous point of a run")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="tcp endpoint to listen on (default tcp/127.0.0.1:7447; repeatable)")
-    p.add_argument("--lease-ms", type=int, default=2000, help="transport lease (ms)")
+    p.add_argument("--lease-ms", type=_number_in(100, 600_000, int), default=2000,
+                   help="transport lease (ms, 100-600000)")
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh config file (TLS, ACL, ...)")
 
     for name, text in (("env", "the environment server"), ("topology", "the topology service"),
@@ -98,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "agent":
             p.add_argument("--config", metavar="FILE",
                            help="the run's config (default: ask the running topology service)")
-            p.add_argument("--id", type=int, metavar="N",
+            p.add_argument("--id", type=_number_in(0, 2**31 - 1, int), metavar="N",
                            help="agent id (default: a free id from the topology service)")
             p.add_argument("--checkpoint-dir", metavar="DIR",
                            help="write checkpoints here and resume from one if it exists")
@@ -119,7 +139,8 @@ def _zenoh_args(p) -> None:
                         "(default tcp/127.0.0.1:0; env CMARL_LISTEN)")
     p.add_argument("--zenoh-config", metavar="FILE", default=os.environ.get("CMARL_ZENOH_CONFIG"),
                    help="Zenoh config file for anything else (TLS, access control, endpoints)")
-    p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
+    p.add_argument("--connect-timeout", type=_number_in(0, 86_400, low_open=True), default=30.0,
+                   metavar="S",
                    help="seconds to keep trying to reach the router and the run")
 
 
@@ -152,15 +173,22 @@ def cmd_config(args) -> int:
     return 0
 
 
+def _lp_bound(cfg, game):
+    """The LP bound, or a config error that says what to change."""
+    from .runner import lp_bound
+
+    try:
+        return lp_bound(cfg, game)
+    except RuntimeError as exc:
+        raise ConfigError(f"this game has no LP bound: {exc}") from None
+
+
 def cmd_bound(args) -> int:
     from .runner import build_game
 
     cfg = _load(args)
     game = build_game(cfg)
-    try:
-        j_star, lam = game.lp_bound()
-    except RuntimeError as exc:
-        raise ConfigError(f"no policy satisfies the constraint ({exc}); raise b or lower m") from None
+    j_star, lam = _lp_bound(cfg, game)
     print(f"agents            {cfg.agents}")
     print(f"J* (LP bound)     {j_star:.10g}")
     print("lambda* (dual)    " + ", ".join(f"{x:.10g}" for x in lam))
@@ -188,10 +216,7 @@ def cmd_run(args) -> int:
     cfg = _load(args)
     out = args.out or runner.default_out_dir()
     game = runner.build_game(cfg)
-    try:
-        j_star, lam_star = runner.lp_bound(cfg, game)
-    except RuntimeError as exc:
-        raise ConfigError(f"no policy satisfies the constraint ({exc}); raise b or lower m") from None
+    j_star, lam_star = _lp_bound(cfg, game)
     from .config import check_lambda_max
 
     check_lambda_max(cfg, lam_star)

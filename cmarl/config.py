@@ -12,6 +12,8 @@ import tomllib
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
+from .messages import MAX_LIST
+
 GENERATORS = ("erdos_renyi", "ring", "complete", "pairwise")
 FEATURES = ("paper", "structured")
 TRANSPORTS = ("loopback", "zenoh")
@@ -219,10 +221,13 @@ def validate(cfg: Config) -> Config:
     need(cfg.transport in TRANSPORTS, f"transport must be one of {', '.join(TRANSPORTS)}")
     need(cfg.game in GAMES, f"game must be one of {', '.join(GAMES)}, got {cfg.game!r}")
     need(cfg.features in FEATURES, f"features must be one of {', '.join(FEATURES)}")
-    need(cfg.feature_seed >= 0, "feature_seed must be nonnegative")
-    need(all(math.isfinite(x) for x in cfg.m), "m must hold finite numbers")
+    need(0 <= cfg.feature_seed < 2**64, f"feature_seed must lie in [0, 2**64), got {cfg.feature_seed}")
+    # the game's costs multiply these: beyond 1e100 they overflow before any learning starts
+    need(all(math.isfinite(x) and abs(x) <= 1e100 for x in cfg.m),
+         "m must hold finite numbers of magnitude at most 1e100")
     for name in ("m_default", "b", "h", "noise"):
-        need(math.isfinite(getattr(cfg, name)), f"{name} must be finite")
+        need(math.isfinite(getattr(cfg, name)) and abs(getattr(cfg, name)) <= 1e100,
+             f"{name} must be a finite number of magnitude at most 1e100")
     need(cfg.noise >= 0, f"noise must be >= 0, got {cfg.noise}")
     for s in ("alpha", "beta", "gamma"):
         scale, exp, t0 = getattr(cfg, s + "0"), getattr(cfg, s + "_exp"), getattr(cfg, s + "_t0")
@@ -255,6 +260,11 @@ def validate(cfg: Config) -> Config:
     need(0 < cfg.edge_prob <= 1, f"edge_prob must lie in (0, 1], got {cfg.edge_prob}")
     # the environment ticks every 8 steps and an agent needs the row of round k-3 at step k
     need(cfg.weights_ahead >= 16, f"weights_ahead must be at least 16, got {cfg.weights_ahead}")
+    # a batch (weights_ahead / 2 rows of up to max_agents ids) must fit in one Weights message
+    top = MAX_LIST // max_agents(cfg) * 2
+    need(cfg.weights_ahead <= min(4096, top),
+         f"weights_ahead must be at most {min(4096, top)} for {cfg.agents} agents, "
+         f"got {cfg.weights_ahead}")
     need(
         math.isfinite(cfg.round_deadline) and cfg.round_deadline > 0,
         f"round_deadline must be a positive number of seconds, got {cfg.round_deadline}",
@@ -263,6 +273,11 @@ def validate(cfg: Config) -> Config:
          f"lease_ms must lie in [100, 600000] milliseconds, got {cfg.lease_ms}")
     need(cfg.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {cfg.checkpoint_every}")
     return cfg
+
+
+def max_agents(cfg: Config) -> int:
+    """The ids a run can hand out (its initial agents and room for joiners)."""
+    return max(2 * cfg.agents, cfg.agents + 4)
 
 
 def check_lambda_max(cfg: Config, lambda_star) -> None:

@@ -26,12 +26,12 @@ from __future__ import annotations
 
 import re
 
-_RUN_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+_RUN_ID = re.compile(r"[A-Za-z0-9_.-]{1,64}", re.ASCII)
 _ID = re.compile(r"0|[1-9][0-9]{0,8}", re.ASCII)
 
 
 def check_run_id(run_id: str) -> str:
-    if not _RUN_ID.match(run_id):
+    if not _RUN_ID.fullmatch(run_id):
         raise ValueError(
             f"run id {run_id!r} must be 1-64 characters of letters, digits, '.', '_' or '-'"
         )

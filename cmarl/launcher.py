@@ -26,6 +26,17 @@ from .zenoh_transport import ZenohTransport, make_config
 STOP_GRACE = 10.0  # seconds children get to exit after Stop before SIGTERM, then SIGKILL
 
 
+def _last_line(path: str) -> str:
+    """The last non-empty line of a log file (what a failed role said last)."""
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(max(0, os.fstat(fh.fileno()).st_size - 4096))
+            lines = fh.read().decode(errors="replace").strip().splitlines()
+    except OSError:
+        return f"(no log at {path})"
+    return lines[-1] if lines else "(empty log)"
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -186,6 +197,16 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
             # before the game starts every agent is needed (the environment waits for all of
             # them); after, agents may come and go, but the core roles may not
             watched = core if ready else children.procs
+            mine = children.role("agent")
+            if ready and mine and all(p["proc"].poll() is not None and p["proc"].returncode > 0
+                                      for p in mine):
+                # every agent ended by an error of its own (a kill would be a signal): no
+                # joiner is coming to save the run, so say why now instead of stalling
+                p = mine[0]
+                name = f"agent-{p['agent']}"
+                why = _last_line(os.path.join(out_dir, "logs", f"{name}.log"))
+                raise RuntimeError(f"every agent process failed; {name} exited with code "
+                                   f"{p['proc'].returncode}: {why}")
             dead = [p for p in watched if p["proc"].poll() is not None]
             if dead:
                 p = dead[0]

@@ -25,9 +25,16 @@ POLL = 0.05  # seconds the loop waits for a message before giving the role the c
 LINGER = 30.0  # seconds a finished agent waits for the run's Stop before it exits anyway
 
 
+_SIGNALLED: dict = {}  # the process's stop flag: the retry loops of start-up give up on it too
+
+
+def _stopped() -> bool:
+    return bool(_SIGNALLED.get("stop"))
+
+
 def _install_signals(flag: dict) -> None:
     def on_signal(signum, _frame):
-        flag["stop"] = signal.Signals(signum).name
+        flag["stop"] = _SIGNALLED["stop"] = signal.Signals(signum).name
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
@@ -94,7 +101,7 @@ def session_for(args, mode: str | None = None, lease_ms: int = 2000, listen=None
         listen = []  # a client reaches everyone through the router
     listen = listen if listen is not None else (args.listen or ["tcp/127.0.0.1:0"])
     conf = make_config(mode, [args.connect], listen, lease_ms, args.zenoh_config)
-    return ZenohTransport.open(conf, retry_for=args.connect_timeout)
+    return ZenohTransport.open(conf, retry_for=args.connect_timeout, stopped=_stopped)
 
 
 def _ask(transport: ZenohTransport, key: str, request: bytes, expected, timeout: float, what: str):
@@ -103,10 +110,12 @@ def _ask(transport: ZenohTransport, key: str, request: bytes, expected, timeout:
     deadline = time.monotonic() + timeout
     while True:
         try:
-            return decode(transport.query(key, request, timeout=2.0), expected)
+            return decode(transport.query(key, request, timeout=min(2.0, timeout)), expected)
         except (TransportError, MessageError) as exc:
             if time.monotonic() >= deadline:
                 raise TransportError(f"{what} ({exc})") from None
+            if _stopped():
+                raise KeyboardInterrupt from None
 
 
 def fetch_config(transport: ZenohTransport, keys: Keys, timeout: float) -> Config:
@@ -222,9 +231,9 @@ def agent_main(args) -> int:
         game = build_game(cfg)
         wanted = args.id
         if wanted is None and args.id_file and os.path.exists(args.id_file):
-            with open(args.id_file) as fh:  # a restarted container asks for its id again
-                text = fh.read().strip()
-            if not text.isdigit():
+            with open(args.id_file, "rb") as fh:  # a restarted container asks for its id again
+                text = fh.read(64).decode("ascii", errors="replace").strip()
+            if not (text.isascii() and text.isdigit() and len(text) <= 9):
                 print(f"cmarl agent: {args.id_file} must hold an agent id, got {text[:20]!r}",
                       file=sys.stderr)
                 return 2
@@ -341,10 +350,15 @@ def status_main(args) -> int:
             print(f"cmarl status: no recorder of run {args.run!r} answers: {exc}",
                   file=sys.stderr)
             return 1
-        status = json.loads(doc.body)
     finally:
         t.close()
-    print(format_status(status))
+    try:
+        text = format_status(json.loads(doc.body))
+    except (ValueError, TypeError, KeyError, AttributeError) as exc:
+        print(f"cmarl status: the status of run {args.run!r} is not a status document "
+              f"({type(exc).__name__}: {exc})", file=sys.stderr)
+        return 1
+    print(text)
     return 0
 
 
@@ -358,6 +372,10 @@ def format_status(s: dict) -> str:
     if s.get("J") is not None:
         lines.append(f"  exact J = {s['J']:.6g} at round {s['eval_round']}, G = "
                      + ", ".join(f"{g:.6g}" for g in s["G"]))
-    for e in s.get("events", [])[-10:]:
+    events = s.get("events", [])[-10:]
+    for e in events:
         lines.append(f"  event: round {e['round']}: agent {e['agent']} {e['event']} ({e['reason']})")
+    total = s.get("events_total", len(events))
+    if total > len(events):
+        lines.append(f"  ({total} events in all; the run's summary.json will list them)")
     return "\n".join(lines)

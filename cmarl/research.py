@@ -29,6 +29,19 @@ ENGINES = ("fast", "loopback")
 # -- argument helpers -----------------------------------------------------------------------------
 
 
+MAX_SEEDS = 10_000  # seeds one sweep may name
+
+
+def writable_dir(path: str, what: str) -> None:
+    """Refuse, before any work, a directory argument that names a file or cannot be made."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise ConfigError(f"{what} {path} is not a directory") from None
+    except OSError as exc:
+        raise ConfigError(f"cannot make {what} {path}: {exc.strerror}") from None
+
+
 def parse_seeds(text: str) -> list[int]:
     """``0-4`` or ``0,3,7`` or a mix (``0-2,9``) -> ascending distinct seeds."""
     seeds: set[int] = set()
@@ -39,11 +52,17 @@ def parse_seeds(text: str) -> list[int]:
                 lo, hi = (int(x) for x in part.split("-", 1))
                 if hi < lo:
                     raise ValueError
+                if hi - lo >= MAX_SEEDS:
+                    raise ConfigError(f"--seeds names more than {MAX_SEEDS} seeds: {part!r}")
                 seeds.update(range(lo, hi + 1))
             elif part:
                 seeds.add(int(part))
+    except ConfigError:
+        raise
     except ValueError:
         raise ConfigError(f"--seeds takes a list like 0-4 or 0,3,7, got {text!r}") from None
+    if len(seeds) > MAX_SEEDS:
+        raise ConfigError(f"--seeds names more than {MAX_SEEDS} seeds")
     if not seeds or min(seeds) < 0:
         raise ConfigError(f"--seeds must name seeds >= 0, got {text!r}")
     return sorted(seeds)
@@ -109,8 +128,8 @@ def plan_sweep(preset, config_path, overrides: dict, seeds, steps, grid, modes, 
                     try:
                         lp_cache[game_key] = lp_bound(cfg)
                     except RuntimeError as exc:
-                        raise ConfigError(f"{point_name(point)}: no policy satisfies the "
-                                          f"constraint ({exc})") from None
+                        raise ConfigError(f"{point_name(point)}: this game has no LP bound: "
+                                          f"{exc}") from None
                 check_lambda_max(cfg, lp_cache[game_key][1])
                 runs.append({"point": point, "name": point_name(point), "seed": seed,
                              "mode": mode, "cfg": cfg, "engine": engine})
@@ -397,6 +416,7 @@ def cmd_sweep(args) -> int:
         raise ConfigError("--workers must be at least 1")
     runs = plan_sweep(args.preset, args.config, overrides, seeds, args.steps, grid, modes,
                       args.engine)
+    writable_dir(args.out, "--out")
     if not args.quiet:
         print(f"cmarl sweep: {len(runs)} runs ({len(runs) // len(seeds)} points x {len(seeds)} "
               f"seeds), {args.engine} engine, {args.workers} workers -> {args.out}")
@@ -620,13 +640,20 @@ def cmd_bench(args) -> int:
     for name in ("steps", "loopback_steps", "zenoh_steps"):
         if getattr(args, name) < 1:
             raise ConfigError(f"--{name.replace('_', '-')} must be at least 1")
+    if args.json:  # before the bench's minutes of work, not after
+        writable_dir(os.path.dirname(os.path.abspath(args.json)), "the folder of --json")
+        if os.path.isdir(args.json):
+            raise ConfigError(f"--json {args.json} is a directory")
+    if args.out_dir:
+        writable_dir(args.out_dir, "--out-dir")
     with tempfile.TemporaryDirectory(prefix="cmarl-bench-") as tmp:
         result = run_bench(sizes, args.steps, args.loopback_steps, args.preset,
                            args.out_dir or tmp, zenoh=not args.no_zenoh,
                            zenoh_steps=args.zenoh_steps, zenoh_sizes=zenoh_sizes)
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(result, fh, indent=2, default=float)
+        from .results import atomic_write
+
+        atomic_write(args.json, (json.dumps(result, indent=2, default=float) + "\n").encode())
         print(f"wrote {args.json}")
     return 0
 

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from .config import Config, check_lambda_max
+from .config import Config, check_lambda_max, max_agents
 from .keys import Keys
 from .recorder import Recorder
 from .results import atomic_write, write_json, write_npy
@@ -24,10 +24,6 @@ ROLE_ENV, ROLE_TOPOLOGY, ROLE_AGENT = 1, 2, 3
 
 def role_rng(seed: int, role: int, agent: int = 0) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(role, agent))))
-
-
-def max_agents(cfg: Config) -> int:
-    return max(2 * cfg.agents, cfg.agents + 4)
 
 
 def build_game(cfg: Config):
@@ -168,8 +164,11 @@ class LoopbackRun:
         for r in self.roles():
             r.close()
         if not self.recorder.complete:
+            failed = [r for r in self.roles() if r.failed]
+            why = f" ({failed[0].name}: {failed[0].failed}" if failed else ""
+            why += f"; and {len(failed) - 1} more)" if len(failed) > 1 else ")" if failed else ""
             raise RuntimeError(f"the loopback run stopped at round {self.recorder.last_row} of "
-                               f"{self.cfg.steps}")
+                               f"{self.cfg.steps}{why}")
         dropped = sum(sum(r.dropped.values()) for r in self.roles())
         return finish_run(self.cfg, self.out_dir, self.game, self.lp, self.recorder, self.wall,
                           transport="loopback", live=self.recorder.final["ids"],

@@ -70,9 +70,10 @@ def make_config(mode: str = "peer", connect: list[str] | None = None,
     return conf
 
 
-def open_session(conf: zenoh.Config, retry_for: float = 30.0) -> zenoh.Session:
+def open_session(conf: zenoh.Config, retry_for: float = 30.0, stopped=None) -> zenoh.Session:
     """Open a session, retrying while the router is not up yet (connect with retry, no sleeps
-    in the callers). Raises TransportError after ``retry_for`` seconds."""
+    in the callers). Raises TransportError after ``retry_for`` seconds, and KeyboardInterrupt
+    between attempts once ``stopped()`` holds (a signal arrived)."""
     deadline = time.monotonic() + retry_for
     delay = 0.05
     while True:
@@ -81,6 +82,8 @@ def open_session(conf: zenoh.Config, retry_for: float = 30.0) -> zenoh.Session:
         except Exception as exc:  # zenoh.ZError: cannot connect yet
             if time.monotonic() >= deadline:
                 raise TransportError(f"cannot open a Zenoh session: {exc}") from None
+            if stopped is not None and stopped():
+                raise KeyboardInterrupt from None
             time.sleep(delay)  # a back-off between connection attempts, not a synchronisation
             delay = min(delay * 2, 1.0)
 
@@ -143,8 +146,8 @@ class ZenohTransport(Transport):
 
     @classmethod
     def open(cls, conf: zenoh.Config, retry_for: float = 30.0, inbox: str | None = None,
-             ) -> "ZenohTransport":
-        return cls(open_session(conf, retry_for), inbox=inbox)
+             stopped=None) -> "ZenohTransport":
+        return cls(open_session(conf, retry_for, stopped), inbox=inbox)
 
     def _tick(self, every: float) -> None:
         while not self._ticker_stop.wait(every):

@@ -457,18 +457,23 @@ class Cournot:
         b_eq = np.concatenate([np.zeros(N_STATES), [1.0]])
         from scipy.optimize import linprog
 
-        res = linprog(
-            cost,
-            A_ub=gcost,
-            b_ub=self.b,
-            A_eq=a_eq,
-            b_eq=b_eq,
-            bounds=(0, None),
-            method="highs",
-        )
+        if not (np.isfinite(cost).all() and np.isfinite(gcost).all()):
+            raise RuntimeError("the game's costs overflow (m, h or b too large to be numbers)")
+        try:
+            res = linprog(
+                cost,
+                A_ub=gcost,
+                b_ub=self.b,
+                A_eq=a_eq,
+                b_eq=b_eq,
+                bounds=(0, None),
+                method="highs",
+            )
+        except ValueError as exc:  # scipy's own check of the LP's data
+            raise RuntimeError(f"the LP of this game cannot be set up: {exc}") from None
         if res.status == 2:
             raise RuntimeError(
-                f"LP infeasible: no policy meets the constraint G <= b = {self.b.tolist()} "
+                f"the LP is infeasible: no policy meets the constraint G <= b = {self.b.tolist()} "
                 "(raise b or lower m)"
             )
         if res.status != 0:

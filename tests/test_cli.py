@@ -47,12 +47,41 @@ def assert_usage_error(proc, *needles):
     (["run", "--set", "nosuchkey=3"], ["nosuchkey"]),
     (["run", "--set", "steps"], ["key=value"]),
     (["run", "--eval-every", "15", "--set", "log_every=10"], ["eval_every"]),
+    (["run", "--set", "weights_ahead=30000"], ["weights_ahead must be at most 4096"]),
+    (["run", "--set", "feature_seed=18446744073709551616"], ["feature_seed"]),
+    (["run", "--set", "m=[1e308,1e308]"], ["m must hold finite numbers"]),
+    (["run", "--set", "h=1e308"], ["h must be a finite number"]),
+    (["bound", "--set", "b=0.01"], ["no LP bound", "raise b"]),
+    (["agent", "--connect-timeout", "nan"], ["--connect-timeout", "nan"]),
+    (["status", "--connect-timeout", "-1"], ["--connect-timeout"]),
+    (["agent", "--id", "-3"], ["--id"]),
+    (["agent", "--id", "18446744073709551616"], ["--id"]),
+    (["router", "--lease-ms", "-1"], ["--lease-ms"]),
+    (["status", "--run", "abc\n", "--connect", "tcp/127.0.0.1:1"], ["run id"]),
+    (["sweep", "--seeds", "0-999999999999", "--out", "sw"], ["more than 10000 seeds"]),
+    (["bench", "--json", "/etc/passwd/x", "--no-zenoh"], ["--json", "not a directory"]),
     ([], []),
 ])
 def test_bad_usage_exits_2_with_one_line(tmp_path, args, needles):
     assert_usage_error(cmarl(*args, cwd=tmp_path), *needles)
     if "lambda_max=1" not in args:  # (see test_refused_lambda_max_leaves_no_run_directory)
         assert not (tmp_path / "runs").exists()  # nothing was started
+
+
+def test_a_sweep_into_a_file_is_refused_before_any_run(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    assert_usage_error(cmarl("sweep", "--seeds", "0", "--steps", "10", "--out", "afile",
+                             cwd=tmp_path), "--out", "not a directory")
+
+
+def test_a_diverging_run_ends_with_the_reason(tmp_path):
+    proc = cmarl("run", "--transport", "loopback", "--steps", "100", "--set", "alpha0=1e300",
+                 "--out", tmp_path / "out", "--quiet", cwd=tmp_path)
+    assert proc.returncode == 1
+    assert "Traceback" not in proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("cmarl: the loopback run stopped at round 0 of 100") and \
+        "the learning diverged at round 1" in last and "alpha0" in last, proc.stderr
 
 
 def test_refused_lambda_max_leaves_no_run_directory(tmp_path):

@@ -177,7 +177,10 @@ def test_other_validation():
     refused("lambda_init", lambda_init=31.0)  # above lambda_max = 30
     refused("lambda_init", lambda_init=-0.5)
     refused("m must hold finite", m=[0.1, math.nan])
-    refused("b must be finite", b=math.inf)
+    refused("b must be a finite number", b=math.inf)
+    refused("b must be a finite number of magnitude at most 1e100", b=1e101)
+    refused("weights_ahead must be at most", weights_ahead=4097)
+    refused("feature_seed must lie in", feature_seed=2**64)
     for topo in ("erdos_renyi", "ring", "complete", "pairwise"):
         assert load_config("paper", None, {"topology": topo}).topology == topo
 

@@ -384,3 +384,82 @@ def test_an_agent_without_an_environment_gives_up_with_an_error(tmp_path):
         for p in procs:
             stop_process(p)
         stop_process(router)
+
+
+def test_a_diverging_zenoh_run_fails_fast_with_the_agents_reason(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "cmarl.cli", "run", "--steps", "300", "--set",
+                        "alpha0=1e300", "--quiet", "--out", str(tmp_path / "run")],
+                       capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert r.returncode == 1
+    assert "Traceback" not in r.stderr
+    assert "every agent process failed" in r.stderr and "the learning diverged" in r.stderr
+
+
+def _handles_sigterm(pid: int) -> bool:
+    """Whether the process has installed its own SIGTERM handler (bit 15 of SigCgt)."""
+    with open(f"/proc/{pid}/status") as fh:
+        caught = next(line for line in fh if line.startswith("SigCgt:")).split()[1]
+    return bool(int(caught, 16) >> (signal.SIGTERM - 1) & 1)
+
+
+def test_a_signal_ends_an_agent_that_is_still_connecting():
+    """Start-up retries (no router yet) give up on SIGTERM at once, with exit code 130."""
+    proc = subprocess.Popen([sys.executable, "-m", "cmarl.cli", "agent", "--connect",
+                             free_endpoint(), "--run", "nobody", "--connect-timeout", "60"],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not _handles_sigterm(proc.pid):  # a condition on /proc, not a timed guess
+            assert time.monotonic() < deadline and proc.poll() is None, "no handler installed"
+            time.sleep(0.01)
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 130, err
+        assert time.monotonic() - sent < 5.0
+        assert "Traceback" not in err and "interrupted" in err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.mark.parametrize("body", ["not json", "[1, 2]", '{"run": "x"}',
+                                  '{"run": "x", "round": 1, "steps": 2, "live_agents": [0], '
+                                  '"multipliers": {"a": [1]}}'])
+def test_status_of_a_malformed_status_document_is_a_clear_error(body):
+    from cmarl.launcher import start_router, stop_process
+    from cmarl.messages import Document
+
+    endpoint = free_endpoint()
+    keys = Keys("fake")
+    router = start_router(endpoint)
+    t = proc = None
+    try:
+        t = zenoh_transport(endpoint)
+        asked = []
+
+        def answer(_request):
+            asked.append(1)
+            return Document("status", body).encode()
+
+        t.serve(keys.status, answer)
+        proc = subprocess.Popen([sys.executable, "-m", "cmarl.cli", "status", "--connect",
+                                 endpoint, "--run", keys.run_id, "--connect-timeout", "20"],
+                                cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        pump_until(t, lambda: proc.poll() is not None, 60.0, "cmarl status to end")
+        out, err = proc.communicate()
+        assert asked, "the status query reached the fake recorder"
+        assert proc.returncode == 1, (out, err)
+        assert "Traceback" not in err
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and "is not a status document" in lines[0], err
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if t is not None:
+            t.close()
+        stop_process(router)
