@@ -205,7 +205,8 @@ def topology_main(args) -> int:
         text = cfg.as_toml()
         t.serve(keys.config, lambda _req: Document("config", text).encode())
         why = serve(role, t, flag)
-        role.log(f"exits: {why}; {role.matrices_checked} matrices checked doubly stochastic")
+        role.log(f"exits: {why}; {role.matrices_checked} matrices checked doubly stochastic; "
+                 f"dropped {dict(role.dropped) or 'nothing'}")
     finally:
         t.close()
     return 0
