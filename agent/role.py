@@ -114,11 +114,32 @@ class AgentRole(Role):
             t.subscribe(self.keys.agent_inbox(self.id), self.on_message),
             t.subscribe(self.keys.stop, self.on_stop),
             t.watch_liveliness(self.keys.alive_agents, self.on_liveliness),
-            t.declare_token(self.keys.alive_agent(self.id)),
         ]
         if self.env_timeout is not None:
             self._handles.append(t.watch_liveliness(self.keys.alive_role("env"), self.on_env))
             self.env_since = self.clock()
+            if not self._await_reach():
+                return
+        # our token lets the game start with us: last, once what we send can arrive
+        self._handles.append(t.declare_token(self.keys.alive_agent(self.id)))
+
+    def _await_reach(self) -> bool:
+        """A put that no known subscriber matches is lost: before our token says we are here,
+        our first action and report must reach the environment and the recorder, and (at the
+        start of a run) our first gossip the other initial agents."""
+        t, run, wait = self.transport, self.keys.run_id, self.env_timeout
+        if t.await_subscribers([self.keys.action(self.id)], wait):
+            self.fail(f"no environment of run {run!r} within {wait:g} s; giving up")
+            return False
+        if t.await_subscribers([self.keys.report(self.id)], wait):
+            self.fail(f"no recorder of run {run!r} within {wait:g} s; giving up")
+            return False
+        if self.first_gossip_round == 0 and self.id < self.cfg.agents:
+            peers = [self.keys.gossip(j, self.id) for j in range(self.cfg.agents) if j != self.id]
+            missing = t.await_subscribers(peers, wait)
+            if missing:  # they may have gone already: the deadline covers them
+                self.log(f"no subscriber yet for {', '.join(missing)}; going on")
+        return True
 
     def on_env(self, key: str, alive: bool) -> None:
         self.env_up = alive
@@ -165,9 +186,17 @@ class AgentRole(Role):
             return self.drop("observation for another agent")
         if obs.round > self.cfg.steps + 1:
             return self.drop("observation beyond the run's last step", f"step {obs.round}")
-        if obs.first and self.last_action is not None and obs.round <= self.last_action[0]:
-            # a (re)start of our pipeline comes after the last step we played, never before
-            return self.drop("first observation of a step already played", f"step {obs.round}")
+        if obs.first and self.last_action is not None:
+            if obs.round <= self.last_action[0]:
+                return self.drop("first observation of a step already played",
+                                 f"step {obs.round}")
+            # The environment admits us anew: it had dropped us (frozen, or cut off for longer
+            # than the lease) and our token came back. Our round is stale and the topology has
+            # no rows for us: end, and let a restart resume from our checkpoint.
+            return self.fail(f"readmitted at step {obs.round} after being dropped from the "
+                             f"market at step {self.last_action[0] + 1} or later (frozen or cut "
+                             f"off for longer than the lease); restart this agent to rejoin: it "
+                             f"resumes from its checkpoint")
         if obs.state is not None and not 0 <= obs.state < self.game.n_states:
             return self.drop("observation state out of range")
         if obs.constraint_costs is not None and obs.constraint_costs.shape != self.b.shape:

@@ -83,6 +83,9 @@ class Children:
             [sys.executable, "-m", "cmarl.cli", *argv],
             stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
             start_new_session=True,  # a terminal's Ctrl-C reaches the launcher, which stops us
+            # whom to outlive never: a child that finds another parent (we were SIGKILLed,
+            # even before it started looking) ends itself
+            env=dict(os.environ, CMARL_PARENT_PID=str(os.getpid())),
         )
         log.close()
         self.procs.append({"role": role, "agent": agent, "pid": proc.pid, "proc": proc})
@@ -180,10 +183,14 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         last_row, last_progress = recorder.last_row, time.monotonic()
         while not recorder.complete:
             transport.pump(POLL)
+            if recorder.complete:
+                break  # the last row is in: whoever exits now has finished, not failed
             if recorder.last_row != last_row:
                 last_row, last_progress = recorder.last_row, time.monotonic()
             elif time.monotonic() - last_progress > stall_limit:
-                raise RuntimeError(f"no progress for {stall_limit:.0f} s at round {last_row} "
+                raise RuntimeError(f"no progress for {stall_limit:.0f} s at round {last_row}: a "
+                                   f"row waits for reports that did not come (was this process "
+                                   f"paused or cut off for longer than the lease?) "
                                    f"(see {out_dir}/logs/)")
             if not ready and wanted <= live_roles:
                 ready = True  # one line a script or test can wait on (no sleeps)
@@ -197,6 +204,12 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
             # before the game starts every agent is needed (the environment waits for all of
             # them); after, agents may come and go, but the core roles may not
             watched = core if ready else children.procs
+            env_proc = children.role("env")[0]["proc"]
+            if ready and env_proc.poll() == 0:
+                # the environment played its last step and left; the last reports may still
+                # be on their way: wait for them (a row waits for its reports) up to the stall
+                # limit, but its exit is not a failure
+                watched = [p for p in watched if p["proc"] is not env_proc]
             mine = children.role("agent")
             if ready and mine and all(p["proc"].poll() is not None and p["proc"].returncode > 0
                                       for p in mine):

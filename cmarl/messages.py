@@ -27,8 +27,8 @@ MAX_BYTES = 1 << 24  # one float array: 16 MiB
 MAX_TEXT = 4096
 MAX_DOCUMENT = 1 << 20  # a config file or a status document
 # The environment sends a Tick at least every TICK_EVERY steps (and at each join or leave):
-# receivers refuse a tick further ahead than TICK_SLACK steps of the last one as not the
-# environment's (a lost tick is allowed for; a forged far-future one would derail them).
+# the recorder refuses a tick further ahead than TICK_SLACK steps of where it knows the run is
+# (a lost tick is allowed for; a forged far-future one would derail it).
 TICK_EVERY = 8
 TICK_SLACK = 4 * TICK_EVERY
 

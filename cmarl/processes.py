@@ -29,7 +29,11 @@ _SIGNALLED: dict = {}  # the process's stop flag: the retry loops of start-up gi
 
 
 def _stopped() -> bool:
-    return bool(_SIGNALLED.get("stop"))
+    """A signal arrived, or the launcher that started us is gone (start-up waits end too)."""
+    if _SIGNALLED.get("stop"):
+        return True
+    told = os.environ.get("CMARL_PARENT_PID", "")
+    return told.isascii() and told.isdigit() and os.getppid() != int(told)
 
 
 def _install_signals(flag: dict) -> None:
@@ -57,10 +61,22 @@ class Health:
                     os.utime(self.path)
 
 
+def _parent(watch: bool) -> tuple[int, bool]:
+    """The process whose exit ends us, and whether to watch for it. A child of `cmarl run`
+    is told its launcher's pid (if the launcher is gone before we look, our parent is another
+    one already); otherwise the parent we have now, unless that is init (a container's role, or
+    one started by hand and detached)."""
+    told = os.environ.get("CMARL_PARENT_PID", "")
+    if told.isascii() and told.isdigit():
+        return int(told), watch
+    parent = os.getppid()
+    return parent, watch and parent != 1
+
+
 def serve(role, transport: ZenohTransport, flag: dict, watch_parent: bool = True,
           until=None) -> str:
     """The loop of every role process. Returns why it ended."""
-    parent = os.getppid()
+    parent, watch_parent = _parent(watch_parent)
     health = Health()
     done = until or (lambda: role.finished)
     role.start()
@@ -70,7 +86,6 @@ def serve(role, transport: ZenohTransport, flag: dict, watch_parent: bool = True
 
         prof = cProfile.Profile(time.thread_time)  # CPU of this thread, not wall time
         prof.enable()
-    watch_parent = watch_parent and parent != 1
     next_parent_check = 0.0
     try:
         while not done():
@@ -159,11 +174,11 @@ def router_main(args) -> int:
     try:
         print(f"cmarl router: ready on {', '.join(listen)}", flush=True)
         health = Health()
-        parent = os.getppid()
+        parent, watch = _parent(True)
         while not flag.get("stop"):
             time.sleep(0.2)  # the router works on Zenoh's threads; this thread waits for a signal
             health.beat()
-            if parent != 1 and os.getppid() != parent:
+            if watch and os.getppid() != parent:
                 break  # the launcher that started us is gone: do not hold the port forever
         return 0
     finally:
@@ -276,8 +291,8 @@ def agent_main(args) -> int:
             return time.monotonic() > linger.setdefault("until", time.monotonic() + LINGER)
 
         why = serve(role, t, flag, watch_parent=not args.detached, until=done)
-        why = "failed" if role.failed else why
-        if why != "finished" and checkpoint is not None:
+        why = "failed" if role.failed else "stopped" if role.stopped else why
+        if why != "finished" and checkpoint is not None:  # what it has, on every other way out
             checkpoint(role)
         role.log(f"exits: {why} after {role.rounds_done} rounds; dropped "
                  f"{dict(role.dropped) or 'nothing'}")

@@ -68,9 +68,16 @@ class Recorder(Role):
         self.final: dict | None = None  # the last row's values and policies, for the summary
         self.events: list[dict] = []
         self.last_eval = None  # (round, J, G)
+        self.latest_report = 0
         self.tick_round = 0
         self._fd = None
         self.header = self._header()
+
+    @property
+    def progress(self) -> int:
+        """Where the run is, as far as we know: the last tick's step or the latest report's
+        round, whichever is later (after a cut-off of our own link, reports tell us first)."""
+        return max(self.tick_round, self.latest_report)
 
     def _lambda_cols(self):
         if self.K == 1:
@@ -116,7 +123,7 @@ class Recorder(Role):
             return
         if msg.agent >= self.max_agents:
             return self.drop("event of an id beyond max_agents")
-        if msg.round > self.steps + 1 or msg.round > self.tick_round + TICK_SLACK:
+        if msg.round > self.steps + 1 or msg.round > self.progress + TICK_SLACK:
             return self.drop("event of a step the environment is not at", f"step {msg.round}")
         if len(self.events) >= MAX_EVENTS:
             return self.drop(f"event beyond the {MAX_EVENTS} a run keeps")
@@ -129,8 +136,8 @@ class Recorder(Role):
             return
         if msg.round < self.tick_round:
             return self.drop("tick of a past step")
-        if msg.round > self.steps + 1 or msg.round > self.tick_round + TICK_SLACK:
-            return self.drop("tick too far ahead of the last one", f"step {msg.round}")
+        if msg.round > self.steps + 1 or msg.round > self.progress + TICK_SLACK:
+            return self.drop("tick too far ahead of the run", f"step {msg.round}")
         if msg.members and msg.members[-1] >= self.max_agents:
             return self.drop("tick lists an id beyond max_agents")
         self.tick_round = msg.round
@@ -198,6 +205,7 @@ class Recorder(Role):
         if msg.agent in box:
             return self.drop("duplicate report")
         box[msg.agent] = msg
+        self.latest_report = max(self.latest_report, msg.round)
         self._flush_ready()
 
     def _flush_ready(self) -> None:
@@ -205,9 +213,12 @@ class Recorder(Role):
             r = min(self.pending)
             got = self.pending[r]
             # an agent that entered at step k reports rounds after k only
-            expected = {n for n in self.market - self.dead if self.joined_at.get(n, -1) < r}
+            expected = {n for n in self.market if self.joined_at.get(n, -1) < r}
             # No timing rule: a row waits for every agent of the market, however late its
-            # report (the run's determinism rests on it); one that leaves stops being waited for.
+            # report (the run's determinism rests on it); one that leaves stops being waited
+            # for when the environment's tick says so. Not on our own view of liveliness: if
+            # our link to the run is cut, every token seems gone, and rows written then would
+            # silently hold a part of the market (the launcher fails such a run instead).
             if not expected <= got.keys():
                 return
             self._write_row(r, self.pending.pop(r))

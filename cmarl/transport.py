@@ -57,6 +57,11 @@ class Transport(ABC):
         """Ask the queryable at ``key``; raise TransportError when none answers in time."""
 
     @abstractmethod
+    def await_subscribers(self, keys: list[str], timeout: float) -> list[str]:
+        """Wait until a put on each key would reach a subscriber (a put before that is lost);
+        return the keys still without one after ``timeout`` seconds."""
+
+    @abstractmethod
     def close(self) -> None:
         """Release everything; idempotent."""
 
@@ -194,6 +199,11 @@ class LoopbackTransport(Transport):
             raise TransportError(f"a queryable already serves {key}")
         self.bus.queryables[key] = handler
         return self._own(_Queryable(self.bus, key))
+
+    def await_subscribers(self, keys: list[str], timeout: float) -> list[str]:
+        # One thread, nothing to wait for: a subscriber is there now or not.
+        self._check()
+        return [k for k in keys if not self.bus._routes(k)]
 
     def query(self, key: str, payload: bytes, timeout: float) -> bytes:
         # In one thread there is no waiting: the queryable answers at once or not at all.

@@ -112,8 +112,10 @@ class ZenohTransport(Transport):
     deadlines and signals are served while no message arrives.
     """
 
-    def __init__(self, session: zenoh.Session, inbox: str | None = None, tick: float = 0.05):
+    def __init__(self, session: zenoh.Session, inbox: str | None = None, tick: float = 0.05,
+                 stopped=None):
         self.session = session
+        self.stopped = stopped  # the process's signal flag: long waits give up on it
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._handles: list[_Handle] = []
@@ -147,7 +149,7 @@ class ZenohTransport(Transport):
     @classmethod
     def open(cls, conf: zenoh.Config, retry_for: float = 30.0, inbox: str | None = None,
              stopped=None) -> "ZenohTransport":
-        return cls(open_session(conf, retry_for, stopped), inbox=inbox)
+        return cls(open_session(conf, retry_for, stopped), inbox=inbox, stopped=stopped)
 
     def _tick(self, every: float) -> None:
         while not self._ticker_stop.wait(every):
@@ -171,6 +173,12 @@ class ZenohTransport(Transport):
             raise TransportError("transport is closed")
         pub = self._publishers.get(key)
         if pub is None:
+            pub = self._publisher(key)
+        pub.put(payload)
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        pub = self._publishers.get(key)
+        if pub is None:
             pub = self.session.declare_publisher(
                 key,
                 congestion_control=zenoh.CongestionControl.BLOCK,
@@ -178,7 +186,31 @@ class ZenohTransport(Transport):
                 express=True,  # lockstep rounds: send now rather than wait to fill a batch
             )
             self._publishers[key] = pub
-        pub.put(payload)
+        return pub
+
+    def await_subscribers(self, keys: list[str], timeout: float, stopped=None) -> list[str]:
+        """Zenoh drops a put for which this session knows no subscriber yet: wait, through
+        matching listeners, until each key has one. ``stopped()`` ends the wait early."""
+        if self._closed:
+            raise TransportError("transport is closed")
+        deadline = time.monotonic() + timeout
+        stopped = stopped or self.stopped
+        missing = []
+        for key in keys:
+            pub = self._publisher(key)
+            ready = threading.Event()
+            listener = pub.declare_matching_listener(
+                lambda status, ready=ready: status.matching and ready.set())
+            try:
+                while not (pub.matching_status.matching or ready.is_set()):
+                    left = deadline - time.monotonic()
+                    if left <= 0 or (stopped is not None and stopped()):
+                        missing.append(key)
+                        break
+                    ready.wait(min(left, 0.1))  # a signal is seen within 0.1 s
+            finally:
+                listener.undeclare()
+        return missing
 
     def subscribe(self, key_expr: str, handler: Handler) -> Closeable:
         if self._hot is not None and key_expr.startswith(self._prefix):

@@ -191,6 +191,10 @@ def test_an_agent_gives_up_when_the_environment_is_missing_or_gone():
     bus = LoopbackBus()
     now = [0.0]
 
+    env = LoopbackTransport(bus)  # subscribes where the environment and recorder would
+    env.subscribe(Keys("u").action(0), lambda key, payload: None)
+    env.subscribe(Keys("u").report(0), lambda key, payload: None)
+
     def agent():
         a = build_agent(cfg, game, LoopbackTransport(bus), Keys("u"), 0, env_timeout=30.0)
         a.clock = lambda: now[0]
@@ -207,7 +211,6 @@ def test_an_agent_gives_up_when_the_environment_is_missing_or_gone():
     assert lonely.finished and "no environment of run 'u' within 30 s" in lonely.failed
 
     now[0] = 0.0
-    env = LoopbackTransport(bus)
     token = env.declare_token(Keys("u").alive_role("env"))
     a = agent()
     env.put(Keys("u").obs(0), Observation(0, 0, None, None, 3, None, None).encode())

@@ -179,3 +179,16 @@ def test_close_is_idempotent_and_final(net):
     t.close()
     with pytest.raises(TransportError):
         t.put(f"{net.prefix}/x", b"")
+
+
+def test_await_subscribers_names_the_keys_nobody_listens_to_and_then_none(net):
+    a, b = net.transport(), net.transport()
+    key, lonely = f"{net.prefix}/x/1", f"{net.prefix}/nobody/1"
+    assert a.await_subscribers([key, lonely], 0.3) == [key, lonely]
+    got = []
+    b.subscribe(f"{net.prefix}/x/*", lambda k, p: got.append(p))
+    # no token, no sleep: the wait itself is what tells a put will arrive
+    assert a.await_subscribers([key], 15.0) == []
+    a.put(key, b"first")
+    net.until(lambda: got == [b"first"], "the first put after the wait")
+    assert a.await_subscribers([lonely], 0.2) == [lonely]

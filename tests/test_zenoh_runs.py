@@ -5,6 +5,7 @@ never on sleeps, and ends every process it started by pid."""
 from __future__ import annotations
 
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -463,3 +464,101 @@ def test_status_of_a_malformed_status_document_is_a_clear_error(body):
         if t is not None:
             t.close()
         stop_process(router)
+
+
+def test_a_launcher_paused_near_the_end_still_completes_the_run(tmp_path):
+    """The environment may finish and exit while the launcher still has reports to read: that
+    exit is not a failure (it was taken for one: exit 1, no summary). The launcher is paused,
+    then resumed just before the last step with a backlog of rows to evaluate. (The original
+    race needs the backlog to run dry at the wrong moment; this does not force it every time.)"""
+    steps = 2000
+    # a lease long enough that the pause below cuts no link: nothing is lost, only late
+    run = Launched(str(tmp_path / "run"), "--steps", str(steps), "--eval-every", "10",
+                   "--set", "lease_ms=8000")
+    w = Watcher(run)
+    try:
+        w.until_round(steps - 600)
+        os.kill(run.proc.pid, signal.SIGSTOP)  # the launcher: it reads nothing meanwhile
+        try:
+            w.until_round(steps - 40)
+        finally:
+            os.kill(run.proc.pid, signal.SIGCONT)
+    finally:
+        w.close()
+    assert run.wait() == 0, run.stderr_text
+    assert run.summary()["live_agents"] == [0, 1, 2, 3, 4]
+    assert int(rows(run.out_dir)[-1]["round"]) == steps
+
+
+def test_children_of_a_launcher_killed_during_start_up_end_themselves(tmp_path):
+    out = str(tmp_path / "run")
+    proc = subprocess.Popen([sys.executable, "-m", "cmarl.cli", "run", "--transport", "zenoh",
+                             "--quiet", "--out", out, "--steps", "100000"], cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    path = os.path.join(out, "processes.json")
+    pids: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while len(pids) < 8:  # every child started (the file is written atomically)
+            assert time.monotonic() < deadline and proc.poll() is None, "children not started"
+            try:
+                with open(path) as fh:
+                    pids = [p["pid"] for p in json.load(fh)]
+            except FileNotFoundError:
+                pass
+            time.sleep(0.01)
+        proc.kill()  # before any child has reached its loop
+        proc.wait()
+
+        deadline = time.monotonic() + 60
+        while any(_running(pid) for pid in pids):
+            assert time.monotonic() < deadline, \
+                f"children still running: {[p for p in pids if _running(p)]}"
+            time.sleep(0.05)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for pid in pids:
+            if _running(pid) and _cmdline_has(pid, out):
+                os.kill(pid, signal.SIGKILL)
+
+
+def _running(pid: int) -> bool:
+    """Alive and not a zombie (our children are reaped by init once their parent is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _cmdline_has(pid: int, text: str) -> bool:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            return text.encode() in fh.read()
+    except OSError:
+        return False
+
+
+def test_an_agent_frozen_past_its_lease_and_resumed_ends_instead_of_lingering(tmp_path):
+    steps = 3000
+    run = Launched(str(tmp_path / "run"), "--steps", str(steps))
+    w = Watcher(run)
+    pid = run.pid_of_agent(1)
+    try:
+        w.until_round(500)
+        w.signal_until_leave(pid, 1, signal.SIGSTOP, timeout=20.0)
+        os.kill(pid, signal.SIGCONT)  # its token comes back: the environment admits it anew
+        deadline = time.monotonic() + 60
+        while _running(pid):  # it ends itself rather than hang on, out of the market
+            assert time.monotonic() < deadline, "the resumed agent did not end"
+            w.t.pump(0.05)
+    finally:
+        w.close()
+    assert run.wait() == 0, run.stderr_text
+    s = run.summary()
+    assert s["live_agents"] == [0, 2, 3, 4]
+    assert int(rows(run.out_dir)[-1]["round"]) == steps
+    log = open(os.path.join(run.out_dir, "logs", "agent-1.log")).read()
+    assert "readmitted at step" in log and "resumes from its checkpoint" in log

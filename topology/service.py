@@ -17,7 +17,7 @@ import numpy as np
 
 from cmarl.config import Config
 from cmarl.keys import Keys
-from cmarl.messages import TICK_SLACK, JoinReply, JoinRequest, MessageError, Tick, Weights, decode
+from cmarl.messages import JoinReply, JoinRequest, MessageError, Tick, Weights, decode
 from cmarl.role import Role
 from cmarl.transport import Transport
 
@@ -61,9 +61,8 @@ class TopologyService(Role):
         msg = self.decode(payload, Tick)
         if msg is None:
             return
-        if msg.round > self.sent_until + self.cfg.weights_ahead or \
-                msg.round > self.env_round + TICK_SLACK or msg.round > self.cfg.steps + 1:
-            # the environment cannot be past the rows it has, nor skip ticks: not this run's
+        if msg.round > self.sent_until + self.cfg.weights_ahead or msg.round > self.cfg.steps + 1:
+            # the environment cannot be past the rows it has, nor the run's end: not this run's
             return self.drop("tick beyond the rounds sent", f"step {msg.round}")
         self.env_round = max(self.env_round, msg.round)
         for rows in self.sent.values():
