@@ -255,6 +255,10 @@ def agent_main(args) -> int:
                 return 2
             wanted = int(text)
         saved = None
+        if wanted is not None and not args.checkpoint_dir:
+            print(f"[agent {wanted}] no --checkpoint-dir: starts afresh (to resume a run's agent, "
+                  f"pass --checkpoint-dir DIR/checkpoints of its run directory)",
+                  file=sys.stderr, flush=True)
         if wanted is not None and args.checkpoint_dir:
             saved = ckpt.load(args.checkpoint_dir, wanted,
                               (game.actor_dim, game.critic_dim, game.n_constraints))
