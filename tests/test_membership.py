@@ -202,13 +202,15 @@ def test_an_agent_gives_up_when_the_environment_is_missing_or_gone():
         bus.run()
         return a
 
+    def gives_up_at(a, t: float) -> bool:
+        now[0] = t
+        a.poll(t)
+        return a.finished
+
     lonely = agent()
-    now[0] = 29.0
-    lonely.poll(now[0])
-    assert not lonely.finished, "still within env_timeout"
-    now[0] = 31.0
-    lonely.poll(now[0])
-    assert lonely.finished and "no environment of run 'u' within 30 s" in lonely.failed
+    assert not gives_up_at(lonely, 29.0), "still within env_timeout"
+    assert gives_up_at(lonely, 31.0)
+    assert "no environment of run 'u' within 30 s" in lonely.failed
 
     now[0] = 0.0
     token = env.declare_token(Keys("u").alive_role("env"))
@@ -216,14 +218,9 @@ def test_an_agent_gives_up_when_the_environment_is_missing_or_gone():
     env.put(Keys("u").obs(0), Observation(0, 0, None, None, 3, None, None).encode())
     bus.run()
     assert a.round == 0 and a.env_up
-    now[0] = 1000.0
-    a.poll(now[0])
-    assert not a.finished, "an environment that is up is never given up on"
+    assert not gives_up_at(a, 1000.0), "an environment that is up is never given up on"
     token.close()
     bus.run()
-    now[0] = 1004.0
-    a.poll(now[0])
-    assert not a.finished, "within the round deadline"
-    now[0] = 1006.0
-    a.poll(now[0])
-    assert a.finished and "has been gone for 5 s since round 0" in a.failed
+    assert not gives_up_at(a, 1004.0), "within the round deadline"
+    assert gives_up_at(a, 1006.0)
+    assert "has been gone for 5 s since round 0" in a.failed

@@ -295,8 +295,10 @@ def test_launcher_stops_every_child_on_a_signal(tmp_path, sig):
     run.stop()
 
 
-def test_a_frozen_agent_is_dropped_after_its_lease(tmp_path):
-    """SIGSTOP: the process lives but its session falls silent; the 2 s lease ends it."""
+def test_a_frozen_agent_is_dropped_after_its_lease_and_ends_when_resumed(tmp_path):
+    """SIGSTOP: the process lives but its session falls silent; the 2 s lease ends it. Resumed,
+    its token comes back and the environment admits it anew: it ends itself (its round is
+    stale) rather than linger out of the market."""
     steps = 3000
     run = Launched(str(tmp_path / "run"), "--steps", str(steps))
     w = Watcher(run)
@@ -306,13 +308,21 @@ def test_a_frozen_agent_is_dropped_after_its_lease(tmp_path):
         delay = w.signal_until_leave(pid, 1, signal.SIGSTOP, timeout=20.0)
         # the lease (2 s) plus the time its expiry takes to spread
         assert delay < 5.0, f"dropped after {delay:.2f} s"
+        os.kill(pid, signal.SIGCONT)
+        deadline = time.monotonic() + 60
+        while _running(pid):
+            assert time.monotonic() < deadline, "the resumed agent did not end"
+            w.t.pump(0.05)
     finally:
         w.close()
-        os.kill(pid, signal.SIGKILL)  # never resumed: it is out of the market for good
-    assert run.wait() == 0
+        if _running(pid) and run.owns(pid):
+            os.kill(pid, signal.SIGKILL)
+    assert run.wait() == 0, run.stderr_text
     s = run.summary()
     assert s["live_agents"] == [0, 2, 3, 4]
     assert int(rows(run.out_dir)[-1]["round"]) == steps
+    log = open(os.path.join(run.out_dir, "logs", "agent-1.log")).read()
+    assert "readmitted at step" in log and "resumes from its checkpoint" in log
 
 
 def test_a_run_directory_with_checkpoints_is_not_reused(tmp_path):
@@ -540,25 +550,3 @@ def _cmdline_has(pid: int, text: str) -> bool:
     except OSError:
         return False
 
-
-def test_an_agent_frozen_past_its_lease_and_resumed_ends_instead_of_lingering(tmp_path):
-    steps = 3000
-    run = Launched(str(tmp_path / "run"), "--steps", str(steps))
-    w = Watcher(run)
-    pid = run.pid_of_agent(1)
-    try:
-        w.until_round(500)
-        w.signal_until_leave(pid, 1, signal.SIGSTOP, timeout=20.0)
-        os.kill(pid, signal.SIGCONT)  # its token comes back: the environment admits it anew
-        deadline = time.monotonic() + 60
-        while _running(pid):  # it ends itself rather than hang on, out of the market
-            assert time.monotonic() < deadline, "the resumed agent did not end"
-            w.t.pump(0.05)
-    finally:
-        w.close()
-    assert run.wait() == 0, run.stderr_text
-    s = run.summary()
-    assert s["live_agents"] == [0, 2, 3, 4]
-    assert int(rows(run.out_dir)[-1]["round"]) == steps
-    log = open(os.path.join(run.out_dir, "logs", "agent-1.log")).read()
-    assert "readmitted at step" in log and "resumes from its checkpoint" in log
