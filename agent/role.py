@@ -187,16 +187,17 @@ class AgentRole(Role):
         if obs.round > self.cfg.steps + 1:
             return self.drop("observation beyond the run's last step", f"step {obs.round}")
         if obs.first and self.last_action is not None:
-            if obs.round <= self.last_action[0]:
+            if obs.round < self.last_action[0]:  # a step before the last we played: stale
                 return self.drop("first observation of a step already played",
                                  f"step {obs.round}")
-            # The environment admits us anew: it had dropped us (frozen, or cut off for longer
+            # The environment admits us anew (at the step we last played, if the market
+            # emptied then, or later): it had dropped us (frozen, or cut off for longer
             # than the lease) and our token came back. Our round is stale and the topology has
             # no rows for us: end, and let a restart resume from our checkpoint.
             return self.fail(f"readmitted at step {obs.round} after being dropped from the "
-                             f"market at step {self.last_action[0] + 1} or later (frozen or cut "
-                             f"off for longer than the lease); restart this agent to rejoin: it "
-                             f"resumes from its checkpoint")
+                             f"market after step {self.last_action[0]} (frozen or cut off for "
+                             f"longer than the lease); restart this agent to rejoin: it resumes "
+                             f"from its checkpoint")
         if obs.state is not None and not 0 <= obs.state < self.game.n_states:
             return self.drop("observation state out of range")
         if obs.constraint_costs is not None and obs.constraint_costs.shape != self.b.shape:

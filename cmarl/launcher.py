@@ -213,8 +213,8 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
             mine = children.role("agent")
             if ready and mine and all(p["proc"].poll() is not None and p["proc"].returncode > 0
                                       for p in mine):
-                # every agent ended by an error of its own (a kill would be a signal): no
-                # joiner is coming to save the run, so say why now instead of stalling
+                # every agent we started ended by an error of its own (a kill would be a
+                # signal): say why now rather than stall until one started by hand comes
                 p = mine[0]
                 name = f"agent-{p['agent']}"
                 why = _last_line(os.path.join(out_dir, "logs", f"{name}.log"))

@@ -206,7 +206,8 @@ def env_main(args) -> int:
         role.log(f"exits: {why}; dropped {dict(role.dropped) or 'nothing'}")
     finally:
         t.close()
-    return 0
+    # 0 only when the game was played to its end: the launcher takes that exit for finished
+    return 0 if why == "finished" and not role.stopped else 1
 
 
 def topology_main(args) -> int:

@@ -123,8 +123,8 @@ class Recorder(Role):
             return
         if msg.agent >= self.max_agents:
             return self.drop("event of an id beyond max_agents")
-        if msg.round > self.steps + 1 or msg.round > self.progress + TICK_SLACK:
-            return self.drop("event of a step the environment is not at", f"step {msg.round}")
+        if msg.round > self.steps + 1:
+            return self.drop("event of a step past the run's end", f"step {msg.round}")
         if len(self.events) >= MAX_EVENTS:
             return self.drop(f"event beyond the {MAX_EVENTS} a run keeps")
         self.events.append({"round": msg.round, "agent": msg.agent, "event": msg.what,
@@ -213,7 +213,10 @@ class Recorder(Role):
             r = min(self.pending)
             got = self.pending[r]
             # an agent that entered at step k reports rounds after k only
-            expected = {n for n in self.market if self.joined_at.get(n, -1) < r}
+            # once the environment is at its last step it announces no more leaves: an agent
+            # that dies then (its last gossip and report still to come) is known by liveliness
+            gone = self.dead if self.tick_round >= self.steps else set()
+            expected = {n for n in self.market - gone if self.joined_at.get(n, -1) < r}
             # No timing rule: a row waits for every agent of the market, however late its
             # report (the run's determinism rests on it); one that leaves stops being waited
             # for when the environment's tick says so. Not on our own view of liveliness: if

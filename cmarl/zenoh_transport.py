@@ -190,7 +190,8 @@ class ZenohTransport(Transport):
 
     def await_subscribers(self, keys: list[str], timeout: float, stopped=None) -> list[str]:
         """Zenoh drops a put for which this session knows no subscriber yet: wait, through
-        matching listeners, until each key has one. ``stopped()`` ends the wait early."""
+        matching listeners, until each key has one. ``stopped()`` ends the wait early with
+        KeyboardInterrupt."""
         if self._closed:
             raise TransportError("transport is closed")
         deadline = time.monotonic() + timeout
@@ -204,7 +205,9 @@ class ZenohTransport(Transport):
             try:
                 while not (pub.matching_status.matching or ready.is_set()):
                     left = deadline - time.monotonic()
-                    if left <= 0 or (stopped is not None and stopped()):
+                    if stopped is not None and stopped():
+                        raise KeyboardInterrupt  # a signal, or our launcher is gone
+                    if left <= 0:
                         missing.append(key)
                         break
                     ready.wait(min(left, 0.1))  # a signal is seen within 0.1 s

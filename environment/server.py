@@ -151,6 +151,7 @@ class EnvironmentServer(Role):
                 self.transport.put(self.keys.obs(n),
                                    Observation(self.k + 1, n, members, actions, None, None,
                                                None).encode())
+            self._tick()  # the last: leaves after it are not announced (see the recorder)
             self.finished = True
             self.log(f"all {self.cfg.steps} rounds done")
             return

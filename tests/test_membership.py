@@ -224,3 +224,18 @@ def test_an_agent_gives_up_when_the_environment_is_missing_or_gone():
     assert not gives_up_at(a, 1004.0), "within the round deadline"
     assert gives_up_at(a, 1006.0)
     assert "has been gone for 5 s since round 0" in a.failed
+
+
+def test_an_agent_that_dies_after_the_last_step_does_not_stall_the_last_row(tmp_path):
+    """The environment announces no leave after its last step; the recorder then goes by
+    liveliness (regression: the last row waited forever for the dead agent's report)."""
+    run, now = make(tmp_path, "end", steps=200)
+    run.advance(until=200)
+    while not run.env.finished:
+        run.bus.run(max_deliveries=1)
+    kill(run, 2)  # its last gossip and report were still to come
+    run.advance()
+    assert run.recorder.complete, f"the last row waits: {sorted(run.recorder.pending)}"
+    s = run.finish()
+    assert int(rows(run.out_dir)[-1]["round"]) == 200
+    assert s["live_agents"] == [0, 1, 3, 4]

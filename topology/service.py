@@ -163,6 +163,8 @@ class TopologyService(Role):
         rounds = range(first, max(rows) + 1)
         if any(r not in rows for r in rounds):
             return
-        ids = [rows[r][0] for r in rounds]
-        ws = [rows[r][1] for r in rounds]
-        self.transport.put(self.keys.weights(n), Weights(n, first, ids, ws).encode())
+        for start in range(first, rounds.stop, self.batch):  # no larger than a batch sent ahead
+            part = range(start, min(start + self.batch, rounds.stop))
+            self.transport.put(self.keys.weights(n),
+                               Weights(n, start, [rows[r][0] for r in part],
+                                       [rows[r][1] for r in part]).encode())
