@@ -517,7 +517,7 @@ def test_children_of_a_launcher_killed_during_start_up_end_themselves(tmp_path):
             except FileNotFoundError:
                 pass
             time.sleep(0.01)
-        proc.kill()  # before any child has reached its loop
+        proc.kill()  # as soon as all are started: most are still importing or connecting
         proc.wait()
 
         deadline = time.monotonic() + 60
