@@ -529,8 +529,13 @@ def test_children_of_a_launcher_killed_during_start_up_end_themselves(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+        try:  # the router's command line names the endpoint, not the run directory
+            with open(os.path.join(out, "endpoint.json")) as fh:
+                endpoint = json.load(fh)["endpoint"]
+        except (OSError, ValueError, KeyError):
+            endpoint = out
         for pid in pids:
-            if _running(pid) and _cmdline_has(pid, out):
+            if _running(pid) and (_cmdline_has(pid, out) or _cmdline_has(pid, endpoint)):
                 os.kill(pid, signal.SIGKILL)
 
 
