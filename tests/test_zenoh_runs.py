@@ -286,6 +286,9 @@ def test_launcher_stops_every_child_on_a_signal(tmp_path, sig):
         w.close()
     pids = [p["pid"] for p in run.processes()]
     assert len(pids) == 8
+    for pid in pids:  # whom they must not outlive
+        with open(f"/proc/{pid}/environ", "rb") as fh:
+            assert f"CMARL_PARENT_PID={run.proc.pid}".encode() in fh.read().split(b"\0")
     run.proc.send_signal(sig)
     code = run.proc.wait(timeout=60)
     assert code == 130, code
@@ -351,8 +354,6 @@ def test_a_role_that_cannot_start_fails_the_run_cleanly(tmp_path):
     logs = "".join(f.read_text() for f in (out / "logs").iterdir())
     assert "cannot load Zenoh config" in logs
     with open(out / "processes.json") as fh:
-        import json
-
         pids = [p["pid"] for p in json.load(fh)]
     for pid in pids:  # every child ended and reaped
         assert not os.path.exists(f"/proc/{pid}") or \
@@ -406,34 +407,32 @@ def test_a_diverging_zenoh_run_fails_fast_with_the_agents_reason(tmp_path):
     assert "every agent process failed" in r.stderr and "the learning diverged" in r.stderr
 
 
-def _handles_sigterm(pid: int) -> bool:
-    """Whether the process has installed its own SIGTERM handler (bit 15 of SigCgt)."""
-    with open(f"/proc/{pid}/status") as fh:
-        caught = next(line for line in fh if line.startswith("SigCgt:")).split()[1]
-    return bool(int(caught, 16) >> (signal.SIGTERM - 1) & 1)
-
-
 def test_a_signal_ends_an_agent_that_is_still_connecting():
-    """Start-up retries (no router yet) give up on SIGTERM at once, with exit code 130."""
-    proc = subprocess.Popen([sys.executable, "-m", "cmarl.cli", "agent", "--connect",
-                             free_endpoint(), "--run", "nobody", "--connect-timeout", "60"],
-                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)
-    try:
-        deadline = time.monotonic() + 60
-        while not _handles_sigterm(proc.pid):  # a condition on /proc, not a timed guess
-            assert time.monotonic() < deadline and proc.poll() is None, "no handler installed"
-            time.sleep(0.01)
-        sent = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=30)
-        assert proc.returncode == 130, err
-        assert time.monotonic() - sent < 5.0
-        assert "Traceback" not in err and "interrupted" in err
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    """Start-up retries (no router answers) give up on SIGTERM at once, with exit code 130."""
+    import socket
+
+    with socket.socket() as mute:  # a listener that never speaks Zenoh: the agent keeps trying
+        mute.bind(("127.0.0.1", 0))
+        mute.listen()
+        mute.settimeout(60)
+        proc = subprocess.Popen([sys.executable, "-m", "cmarl.cli", "agent", "--connect",
+                                 f"tcp/127.0.0.1:{mute.getsockname()[1]}", "--run", "nobody",
+                                 "--connect-timeout", "60"],
+                                cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                text=True)
+        try:
+            conn, _ = mute.accept()  # it connects after its signal handlers are in place
+            conn.close()
+            sent = time.monotonic()
+            proc.send_signal(signal.SIGTERM)
+            _, err = proc.communicate(timeout=30)
+            assert proc.returncode == 130, err
+            assert time.monotonic() - sent < 5.0
+            assert "Traceback" not in err and "interrupted" in err
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
 
 
 @pytest.mark.parametrize("body", ["not json", "[1, 2]", '{"run": "x"}',
@@ -500,43 +499,36 @@ def test_a_launcher_paused_near_the_end_still_completes_the_run(tmp_path):
     assert int(rows(run.out_dir)[-1]["round"]) == steps
 
 
-def test_children_of_a_launcher_killed_during_start_up_end_themselves(tmp_path):
-    out = str(tmp_path / "run")
-    proc = subprocess.Popen([sys.executable, "-m", "cmarl.cli", "run", "--transport", "zenoh",
-                             "--quiet", "--out", out, "--steps", "100000"], cwd=REPO,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    path = os.path.join(out, "processes.json")
-    pids: list[int] = []
-    try:
-        deadline = time.monotonic() + 60
-        while len(pids) < 8:  # every child started (the file is written atomically)
-            assert time.monotonic() < deadline and proc.poll() is None, "children not started"
-            try:
-                with open(path) as fh:
-                    pids = [p["pid"] for p in json.load(fh)]
-            except FileNotFoundError:
-                pass
-            time.sleep(0.01)
-        proc.kill()  # as soon as all are started: most are still importing or connecting
-        proc.wait()
+def _reaped_pid() -> int:
+    """The pid of a process that has exited (a launcher that died before a child looked)."""
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
 
-        deadline = time.monotonic() + 60
-        while any(_running(pid) for pid in pids):
-            assert time.monotonic() < deadline, \
-                f"children still running: {[p for p in pids if _running(p)]}"
-            time.sleep(0.05)
+
+@pytest.mark.parametrize("role", ["router", "agent"])
+def test_a_child_whose_launcher_died_before_it_looked_ends_itself(role):
+    """Regression: a child read its parent's pid only once in its loop; if `cmarl run` was
+    SIGKILLed during start-up it had been re-parented already, and ran on for good. Told the
+    launcher's pid (CMARL_PARENT_PID, here one that has exited), it ends: the router from its
+    loop, an agent from its connection retries (exit 130, long before its 60 s timeout)."""
+    endpoint = free_endpoint()
+    argv = {"router": ["router", "--listen", endpoint],
+            "agent": ["agent", "--connect", endpoint, "--run", "orphan", "--connect-timeout",
+                      "60"]}[role]
+    env = dict(os.environ, CMARL_PARENT_PID=str(_reaped_pid()))
+    proc = subprocess.Popen([sys.executable, "-m", "cmarl.cli", *argv], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        out, _ = proc.communicate(timeout=30)
+        assert proc.returncode == (0 if role == "router" else 130), out
+        assert "Traceback" not in out
+        if role == "router":
+            assert "ready" in out  # it started, then saw that its launcher was gone
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-        try:  # the router's command line names the endpoint, not the run directory
-            with open(os.path.join(out, "endpoint.json")) as fh:
-                endpoint = json.load(fh)["endpoint"]
-        except (OSError, ValueError, KeyError):
-            endpoint = out
-        for pid in pids:
-            if _running(pid) and (_cmdline_has(pid, out) or _cmdline_has(pid, endpoint)):
-                os.kill(pid, signal.SIGKILL)
 
 
 def _running(pid: int) -> bool:
@@ -546,12 +538,3 @@ def _running(pid: int) -> bool:
             return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
-
-
-def _cmdline_has(pid: int, text: str) -> bool:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as fh:
-            return text.encode() in fh.read()
-    except OSError:
-        return False
-
