@@ -103,8 +103,7 @@ class AgentRole(Role):
         # (process runs), give up when its token has not been seen for env_timeout seconds
         # before our first observation, or has been gone for a round deadline mid-run.
         self.env_timeout = env_timeout
-        self.env_up = False
-        self.env_since = clock()  # since when the environment's token has not been up
+        self.env_since = clock()  # since when the environment's token has not been up; None: up
 
     # -- wiring -----------------------------------------------------------------------------------
 
@@ -129,7 +128,7 @@ class AgentRole(Role):
         start of a run) our first gossip the other initial agents."""
         t, run, wait = self.transport, self.keys.run_id, self.env_timeout
         if t.await_subscribers([self.keys.action(self.id)], wait):
-            self.fail(f"no environment of run {run!r} within {wait:g} s; giving up")
+            self.fail(self._no_env(wait))
             return False
         if t.await_subscribers([self.keys.report(self.id)], wait):
             self.fail(f"no recorder of run {run!r} within {wait:g} s; giving up")
@@ -141,9 +140,15 @@ class AgentRole(Role):
                 self.log(f"no subscriber yet for {', '.join(missing)}; going on")
         return True
 
+    @property
+    def env_up(self) -> bool:
+        return self.env_since is None
+
     def on_env(self, key: str, alive: bool) -> None:
-        self.env_up = alive
         self.env_since = None if alive else self.clock()
+
+    def _no_env(self, waited: float) -> str:
+        return f"no environment of run {self.keys.run_id!r} within {waited:g} s; giving up"
 
     def on_message(self, key: str, payload: bytes) -> None:
         if self.finished:
@@ -406,7 +411,7 @@ class AgentRole(Role):
                 return self.fail(
                     f"the environment of run {self.keys.run_id!r} has been gone for "
                     f"{limit:g} s since round {self.round}; giving up" if started else
-                    f"no environment of run {self.keys.run_id!r} within {limit:g} s; giving up")
+                    self._no_env(limit))
         m = self.mixing
         if m is None or m.row is None or not m.expected:
             return

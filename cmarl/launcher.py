@@ -179,6 +179,8 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         transport.watch_liveliness(f"{keys.prefix}/alive/**", on_alive)
         wanted = {"env", "topology", *(f"agent/{n}" for n in range(cfg.agents))}
         core = children.role("env") + children.role("topology") + children.role("router")
+        env_proc = children.role("env")[0]["proc"]
+        mine = children.role("agent")
         stall_limit = max(60.0, 3 * cfg.round_deadline)
         last_row, last_progress = recorder.last_row, time.monotonic()
         while not recorder.complete:
@@ -204,13 +206,11 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
             # before the game starts every agent is needed (the environment waits for all of
             # them); after, agents may come and go, but the core roles may not
             watched = core if ready else children.procs
-            env_proc = children.role("env")[0]["proc"]
             if ready and env_proc.poll() == 0:
                 # the environment played its last step and left; the last reports may still
                 # be on their way: wait for them (a row waits for its reports) up to the stall
                 # limit, but its exit is not a failure
                 watched = [p for p in watched if p["proc"] is not env_proc]
-            mine = children.role("agent")
             if ready and mine and all(p["proc"].poll() is not None and p["proc"].returncode > 0
                                       for p in mine):
                 # every agent we started ended by an error of its own (a kill would be a

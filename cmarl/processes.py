@@ -26,14 +26,13 @@ LINGER = 30.0  # seconds a finished agent waits for the run's Stop before it exi
 
 
 _SIGNALLED: dict = {}  # the process's stop flag: the retry loops of start-up give up on it too
+_told = os.environ.get("CMARL_PARENT_PID", "")
+LAUNCHER = int(_told) if _told.isascii() and _told.isdigit() else None  # set by `cmarl run`
 
 
 def _stopped() -> bool:
     """A signal arrived, or the launcher that started us is gone (start-up waits end too)."""
-    if _SIGNALLED.get("stop"):
-        return True
-    told = os.environ.get("CMARL_PARENT_PID", "")
-    return told.isascii() and told.isdigit() and os.getppid() != int(told)
+    return bool(_SIGNALLED.get("stop")) or LAUNCHER is not None and os.getppid() != LAUNCHER
 
 
 def _install_signals(flag: dict) -> None:
@@ -66,9 +65,8 @@ def _parent(watch: bool) -> tuple[int, bool]:
     is told its launcher's pid (if the launcher is gone before we look, our parent is another
     one already); otherwise the parent we have now, unless that is init (a container's role, or
     one started by hand and detached)."""
-    told = os.environ.get("CMARL_PARENT_PID", "")
-    if told.isascii() and told.isdigit():
-        return int(told), watch
+    if LAUNCHER is not None:
+        return LAUNCHER, watch
     parent = os.getppid()
     return parent, watch and parent != 1
 
@@ -291,8 +289,10 @@ def agent_main(args) -> int:
         def done() -> bool:
             # Finished learning, stay live until the run's Stop: if our token went before the
             # recorder had our last report, it would write the last row without us.
-            if role.failed or role.stopped or not role.finished:
-                return role.stopped or role.failed is not None
+            if role.stopped or role.failed:
+                return True
+            if not role.finished:
+                return False
             return time.monotonic() > linger.setdefault("until", time.monotonic() + LINGER)
 
         why = serve(role, t, flag, watch_parent=not args.detached, until=done)

@@ -221,7 +221,8 @@ class Recorder(Role):
             # report (the run's determinism rests on it); one that leaves stops being waited
             # for when the environment's tick says so. Not on our own view of liveliness: if
             # our link to the run is cut, every token seems gone, and rows written then would
-            # silently hold a part of the market (the launcher fails such a run instead).
+            # silently hold a part of the market (such rows wait instead, and the launcher's
+            # stall limit fails the run).
             if not expected <= got.keys():
                 return
             self._write_row(r, self.pending.pop(r))

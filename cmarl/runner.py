@@ -165,8 +165,10 @@ class LoopbackRun:
             r.close()
         if not self.recorder.complete:
             failed = [r for r in self.roles() if r.failed]
-            why = f" ({failed[0].name}: {failed[0].failed}" if failed else ""
-            why += f"; and {len(failed) - 1} more)" if len(failed) > 1 else ")" if failed else ""
+            why = ""
+            if failed:
+                more = f"; and {len(failed) - 1} more" if len(failed) > 1 else ""
+                why = f" ({failed[0].name}: {failed[0].failed}{more})"
             raise RuntimeError(f"the loopback run stopped at round {self.recorder.last_row} of "
                                f"{self.cfg.steps}{why}")
         dropped = sum(sum(r.dropped.values()) for r in self.roles())

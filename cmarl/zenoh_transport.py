@@ -188,14 +188,14 @@ class ZenohTransport(Transport):
             self._publishers[key] = pub
         return pub
 
-    def await_subscribers(self, keys: list[str], timeout: float, stopped=None) -> list[str]:
+    def await_subscribers(self, keys: list[str], timeout: float) -> list[str]:
         """Zenoh drops a put for which this session knows no subscriber yet: wait, through
-        matching listeners, until each key has one. ``stopped()`` ends the wait early with
-        KeyboardInterrupt."""
+        matching listeners, until each key has one. The transport's ``stopped()`` ends the wait
+        early with KeyboardInterrupt."""
         if self._closed:
             raise TransportError("transport is closed")
         deadline = time.monotonic() + timeout
-        stopped = stopped or self.stopped
+        stopped = self.stopped
         missing = []
         for key in keys:
             pub = self._publisher(key)
