@@ -1,0 +1,85 @@
+"""Golden runs: today's code must write the bytes recorded in tests/golden/ (see its README).
+
+The loopback and Zenoh runs must match metrics.csv and policy.npy byte for byte and the summary
+field for field; the fast path, which sums in another order, to 1e-9 on every logged number.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+
+import pytest
+
+from cmarl.config import load_config
+
+GOLDEN = os.path.join(os.path.dirname(__file__), "golden")
+UNTIMED = ("steps_per_s", "wall_s", "transport", "endpoint", "run_id", "engine", "mode")
+CASES = {  # folder: (preset, steps)
+    "paper-seed7-3000": ("paper", 3000),
+    "tuned-seed7-1000": ("tuned", 1000),
+    "paper-seed7-1000": ("paper", 1000),
+}
+
+
+def config(name):
+    preset, steps = CASES[name]
+    return load_config(preset, None, {"seed": 7, "steps": steps})
+
+
+def read(path, mode="rb"):
+    with open(path, mode) as fh:
+        return fh.read()
+
+
+def summary_of(path):
+    s = json.loads(read(os.path.join(path, "summary.json"), "r"))
+    return {k: v for k, v in s.items() if k not in UNTIMED}
+
+
+def assert_same_run(out, name):
+    gold = os.path.join(GOLDEN, name)
+    for f in ("metrics.csv", "policy.npy"):
+        assert read(os.path.join(out, f)) == read(os.path.join(gold, f)), f
+    assert summary_of(out) == summary_of(gold)
+
+
+@pytest.mark.parametrize("name", ["paper-seed7-3000", "tuned-seed7-1000"])
+def test_loopback_run_is_golden(tmp_path, name):
+    from cmarl.runner import run_loopback
+
+    run_loopback(config(name), str(tmp_path), quiet=True, figures=False)
+    assert_same_run(str(tmp_path), name)
+
+
+@pytest.mark.zenoh
+def test_zenoh_run_is_golden(tmp_path):
+    from cmarl.launcher import run_zenoh
+
+    run_zenoh(config("paper-seed7-1000"), str(tmp_path), quiet=True)
+    assert_same_run(str(tmp_path), "paper-seed7-1000")
+
+
+def rows(path):
+    with open(os.path.join(path, "metrics.csv"), newline="") as fh:
+        return list(csv.reader(fh))
+
+
+@pytest.mark.parametrize("name", ["paper-seed7-3000", "tuned-seed7-1000"])
+def test_fast_path_is_golden_to_1e9(tmp_path, name):
+    from cmarl.fast import run_fast
+
+    run_fast(config(name), str(tmp_path), figures=False)
+    got, want = rows(str(tmp_path)), rows(os.path.join(GOLDEN, name))
+    assert got[0] == want[0] and len(got) == len(want)
+    checked = 0
+    for g, w in zip(got[1:], want[1:]):
+        for a, b in zip(g, w):
+            if b == "":
+                assert a == ""
+            else:
+                assert math.isclose(float(a), float(b), rel_tol=0, abs_tol=1e-9), (g[0], a, b)
+                checked += 1
+    assert checked >= 9 * (len(want) - 1)  # every agent's multiplier and the spreads, every row
