@@ -10,7 +10,7 @@ import os
 
 import numpy as np
 
-from cmarl.results import atomic_write
+from runtime.files import atomic_write
 
 from .learner import AgentState
 

@@ -38,15 +38,20 @@ class AgentState:
 class StepSizes:
     """alpha_t = alpha0 (t + t0)^-a etc. (SPEC 2); three timescales, critic fastest."""
 
-    alpha0: float = 1.0
-    alpha_exp: float = 0.6
-    alpha_t0: float = 1.0
-    beta0: float = 1.0
-    beta_exp: float = 0.75
-    beta_t0: float = 1.0
-    gamma0: float = 1.0
-    gamma_exp: float = 0.9
-    gamma_t0: float = 1.0
+    alpha0: float
+    alpha_exp: float
+    alpha_t0: float
+    beta0: float
+    beta_exp: float
+    beta_t0: float
+    gamma0: float
+    gamma_exp: float
+    gamma_t0: float
+
+    @staticmethod
+    def from_config(cfg) -> "StepSizes":
+        """The schedule of a run's config (its fields of the same names)."""
+        return StepSizes(**{f: getattr(cfg, f) for f in StepSizes.__dataclass_fields__})
 
     def at(self, t: int) -> tuple[float, float, float]:
         return (

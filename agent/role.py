@@ -24,11 +24,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cmarl.config import Config
-from cmarl.keys import Keys
-from cmarl.messages import Action, Gossip, Observation, Report, Weights
-from cmarl.role import Role
-from cmarl.transport import Transport
+from runtime.config import Config, max_agents
+from runtime.keys import Keys
+from runtime.messages import Action, Gossip, Observation, Report, Weights
+from runtime.role import Role
+from runtime.seeds import ROLE_AGENT, role_rng
+from runtime.transport import Transport
 
 from .learner import (
     AgentState,
@@ -43,11 +44,6 @@ from .learner import (
 )
 
 GOSSIP_WINDOW = 64  # rounds ahead a neighbour's gossip is buffered; further ahead is refused
-
-
-def step_sizes(cfg: Config) -> StepSizes:
-    return StepSizes(cfg.alpha0, cfg.alpha_exp, cfg.alpha_t0, cfg.beta0, cfg.beta_exp,
-                     cfg.beta_t0, cfg.gamma0, cfg.gamma_exp, cfg.gamma_t0)
 
 
 @dataclass
@@ -75,7 +71,7 @@ class AgentRole(Role):
         self.cfg = cfg
         self.game = game
         self.rng = rng
-        self.steps = step_sizes(cfg)
+        self.steps = StepSizes.from_config(cfg)
         self.b = np.asarray(game.b, dtype=float)
         self.state = state or AgentState.initial(game.actor_dim, game.critic_dim,
                                                  game.n_constraints, cfg.lambda_init)
@@ -104,6 +100,16 @@ class AgentRole(Role):
         # before our first observation, or has been gone for a round deadline mid-run.
         self.env_timeout = env_timeout
         self.env_since = clock()  # since when the environment's token has not been up; None: up
+
+    @classmethod
+    def from_config(cls, cfg: Config, game, transport: Transport, keys: Keys, agent_id: int,
+                    state: AgentState | None = None, rng: np.random.Generator | None = None,
+                    **kw) -> "AgentRole":
+        """Agent ``agent_id`` of the run: a fresh generator from the run's seed unless one is
+        resumed from a checkpoint with ``state``."""
+        rng = rng if rng is not None else role_rng(cfg.seed, ROLE_AGENT, agent_id)
+        return cls(agent_id, cfg, game, transport, keys, rng, state=state,
+                   max_agents=max_agents(cfg), **kw)
 
     # -- wiring -----------------------------------------------------------------------------------
 

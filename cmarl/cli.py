@@ -7,15 +7,16 @@ reason on stderr), 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import datetime
 import os
 import sys
-import time
 
-from .config import ConfigError, load_config, parse_override
-from .transport import TransportError
+from runtime.config import ConfigError, align_log_every, load_config, parse_override
+from runtime.transport import TransportError
 
 EXIT_FAIL, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
-EXTRA_COMMANDS: dict = {}  # filled by cmarl.research.add_commands
+LAB_COMMANDS: dict = {}  # filled by lab.cli.add_commands, for every command but a role's
+ROLES = ("router", "env", "topology", "agent", "status", "recorder")
 
 
 class UsageError(Exception):
@@ -65,18 +66,12 @@ def _load(args):
         value = getattr(args, name, None)
         if value is not None:
             overrides[name] = value
-    if overrides.get("eval_every") is not None and "log_every" not in overrides:
-        # a user who asks for evaluations every E rounds should not have to align log_every
-        import math
-
-        from .config import PRESETS, Config
-
-        log_every = PRESETS.get(args.preset, {}).get("log_every", Config.log_every)
-        overrides["log_every"] = math.gcd(log_every, overrides["eval_every"])
-    return load_config(args.preset, args.config, overrides)
+    return load_config(args.preset, args.config, align_log_every(args.preset, overrides))
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(lab: bool = True) -> argparse.ArgumentParser:
+    """The whole command line; with ``lab`` off, without the lab's commands (a role process
+    parses its own command and loads nothing of the lab)."""
     parser = _Parser(prog="cmarl", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -94,9 +89,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("config", help="print the resolved config as TOML")
     _config_args(p)
 
-    from .research import add_commands
+    if lab:
+        from lab.cli import add_commands
 
-    EXTRA_COMMANDS.update(add_commands(sub))
+        LAB_COMMANDS.update(add_commands(sub))
 
     p = sub.add_parser("router", help="a Zenoh router: the rendezvous point of a run")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
@@ -146,14 +142,15 @@ def _zenoh_args(p) -> None:
 
 def main(argv=None) -> int:
     try:
-        args = build_parser().parse_args(argv)
+        argv = sys.argv[1:] if argv is None else argv
+        args = build_parser(lab=not (argv and argv[0] in ROLES)).parse_args(argv)
     except UsageError as exc:
         print(str(exc), file=sys.stderr)
         return EXIT_USAGE
     except SystemExit as exc:  # --help
         return int(exc.code or 0)
     try:
-        return {**COMMANDS, **EXTRA_COMMANDS}[args.command](args)
+        return {**COMMANDS, **LAB_COMMANDS}[args.command](args)
     except (ConfigError, UsageError) as exc:
         print(f"cmarl: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -173,22 +170,12 @@ def cmd_config(args) -> int:
     return 0
 
 
-def _lp_bound(cfg, game):
-    """The LP bound, or a config error that says what to change."""
-    from .runner import lp_bound
-
-    try:
-        return lp_bound(cfg, game)
-    except RuntimeError as exc:
-        raise ConfigError(f"this game has no LP bound: {exc}") from None
-
-
 def cmd_bound(args) -> int:
-    from .runner import build_game
+    from environment import game_from_config
+    from environment.evaluation import lp_bound
 
     cfg = _load(args)
-    game = build_game(cfg)
-    j_star, lam = _lp_bound(cfg, game)
+    j_star, lam = lp_bound(game_from_config(cfg)).as_tuple()
     print(f"agents            {cfg.agents}")
     print(f"J* (LP bound)     {j_star:.10g}")
     print("lambda* (dual)    " + ", ".join(f"{x:.10g}" for x in lam))
@@ -196,7 +183,7 @@ def cmd_bound(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from .plots import draw_figures
+    from recorder.plots import draw_figures
 
     path = os.path.join(args.dir, "metrics.csv")
     if not os.path.exists(path):
@@ -211,34 +198,38 @@ def cmd_plot(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from . import runner
+    from environment import game_from_config
+    from environment.evaluation import run_bound
+    from recorder.summary import print_summary
+    from topology.weights import rho_of_config
+
+    from .progress import Progress
 
     cfg = _load(args)
-    out = args.out or runner.default_out_dir()
-    game = runner.build_game(cfg)
-    j_star, lam_star = _lp_bound(cfg, game)
-    from .config import check_lambda_max
-
-    check_lambda_max(cfg, lam_star)
+    out = args.out or default_out_dir()
+    bound = run_bound(cfg, game_from_config(cfg))  # solved once for the whole run
     try:  # only now: a refused config leaves no empty run directory behind
         os.makedirs(out, exist_ok=True)
     except OSError as exc:
         raise UsageError(f"cannot create run directory {out}: {exc.strerror}") from None
-    rho = runner.rho_estimate(cfg)
+    rho = rho_of_config(cfg)
     if not args.quiet:
         print(f"cmarl run: {cfg.agents} agents, {cfg.steps} rounds, seed {cfg.seed}, "
               f"{cfg.features} features, {cfg.transport} transport -> {out}")
         print(f"consensus weights: {cfg.topology}, rho = {rho:.4f} (spectral norm of "
-              f"E[Xi^T (I - 11^T/N) Xi]); LP bound J* = {j_star:.6g}, lambda* = "
-              + ", ".join(f"{x:.6g}" for x in lam_star))
-    bar = None if args.quiet else Progress(cfg.steps)
-    if cfg.transport == "loopback":
-        summary = runner.run_loopback(cfg, out, progress=bar, quiet=args.quiet)
-    else:
-        from .launcher import run_zenoh
+              f"E[Xi^T (I - 11^T/N) Xi]); LP bound J* = {bound.j_star:.6g}, lambda* = "
+              + ", ".join(f"{x:.6g}" for x in bound.lambda_star))
+    bar = Progress(cfg.steps, quiet=args.quiet)
+    try:
+        if cfg.transport == "loopback":
+            from .loopback_run import run_loopback
 
-        summary = run_zenoh(cfg, out, progress=bar, quiet=args.quiet)
-    if bar is not None:
+            summary = run_loopback(cfg, out, progress=bar, quiet=args.quiet, bound=bound)
+        else:
+            from .launcher import run_zenoh
+
+            summary = run_zenoh(cfg, out, progress=bar, quiet=args.quiet, bound=bound)
+    finally:
         bar.close()
     summary["rho"] = rho
     if not args.quiet:
@@ -246,70 +237,25 @@ def cmd_run(args) -> int:
     return 0 if summary.get("completed", True) else EXIT_FAIL
 
 
-def print_summary(s: dict, out: str) -> None:
-    def f(x, spec=".6g"):
-        return "-" if x is None else format(x, spec)
-
-    g = s["G"][0] if s.get("G") else None
-    gb = s["G_minus_b"][0] if s.get("G_minus_b") else None
-    rows = [
-        ("rounds", f(s["steps"], "d")),
-        ("agents live at the end", ", ".join(map(str, s["live_agents"]))),
-        ("exact J (final joint policy)", f(s["J"])),
-        ("LP bound J*", f(s["lp_bound"]["J_star"])),
-        ("J / J*", f(s.get("J_over_J_star"), ".4f")),
-        ("exact G", f(g)),
-        ("G - b", f(gb, "+.5f")),
-        ("mean multiplier", ", ".join(f(x) for x in s["lambda_mean"])),
-        ("LP multiplier lambda*", ", ".join(f(x) for x in s["lp_bound"]["lambda_star"])),
-        ("multiplier spread", f(s["lambda_spread"], ".3e")),
-        ("rounds per second", f(s["steps_per_s"], ".1f")),
-        ("wall time (s)", f(s["wall_s"], ".2f")),
-        ("join/leave events", str(len(s.get("events", [])))),
-        ("messages dropped", str(s.get("dropped_messages", 0))),
-    ]
-    width = max(len(k) for k, _ in rows)
-    print()
-    print("-" * (width + 24))
-    for k, v in rows:
-        print(f"{k:<{width}}  {v}")
-    print("-" * (width + 24))
-    print(f"wrote {out}/: config.toml metrics.csv summary.json policy.npy "
-          f"multipliers.png objective.png")
+def default_out_dir() -> str:
+    """runs/<timestamp>, made unique: two runs started in the same second get two folders."""
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    path, n = os.path.join("runs", stamp), 1
+    while os.path.exists(path):
+        n += 1
+        path = os.path.join("runs", f"{stamp}-{n}")
+    return path
 
 
-class Progress:
-    """A one-line progress bar on stderr (redrawn at most ten times a second)."""
-
-    def __init__(self, total: int, stream=sys.stderr):
-        self.total, self.stream = total, stream
-        self.start = time.perf_counter()
-        self.last = 0.0
-        self.tty = stream.isatty()
-
-    def __call__(self, done: int) -> None:
-        now = time.perf_counter()
-        if now - self.last < (0.1 if self.tty else 5.0) and done < self.total:
-            return
-        self.last = now
-        frac = done / self.total if self.total else 1.0
-        rate = done / (now - self.start) if now > self.start else 0.0
-        bar = "#" * int(30 * frac)
-        line = f"[{bar:<30}] {done}/{self.total} rounds {rate:,.0f}/s"
-        self.stream.write(("\r" + line) if self.tty else (line + "\n"))
-        self.stream.flush()
-
-    def close(self) -> None:
-        if self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
+MAINS = {"router": "cmarl.router", "env": "environment.main", "topology": "topology.main",
+         "agent": "agent.main", "status": "cmarl.status", "recorder": "recorder.main"}
 
 
 def _role(name):
     def command(args) -> int:
-        from . import processes
+        import importlib
 
-        from .keys import check_run_id
+        from runtime.keys import check_run_id
 
         try:
             if hasattr(args, "run"):
@@ -318,13 +264,13 @@ def _role(name):
             raise UsageError(str(exc)) from None
         if getattr(args, "listen", None) is None and os.environ.get("CMARL_LISTEN"):
             args.listen = [os.environ["CMARL_LISTEN"]]
-        return getattr(processes, f"{name}_main")(args)
+        return importlib.import_module(MAINS[name]).main(args)
 
     return command
 
 
 COMMANDS = {"run": cmd_run, "bound": cmd_bound, "plot": cmd_plot, "config": cmd_config,
-            **{n: _role(n) for n in ("router", "env", "topology", "agent", "status", "recorder")}}
+            **{n: _role(n) for n in ROLES}}
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -17,11 +17,16 @@ import sys
 import time
 import uuid
 
-from .config import Config, ConfigError, check_lambda_max
-from .keys import Keys
-from .processes import POLL
-from .results import atomic_write, write_json
-from .zenoh_transport import ZenohTransport, make_config
+from environment import game_from_config
+from environment.evaluation import Bound, run_bound
+from recorder.recorder import Recorder
+from recorder.summary import finish_recorded_run
+from runtime.config import Config, ConfigError
+from runtime.files import atomic_write, write_json
+from runtime.keys import Keys
+from runtime.messages import Stop
+from runtime.shell import POLL
+from runtime.zenoh_transport import ZenohTransport, make_config
 
 STOP_GRACE = 10.0  # seconds children get to exit after Stop before SIGTERM, then SIGKILL
 
@@ -125,13 +130,10 @@ class Children:
 
 
 def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
-              run_id: str | None = None, endpoint: str | None = None) -> dict:
-    from .messages import Stop
-    from .runner import build_game, build_recorder, finish_run, lp_bound
-
-    game = build_game(cfg)
-    lp = lp_bound(cfg, game)
-    check_lambda_max(cfg, lp[1])
+              run_id: str | None = None, endpoint: str | None = None,
+              bound: Bound | None = None) -> dict:
+    game = game_from_config(cfg)
+    bound = run_bound(cfg, game) if bound is None else bound
     run_id = run_id or f"run-{uuid.uuid4().hex[:8]}"
     endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
     keys = Keys(run_id)
@@ -167,7 +169,7 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         conf = make_config("peer", [endpoint], ["tcp/127.0.0.1:0"], cfg.lease_ms)
         transport = ZenohTransport.open(conf, retry_for=30.0, inbox=f"{keys.prefix}/metrics/**")
         log = (lambda text: None) if quiet else None
-        recorder = build_recorder(cfg, game, transport, keys, out_dir, log=log)
+        recorder = Recorder.from_config(cfg, game, transport, keys, out_dir, log=log)
         recorder.start()
         started = None
         ready = False
@@ -228,15 +230,12 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
                                    f"{p['proc'].returncode} (see {out_dir}/logs/{name}.log)")
         wall = time.perf_counter() - (started or time.perf_counter())
         transport.put(keys.stop, Stop("run complete").encode())
-        live = recorder.final["ids"]  # who finished the last round (tokens go as agents exit)
         recorder.close()
         transport.close()
         transport = None
         children.stop_all()
-        events = [(e["round"], e["agent"], e["event"], e["reason"]) for e in recorder.events]
-        return finish_run(cfg, out_dir, game, lp, recorder, wall, transport="zenoh", live=live,
-                          events=events, dropped=sum(recorder.dropped.values()),
-                          extra={"run_id": run_id, "endpoint": endpoint})
+        return finish_recorded_run(cfg, out_dir, game, bound, recorder, wall,
+                                   extra={"run_id": run_id, "endpoint": endpoint})
     finally:
         if transport is not None:
             try:

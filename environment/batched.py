@@ -1,4 +1,4 @@
-"""Batched views of the Cournot game for the in-process fast path (cmarl/fast.py).
+"""Batched views of the Cournot game for the in-process fast path (lab/fast.py).
 
 The per-agent runtime asks the game one agent at a time; the fast path holds all N agents'
 states as arrays and asks once per round for all of them. Everything here computes the same
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cournot import N_LEVELS, Cournot, _mix, _to_unit
+from .cournot import N_LEVELS, Cournot, _mix, _to_unit, transition_p
 
 _sum = np.add.reduce
 
@@ -61,8 +61,7 @@ class BatchedCournot:
         h = self.game.h
         c = -(x * a - h * a)
         g = self.m * x
-        p = min(max(0.1 + 0.8 * (1.0 - q / n), 0.0), 1.0)
-        next_state = int(rng.binomial(N_LEVELS, p))
+        next_state = int(rng.binomial(N_LEVELS, transition_p(q, n)))
         if self.game.noise > 0:
             c = c + rng.normal(0.0, self.game.noise, size=n)
             g = g + rng.normal(0.0, self.game.noise, size=(n, 1))

@@ -62,6 +62,14 @@ _TAG_CRITIC_MEMBER = 0x5EED0002
 _TAG_ACTOR = 0x5EED0003
 
 
+def transition_p(q, n: int):
+    """SPEC 3: the next state's index is Binomial(9, p) with p = 0.1 + 0.8 (1 - Q / N), Q the
+    market's production in units (a float, or an array of them); clipped to [0, 1] against
+    rounding only (for 0 <= Q <= N it lies in [0.1, 0.9])."""
+    p = 0.1 + 0.8 * (1.0 - q / n)
+    return np.clip(p, 0.0, 1.0) if isinstance(p, np.ndarray) else min(max(p, 0.0), 1.0)
+
+
 def _mix(z: np.ndarray) -> np.ndarray:
     """splitmix64 finaliser on a uint64 *array* (wraparound multiplication; numpy wraps array
     uint64 arithmetic silently, so callers never pass numpy scalars here)."""
@@ -274,8 +282,7 @@ class Cournot:
         h = self.h
         c = np.array([-(x * a - h * a) for a in (j / N_LEVELS for j in acts)])
         g = np.array([[self.m_of(i) * x] for i in ids])
-        p = min(max(0.1 + 0.8 * (1.0 - q / n), 0.0), 1.0)
-        next_state = int(rng.binomial(N_LEVELS, p))
+        next_state = int(rng.binomial(N_LEVELS, transition_p(q, n)))
         if self.noise > 0:
             c = c + rng.normal(0.0, self.noise, size=n)
             g = g + rng.normal(0.0, self.noise, size=(n, 1))
@@ -384,8 +391,7 @@ class Cournot:
         cbar = -(x - self.h) * q[None, :] / n
         m_mean = float(np.mean([self.m_of(int(i)) for i in ids]))
         gbar = (m_mean * x)[:, :, None]
-        p = np.clip(0.1 + 0.8 * (1.0 - q / n), 0.0, 1.0)
-        p_next = _binom_pmf(N_LEVELS, p)
+        p_next = _binom_pmf(N_LEVELS, transition_p(q, n))
         return q_int, cbar, gbar, p_next
 
     def _check_ids(self, agent_ids, n: int | None) -> tuple[int, ...]:
@@ -511,8 +517,7 @@ class Cournot:
         cost = c.mean(axis=2).ravel()
         m = np.array([self.m_of(i) for i in ids])
         gcost = (x[:, :, None] * m[None, None, :]).mean(axis=2).reshape(1, -1)
-        p = np.clip(0.1 + 0.8 * (1.0 - q / n), 0.0, 1.0)
-        p_next = _binom_pmf(N_LEVELS, p)  # (A, S)
+        p_next = _binom_pmf(N_LEVELS, transition_p(q, n))  # (A, S)
         n_a = joint.shape[0]
         flow_out = np.kron(np.eye(N_STATES), np.ones((1, n_a)))
         flow_next = np.tile(p_next.T, (1, N_STATES))

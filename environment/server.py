@@ -12,15 +12,23 @@ import time
 
 import numpy as np
 
-from cmarl.config import Config
-from cmarl.keys import Keys
-from cmarl.messages import TICK_EVERY, Action, Event, Observation, Tick
-from cmarl.role import Role
-from cmarl.transport import Transport
+from runtime.config import Config
+from runtime.keys import Keys
+from runtime.messages import TICK_EVERY, Action, Event, Observation, Tick
+from runtime.role import Role
+from runtime.seeds import ROLE_ENV, role_rng
+from runtime.transport import Transport
 
 
 class EnvironmentServer(Role):
     name = "environment"
+
+    @classmethod
+    def from_config(cls, cfg: Config, game, transport: Transport, keys: Keys,
+                    log=None) -> "EnvironmentServer":
+        """The run's environment over its initial market 0..agents-1."""
+        return cls(cfg, game, transport, keys, role_rng(cfg.seed, ROLE_ENV), range(cfg.agents),
+                   log=log)
 
     def __init__(self, cfg: Config, game, transport: Transport, keys: Keys,
                  rng: np.random.Generator, initial_agents, log=None, clock=time.monotonic):

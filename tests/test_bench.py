@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from cmarl.bench_zenoh import cpu_times, share
+from lab.bench import cpu_times, share
 
 
 def test_share_of_synthetic_times():
@@ -37,7 +37,7 @@ def test_lockstep_prototype_runs_its_rounds(router, learn):
     leaves no process behind."""
     import multiprocessing as mp
 
-    from bench.lockstep import measure
+    from lab.prototypes.lockstep import measure
 
     m = measure(router, agents=3, steps=150, learn=learn)
     assert m["actions_received"] == 151 * 3  # steps 0..150, every agent's action each step
@@ -46,7 +46,7 @@ def test_lockstep_prototype_runs_its_rounds(router, learn):
 
 
 def test_lockstep_prototype_refuses_impossible_settings(router):
-    from bench.lockstep import measure
+    from lab.prototypes.lockstep import measure
 
     for kw in ({"agents": 1}, {"steps": 0}, {"degree": 3, "agents": 3}, {"degree": 0}):
         with pytest.raises(ValueError):
@@ -55,7 +55,7 @@ def test_lockstep_prototype_refuses_impossible_settings(router):
 
 def test_lockstep_neighbours_send_and_receive_the_same_count():
     """Each agent waits for as many gossip messages as it receives: out-degree = in-degree."""
-    from bench.lockstep import _neighbours
+    from lab.prototypes.lockstep import _neighbours
 
     for agents in range(2, 9):
         for degree in range(1, agents):

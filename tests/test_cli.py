@@ -12,7 +12,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from cmarl.config import Config, load_config
+from runtime.config import Config, load_config
 
 PNG = b"\x89PNG\r\n\x1a\n"
 J_STAR_5 = -2.266373891
@@ -220,9 +220,9 @@ def test_run_writes_policy(run_dir):
     assert np.all(policy >= 0)
     np.testing.assert_allclose(policy.sum(axis=2), 1.0, atol=1e-12)
     # the policy of the summary's J: re-evaluate it exactly
-    from cmarl.runner import build_game
+    from environment import game_from_config
 
-    J, G = build_game(load_config(None, run_dir / "config.toml")).exact(policy, tuple(range(5)))
+    J, G = game_from_config(load_config(None, run_dir / "config.toml")).exact(policy, tuple(range(5)))
     summary = json.loads((run_dir / "summary.json").read_text())
     assert J == pytest.approx(summary["J"], rel=1e-12)
     assert np.atleast_1d(G)[0] == pytest.approx(summary["G"][0], rel=1e-12)

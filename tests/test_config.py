@@ -1,4 +1,4 @@
-"""Tests of cmarl/config.py: presets, TOML files, overrides, validation, as_toml round trip."""
+"""Tests of runtime/config.py: presets, TOML files, overrides, validation, as_toml round trip."""
 
 from __future__ import annotations
 
@@ -9,15 +9,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from cmarl.config import (
-    PRESETS,
-    Config,
-    ConfigError,
-    check_lambda_max,
-    load_config,
-    parse_override,
-    validate,
-)
+from runtime.config import (PRESETS, Config, ConfigError, check_lambda_max, load_config,
+    parse_override, validate)
 
 
 def write(tmp_path, text, name="cfg.toml", mode="w"):

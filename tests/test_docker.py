@@ -12,8 +12,8 @@ import uuid
 
 import pytest
 
-from cmarl.keys import Keys
-from cmarl.messages import Event, MessageError, Tick, decode
+from runtime.keys import Keys
+from runtime.messages import Event, MessageError, Tick, decode
 from zhelpers import REPO, pump_until
 
 pytestmark = pytest.mark.docker
@@ -76,7 +76,7 @@ class Compose:
 
 
 def _client(endpoint: str):
-    from cmarl.zenoh_transport import ZenohTransport, make_config
+    from runtime.zenoh_transport import ZenohTransport, make_config
 
     return ZenohTransport.open(make_config("client", [endpoint], [], 2000), retry_for=60.0)
 

@@ -1,4 +1,4 @@
-"""The fast path (cmarl/fast.py) against the per-agent learning rule and the per-agent runtime.
+"""The fast path (lab/fast.py) against the per-agent learning rule and the per-agent runtime.
 
 Pieces first (batched game, weights, sampling, local and consensus updates against
 agent/learner.py), then whole runs: fast-path metrics.csv equal to run_loopback's on every logged
@@ -13,14 +13,14 @@ import json
 import numpy as np
 import pytest
 
-from agent.learner import (AgentState, LocalResult, Transition, consensus_update, local_update,
-                           sample_action, softmax_policy)
-from agent.role import step_sizes
-from cmarl.config import load_config
-from cmarl.fast import (BatchState, Uniforms, WeightStream, batched_consensus,
-                        batched_local_update, batched_sample, batched_softmax, policy_tables,
-                        run_fast)
-from cmarl.runner import ROLE_TOPOLOGY, build_game, role_rng, run_loopback
+from agent.learner import (AgentState, LocalResult, StepSizes, Transition, consensus_update,
+                           local_update, sample_action, softmax_policy)
+from runtime.config import load_config
+from lab.fast import (BatchState, Uniforms, WeightStream, batched_consensus, batched_local_update,
+    batched_sample, batched_softmax, policy_tables, run_fast)
+from runtime.seeds import ROLE_TOPOLOGY, role_rng
+from environment import game_from_config
+from cmarl.loopback_run import run_loopback
 from environment.batched import BatchedCournot
 
 N = 5
@@ -28,7 +28,7 @@ FEATURES = ("paper", "structured")
 
 
 def game_of(features: str, n: int = N):
-    return build_game(load_config("paper", None, {"features": features, "agents": n}))
+    return game_from_config(load_config("paper", None, {"features": features, "agents": n}))
 
 
 # -- the batched game -----------------------------------------------------------------------------
@@ -116,7 +116,7 @@ def stack(states) -> BatchState:
 def test_batched_local_and_consensus_updates_equal_the_learner(features, theta_max):
     cfg = load_config("tuned", None, {"theta_max": float(theta_max)}) if theta_max != np.inf \
         else load_config("paper")
-    steps = step_sizes(cfg)
+    steps = StepSizes.from_config(cfg)
     game = game_of(features)
     bg = BatchedCournot(game, range(N))
     b = np.asarray(game.b)

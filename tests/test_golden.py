@@ -13,7 +13,7 @@ import os
 
 import pytest
 
-from cmarl.config import load_config
+from runtime.config import load_config
 
 GOLDEN = os.path.join(os.path.dirname(__file__), "golden")
 UNTIMED = ("steps_per_s", "wall_s", "transport", "endpoint", "run_id", "engine", "mode")
@@ -48,7 +48,7 @@ def assert_same_run(out, name):
 
 @pytest.mark.parametrize("name", ["paper-seed7-3000", "tuned-seed7-1000"])
 def test_loopback_run_is_golden(tmp_path, name):
-    from cmarl.runner import run_loopback
+    from cmarl.loopback_run import run_loopback
 
     run_loopback(config(name), str(tmp_path), quiet=True, figures=False)
     assert_same_run(str(tmp_path), name)
@@ -69,7 +69,7 @@ def rows(path):
 
 @pytest.mark.parametrize("name", ["paper-seed7-3000", "tuned-seed7-1000"])
 def test_fast_path_is_golden_to_1e9(tmp_path, name):
-    from cmarl.fast import run_fast
+    from lab.fast import run_fast
 
     run_fast(config(name), str(tmp_path), figures=False)
     got, want = rows(str(tmp_path)), rows(os.path.join(GOLDEN, name))

@@ -7,6 +7,7 @@ paper step sizes, so alpha = 4^-0.6, beta = 4^-0.75, gamma = 4^-0.9.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -33,6 +34,9 @@ from agent.learner import (
     td_error,
 )
 
+from runtime.config import Config
+
+PAPER_STEPS = StepSizes.from_config(Config())  # the paper's schedule (SPEC 2)
 T = 3
 ALPHA = 4.0 ** -0.6
 BETA = 4.0 ** -0.75
@@ -72,7 +76,7 @@ P1 = math.exp(-0.25) / (math.exp(0.5) + math.exp(-0.25))
 
 
 def test_step_sizes_paper_values():
-    s = StepSizes()
+    s = PAPER_STEPS
     assert s.at(0) == (1.0, 1.0, 1.0)  # (0 + 1)^-x = 1
     a, b, g = s.at(3)
     assert a == pytest.approx(0.43527528164806206, rel=1e-14)  # 4^-0.6
@@ -84,7 +88,7 @@ def test_step_sizes_paper_values():
 
 
 def test_step_sizes_custom_scale_exponent_offset():
-    s = StepSizes(alpha0=2.0, alpha_exp=0.5, alpha_t0=100.0,
+    s = replace(PAPER_STEPS, alpha0=2.0, alpha_exp=0.5, alpha_t0=100.0,
                   beta0=3.0, beta_exp=2 / 3, beta_t0=20.0,
                   gamma0=0.5, gamma_exp=0.75, gamma_t0=37.0)
     a, b, g = s.at(44)
@@ -347,7 +351,7 @@ def test_projections_hold_on_random_inputs():
 
 def test_local_update_tiny_case_by_hand():
     state, x = tiny_state(), tiny_transition()
-    res = local_update(state, x, T, StepSizes(), B, math.inf)
+    res = local_update(state, x, T, PAPER_STEPS, B, math.inf)
     assert isinstance(res, LocalResult)
     l = 2.0 + 0.5 * (0.9 - 0.75)  # (1) 2.075
     delta = l - 0.1 + 1.0 - 2.0  # (4) 0.975
@@ -370,7 +374,7 @@ def test_local_update_tiny_case_by_hand():
 
 
 def test_local_update_projection_applies():
-    res = local_update(tiny_state(), tiny_transition(), T, StepSizes(), B, 0.3)
+    res = local_update(tiny_state(), tiny_transition(), T, PAPER_STEPS, B, 0.3)
     step = BETA * 2.5 * P1 * P1
     np.testing.assert_allclose(res.state.theta, [0.3, -0.25 + step], rtol=1e-14)
 
@@ -378,19 +382,19 @@ def test_local_update_projection_applies():
 def test_local_update_advantage_uses_old_critic():
     # with w^t = 0 the advantage is 0 whatever the TD step does to w~: theta must not move
     st = AgentState(np.array([0.5, -0.25]), np.zeros(3), np.array([0.5]), np.array([0.2]), 0.1)
-    res = local_update(st, tiny_transition(), T, StepSizes(), B, math.inf)
+    res = local_update(st, tiny_transition(), T, PAPER_STEPS, B, math.inf)
     np.testing.assert_array_equal(res.state.theta, [0.5, -0.25])
     assert np.any(res.state.critic != 0.0)  # while w~ did move
 
 
 def test_consensus_update_tiny_case_by_hand():
-    local = local_update(tiny_state(), tiny_transition(), T, StepSizes(), B, math.inf)
+    local = local_update(tiny_state(), tiny_transition(), T, PAPER_STEPS, B, math.inf)
     other_critic = np.array([0.0, 4.0, 2.0])
     # agent 1 (self) with neighbour 0: rows in ascending id, weights (0.25, 0.75)
     weights = np.array([0.25, 0.75])
     critics = np.array([other_critic, local.state.critic])
     lams = np.array([[0.2], [0.5]])
-    new = consensus_update(local, T, weights, critics, lams, StepSizes(), B, 30.0)
+    new = consensus_update(local, T, weights, critics, lams, PAPER_STEPS, B, 30.0)
     np.testing.assert_allclose(new.critic, 0.25 * other_critic + 0.75 * local.state.critic,
                                rtol=1e-14)
     mixed = 0.25 * 0.2 + 0.75 * 0.5  # 0.425
@@ -403,7 +407,7 @@ def test_consensus_update_tiny_case_by_hand():
     assert new.lagrangian_avg == local.state.lagrangian_avg
     # projection at lambda_max
     capped = consensus_update(local, T, weights, critics, np.array([[40.0], [40.0]]),
-                              StepSizes(), B, 30.0)
+                              PAPER_STEPS, B, 30.0)
     np.testing.assert_array_equal(capped.multiplier, [30.0])
 
 
@@ -438,7 +442,7 @@ def test_two_agents_many_rounds_match_straight_line_reimplementation():
     rng = np.random.default_rng(42)
     n_actions, cdim, adim, K = 2, 3, 2, 1
     b = np.array([0.4])
-    steps = StepSizes(alpha_t0=2.0, beta0=2.0, gamma0=3.0)
+    steps = replace(PAPER_STEPS, alpha_t0=2.0, beta0=2.0, gamma0=3.0)
     theta_max, lam_max = 0.8, 2.0
     states = [AgentState.initial(adim, cdim, K, 0.3) for _ in range(2)]
     ref = [dict(theta=[0.0] * adim, w=[0.0] * cdim, lam=[0.3], G=[0.0], L=0.0) for _ in range(2)]

@@ -1,4 +1,4 @@
-"""Whole runs on the in-process loopback bus (cmarl.runner.run_loopback)."""
+"""Whole runs on the in-process loopback bus (cmarl.loopback_run.run_loopback)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from cmarl.config import load_config
-from cmarl.runner import run_loopback
+from runtime.config import load_config
+from cmarl.loopback_run import run_loopback
 
 N = 5
 MAX_AGENTS = 10  # max(2 N, N + 4): the width of the lambda columns

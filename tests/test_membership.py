@@ -7,8 +7,8 @@ import csv
 import numpy as np
 import pytest
 
-from cmarl.config import load_config
-from cmarl.runner import LoopbackRun
+from runtime.config import load_config
+from cmarl.loopback_run import LoopbackRun
 
 
 def rows(out_dir):
@@ -117,14 +117,15 @@ def test_join_refuses_a_live_id_and_ids_beyond_the_limit(tmp_path):
 
 def test_agent_mixing_folds_absent_neighbours_into_its_own_weight():
     """Unit level: the consensus row is restricted to the agents of the round."""
-    from cmarl.keys import Keys
-    from cmarl.runner import build_agent, build_game
-    from cmarl.transport import LoopbackBus, LoopbackTransport
+    from runtime.keys import Keys
+    from agent.role import AgentRole
+    from environment import game_from_config
+    from runtime.loopback import LoopbackBus, LoopbackTransport
 
     cfg = load_config("paper", None, {"transport": "loopback"})
-    game = build_game(cfg)
+    game = game_from_config(cfg)
     bus = LoopbackBus()
-    agent = build_agent(cfg, game, LoopbackTransport(bus), Keys("u"), 1)
+    agent = AgentRole.from_config(cfg, game, LoopbackTransport(bus), Keys("u"), 1)
     from agent.learner import AgentState, LocalResult
     from agent.role import _Mixing
 
@@ -138,19 +139,19 @@ def test_agent_mixing_folds_absent_neighbours_into_its_own_weight():
 
 
 def test_a_granted_id_whose_agent_never_comes_is_freed(tmp_path):
-    from cmarl.messages import JoinReply, JoinRequest, decode
-    from cmarl.transport import LoopbackTransport
+    from runtime.messages import JoinReply, JoinRequest, decode
+    from runtime.loopback import LoopbackTransport
 
     run, now = make(tmp_path, "g", steps=300, round_deadline=5.0)
     run.topology.clock = lambda: now[0]
     run.advance(until=50)
     t = LoopbackTransport(run.bus)
-    reply = decode(t.query(run.keys.join, JoinRequest(None, None).encode(), 1.0), JoinReply)
+    reply = decode(t.query(run.keys.join, JoinRequest(None).encode(), 1.0), JoinReply)
     assert reply.accepted and reply.agent == 5 and 5 in run.topology.members
     now[0] += 6.0
     run.topology.poll(now[0])
     assert 5 not in run.topology.members and 5 not in run.topology.granted
-    again = decode(t.query(run.keys.join, JoinRequest(None, None).encode(), 1.0), JoinReply)
+    again = decode(t.query(run.keys.join, JoinRequest(None).encode(), 1.0), JoinReply)
     assert again.agent == 5, "the id is free again"
     run.advance()
     assert run.finish()["live_agents"] == [0, 1, 2, 3, 4]
@@ -159,14 +160,15 @@ def test_a_granted_id_whose_agent_never_comes_is_freed(tmp_path):
 def test_a_joiner_keeps_the_rows_sent_before_its_first_observation():
     """Regression: rows resent when a joiner's token appears come before it knows the round;
     they begin at its first round in the weights, far beyond round 0, and must be kept."""
-    from cmarl.keys import Keys
-    from cmarl.messages import Weights
-    from cmarl.runner import build_agent, build_game
-    from cmarl.transport import LoopbackBus, LoopbackTransport
+    from runtime.keys import Keys
+    from runtime.messages import Weights
+    from agent.role import AgentRole
+    from environment import game_from_config
+    from runtime.loopback import LoopbackBus, LoopbackTransport
 
     cfg = load_config("paper", None, {"transport": "loopback"})
-    game = build_game(cfg)
-    agent = build_agent(cfg, game, LoopbackTransport(LoopbackBus()), Keys("u"), 5,
+    game = game_from_config(cfg)
+    agent = AgentRole.from_config(cfg, game, LoopbackTransport(LoopbackBus()), Keys("u"), 5,
                         first_gossip_round=3808)
     rows = Weights(5, 3808, tuple((4, 5) for _ in range(16)),
                    tuple(np.array([0.5, 0.5]) for _ in range(16)))
@@ -181,13 +183,14 @@ def test_a_joiner_keeps_the_rows_sent_before_its_first_observation():
 def test_an_agent_gives_up_when_the_environment_is_missing_or_gone():
     """With env_timeout set (process runs): no environment within it before the first
     observation, or gone for a round deadline mid-run, ends the agent with a reason."""
-    from cmarl.keys import Keys
-    from cmarl.messages import Observation
-    from cmarl.runner import build_agent, build_game
-    from cmarl.transport import LoopbackBus, LoopbackTransport
+    from runtime.keys import Keys
+    from runtime.messages import Observation
+    from agent.role import AgentRole
+    from environment import game_from_config
+    from runtime.loopback import LoopbackBus, LoopbackTransport
 
     cfg = load_config("paper", None, {"transport": "loopback", "round_deadline": 5.0})
-    game = build_game(cfg)
+    game = game_from_config(cfg)
     bus = LoopbackBus()
     now = [0.0]
 
@@ -196,7 +199,7 @@ def test_an_agent_gives_up_when_the_environment_is_missing_or_gone():
     env.subscribe(Keys("u").report(0), lambda key, payload: None)
 
     def agent():
-        a = build_agent(cfg, game, LoopbackTransport(bus), Keys("u"), 0, env_timeout=30.0)
+        a = AgentRole.from_config(cfg, game, LoopbackTransport(bus), Keys("u"), 0, env_timeout=30.0)
         a.clock = lambda: now[0]
         a.start()
         bus.run()

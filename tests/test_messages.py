@@ -1,4 +1,4 @@
-"""Tests of cmarl/messages.py: every message round-trips bit for bit, and hostile input raises
+"""Tests of runtime/messages.py: every message round-trips bit for bit, and hostile input raises
 MessageError and only MessageError (property-style loops, no hypothesis)."""
 
 from __future__ import annotations
@@ -10,25 +10,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from cmarl import messages as M
-from cmarl.messages import (
-    ALL_MESSAGES,
-    MAX_INT,
-    VERSION,
-    Action,
-    Event,
-    Gossip,
-    JoinReply,
-    JoinRequest,
-    Message,
-    MessageError,
-    Observation,
-    Report,
-    Stop,
-    Tick,
-    Weights,
-    decode,
-)
+from runtime import messages as M
+from runtime.messages import (ALL_MESSAGES, MAX_INT, VERSION, Action, Event, Gossip, JoinReply,
+    JoinRequest, Message, MessageError, Observation, Report, Stop, Tick, Weights, decode)
 
 TRICKY = np.array([-0.0, 1e-300, 1 / 3, -2.5e300, 5e-324, 0.1, -1.0, 2.0 ** 52 + 1])
 
@@ -61,7 +45,7 @@ SAMPLES: dict[str, list[Message]] = {
     ],
     "event": [Event(3, 1, "join", "free id ünïcode ✓"), Event(0, 0, "leave", "")],
     "stop": [Stop("done"), Stop(""), Stop("x" * 4096)],
-    "join_request": [JoinRequest(None, None), JoinRequest(3, 100), JoinRequest(None, 0)],
+    "join_request": [JoinRequest(None), JoinRequest(3), JoinRequest(0)],
     "join_reply": [JoinReply(2, True, "ok", 17), JoinReply(0, False, "full", 0)],
 }
 if hasattr(M, "Document"):
@@ -181,7 +165,7 @@ def test_random_bytes_raise_message_error_only():
     for seed in range(300):
         rng = np.random.default_rng(10_000 + seed)
         for n in (1, 3, 9, 27):
-            decode_or_message_error(b"\x95\x01\xa6action" + rng.bytes(n))
+            decode_or_message_error(b"\x95" + bytes([VERSION]) + b"\xa6action" + rng.bytes(n))
 
 
 def test_non_bytes_and_non_message_payloads():
@@ -214,15 +198,15 @@ def test_bit_flips_of_valid_payloads_raise_message_error_only():
 
 def test_wrong_version_refused():
     good = body(Action(7, 2, 9))
-    for version in (0, 2, -1, 255, 2**40, "1", None, b"\x01", [1], 1.5):
+    for version in (0, VERSION - 1, VERSION + 1, -1, 255, 2**40, "1", None, b"\x01", [1], 1.5):
         assert_refused(pack([version, *good[1:]]))
     with pytest.raises(MessageError, match="version"):
-        decode(pack([2, *good[1:]]))
+        decode(pack([VERSION + 1, *good[1:]]))
 
 
 def test_version_must_be_an_integer_not_bool_or_float():
     good = body(Action(7, 2, 9))
-    for version in (True, 1.0):
+    for version in (True, float(VERSION)):
         assert_refused(pack([version, *good[1:]]))
 
 

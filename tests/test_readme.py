@@ -6,7 +6,7 @@ import os
 import re
 from dataclasses import fields
 
-from cmarl.config import Config, _toml_value
+from runtime.config import Config, _toml_value
 
 README = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "README.md")
 

@@ -1,4 +1,4 @@
-"""`cmarl sweep` and `cmarl bench` (cmarl/research.py), run through the CLI as a user would."""
+"""`cmarl sweep` and `cmarl bench` (lab/sweep.py, lab/bench.py), run through the CLI as a user would."""
 
 from __future__ import annotations
 
@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from cmarl.cli import main
-from cmarl.plots import read_metrics
-from cmarl.research import feasible_b, parse_grid, parse_seeds
+from recorder.plots import read_metrics
+from lab.bench import feasible_b
+from lab.sweep import parse_grid, parse_seeds
 
 
 def test_parse_seeds_and_grid():

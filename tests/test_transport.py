@@ -6,7 +6,8 @@ import uuid
 
 import pytest
 
-from cmarl.transport import LoopbackBus, LoopbackTransport, TransportError, key_matches
+from runtime.loopback import LoopbackBus, LoopbackTransport
+from runtime.transport import TransportError, key_matches
 
 from zhelpers import zenoh_transport
 

@@ -16,11 +16,11 @@ import msgpack
 import numpy as np
 import pytest
 
-from cmarl.config import load_config
-from cmarl.keys import Keys
-from cmarl.messages import (Action, Event, Gossip, MessageError, Observation, Report, Tick,
-                            Weights, decode)
-from cmarl.runner import run_loopback
+from runtime.config import load_config
+from runtime.keys import Keys
+from runtime.messages import (VERSION, Action, Event, Gossip, MessageError, Observation, Report,
+                              Tick, Weights, decode)
+from cmarl.loopback_run import run_loopback
 from zhelpers import REPO, Launched, free_endpoint, pump_until, zenoh_transport
 
 pytestmark = pytest.mark.zenoh
@@ -221,7 +221,7 @@ def _hostile_burst(t, keys: Keys, r: int, rng) -> int:
         "far_event": Event(2**53 - 1, 0, "leave", "forged").encode(),
         "report_stranger": Report(r, 9, np.zeros(1), np.zeros(20), None, 10, 10).encode(),
     }
-    nan_gossip = msgpack.packb([1, "gossip", r + 1, 1, 0, np.zeros(20).tobytes(), nan.tobytes()])
+    nan_gossip = msgpack.packb([VERSION, "gossip", r + 1, 1, 0, np.zeros(20).tobytes(), nan.tobytes()])
     wrong_version = msgpack.packb([99, "action", r, 0, 1])
     junk = [rng.bytes(int(n)) for n in rng.integers(0, 300, 20)] + [b"", wrong_version, nan_gossip,
                                                                      msgpack.packb({"a": 1})]
@@ -440,7 +440,7 @@ def test_a_signal_ends_an_agent_that_is_still_connecting():
                                   '"multipliers": {"a": [1]}}'])
 def test_status_of_a_malformed_status_document_is_a_clear_error(body):
     from cmarl.launcher import start_router, stop_process
-    from cmarl.messages import Document
+    from runtime.messages import Document
 
     endpoint = free_endpoint()
     keys = Keys("fake")

@@ -18,7 +18,7 @@ def free_endpoint() -> str:
 
 
 def zenoh_transport(endpoint: str, inbox: str | None = None):
-    from cmarl.zenoh_transport import ZenohTransport, make_config
+    from runtime.zenoh_transport import ZenohTransport, make_config
 
     conf = make_config("peer", [endpoint], ["tcp/127.0.0.1:0"], 2000)
     return ZenohTransport.open(conf, retry_for=20.0, inbox=inbox)

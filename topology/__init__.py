@@ -10,9 +10,11 @@ from .weights import (
     WeightGenerator,
     check_doubly_stochastic,
     estimate_rho,
+    generator_from_config,
     make_generator,
     metropolis_weights,
     neighbours,
+    rho_of_config,
 )
 
 __all__ = [
@@ -25,7 +27,9 @@ __all__ = [
     "WeightGenerator",
     "check_doubly_stochastic",
     "estimate_rho",
+    "generator_from_config",
     "make_generator",
     "metropolis_weights",
     "neighbours",
+    "rho_of_config",
 ]

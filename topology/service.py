@@ -15,17 +15,26 @@ import time
 
 import numpy as np
 
-from cmarl.config import Config
-from cmarl.keys import Keys
-from cmarl.messages import JoinReply, JoinRequest, MessageError, Tick, Weights, decode
-from cmarl.role import Role
-from cmarl.transport import Transport
+from runtime.config import Config, max_agents
+from runtime.keys import Keys
+from runtime.messages import JoinReply, JoinRequest, MessageError, Tick, Weights, decode
+from runtime.role import Role
+from runtime.seeds import ROLE_TOPOLOGY, role_rng
+from runtime.transport import Transport
 
-from .weights import WeightGenerator, check_doubly_stochastic_batch
+from .weights import WeightGenerator, check_doubly_stochastic_batch, generator_from_config
 
 
 class TopologyService(Role):
     name = "topology"
+
+    @classmethod
+    def from_config(cls, cfg: Config, transport: Transport, keys: Keys,
+                    log=None) -> "TopologyService":
+        """The run's topology service: its configured generator over the initial agents."""
+        return cls(cfg, generator_from_config(cfg), transport, keys,
+                   role_rng(cfg.seed, ROLE_TOPOLOGY), range(cfg.agents), max_agents(cfg),
+                   log=log)
 
     def __init__(self, cfg: Config, generator: WeightGenerator, transport: Transport, keys: Keys,
                  rng: np.random.Generator, initial_agents, max_agents: int, log=None,

@@ -395,3 +395,17 @@ def estimate_rho(
         acc += xi.T @ proj @ xi
     acc /= samples
     return float(np.linalg.norm(acc, 2))
+
+
+def generator_from_config(cfg) -> WeightGenerator:
+    """The run's configured generator: the one the topology service, the rho estimate and the
+    fast path all use."""
+    params = {"edge_prob": cfg.edge_prob} if cfg.topology == "erdos_renyi" else {}
+    return make_generator(cfg.topology, **params)
+
+
+def rho_of_config(cfg, n: int | None = None, samples: int = 2000) -> float:
+    """SPEC 6: rho of the configured generator over ``n`` (default the run's) agents, from a
+    fixed generator so that every call gives the same figure."""
+    return estimate_rho(generator_from_config(cfg), n or cfg.agents,
+                        np.random.default_rng(12345), samples)

@@ -10,7 +10,7 @@ import argparse
 import multiprocessing as mp
 import time
 
-from bench.common import peer_session
+from lab.prototypes.common import peer_session
 
 
 def ponger(endpoint, run, lease_ms):
@@ -74,7 +74,7 @@ def main(argv=None):
     ap.add_argument("--connect", help="router endpoint (default: start one here)")
     ap.add_argument("-n", type=int, default=5000)
     args = ap.parse_args(argv)
-    from bench.common import router
+    from lab.prototypes.common import router
 
     with router(args.connect) as endpoint:
         rate = measure(endpoint, args.n)

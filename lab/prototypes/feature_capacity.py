@@ -11,7 +11,7 @@ first rounds is made of), fit it by least squares with the 20 random "paper" fea
 
 Also prints the paper step sizes beta_t at a few rounds and their sums (how far theta can move).
 
-    python bench/feature_capacity.py [--samples 20000] [--lam 0,12.33]
+    python3 -m lab.prototypes.feature_capacity [--samples 20000] [--lam 0,12.33]
 """
 
 from __future__ import annotations

@@ -1,9 +1,9 @@
 """Speed of the multi-process runtime against the loopback run, the raw Zenoh round trip and
-the bare lockstep prototype (bench/lockstep.py: cmarl's message pattern without cmarl's
+the bare lockstep prototype (lab/prototypes/lockstep.py: cmarl's message pattern without cmarl's
 runtime, with and without its learning code), measured in one script on one machine at one
 time:
 
-    python3 -m bench.zenoh_bench [--agents 5] [--steps 4000]
+    python3 -m lab.prototypes.zenoh_bench [--agents 5] [--steps 4000]
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=4000)
     ap.add_argument("--preset", default="paper")
     args = ap.parse_args(argv)
-    from cmarl.config import ConfigError
+    from runtime.config import ConfigError
 
     try:
         return _bench(args)
@@ -32,9 +32,9 @@ def main(argv=None) -> int:
 
 
 def _bench(args) -> int:
-    from cmarl.bench_zenoh import measure, raw_round_trip
-    from cmarl.config import load_config
-    from cmarl.runner import run_loopback
+    from lab.bench import measure, raw_round_trip
+    from runtime.config import load_config
+    from cmarl.loopback_run import run_loopback
 
     cfg = load_config(args.preset, None, {"agents": args.agents, "steps": args.steps,
                                           "transport": "loopback"})  # refuses bad settings first
@@ -44,8 +44,8 @@ def _bench(args) -> int:
     rtt = raw_round_trip()
     print(f"raw Zenoh round trip (2 processes, peers via a router): {rtt:,.0f}/s = "
           f"{1e6 / rtt:.0f} us")
-    from bench.common import router
-    from bench.lockstep import measure as lockstep
+    from lab.prototypes.common import router
+    from lab.prototypes.lockstep import measure as lockstep
 
     if args.agents < 2:
         print("bare lockstep prototype: needs at least 2 agents (skipped)")

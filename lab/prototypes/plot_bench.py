@@ -1,6 +1,6 @@
 """Draw the figures of `cmarl bench --json FILE`: rounds/s and peak memory against N.
 
-    python bench/plot_bench.py bench.json docs/bench.png
+    python3 -m lab.prototypes.plot_bench bench.json docs/bench.png
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 The learning rule is the one of agent/learner.py (SPEC 2), written over a leading agent axis:
 ``batched_local_update`` is ``local_update`` for every agent at once and ``batched_consensus``
 is ``consensus_update`` for every agent at once; tests/test_fast.py checks both against the
-per-agent functions, and whole runs against ``cmarl.runner.run_loopback``. What the per-agent
+per-agent functions, and whole runs against ``cmarl.loopback_run.run_loopback``. What the per-agent
 runtime spreads over messages is here one round of straight-line code, in the runtime's order:
 
     round t: env step k = t+1 (s^{t+2}, c^{t+2}, g^{t+2})   -- the environment's generator
@@ -34,13 +34,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.role import step_sizes
+from agent.learner import StepSizes
+from environment import game_from_config
 from environment.batched import BatchedCournot
-
-from .config import Config, check_lambda_max
-from .recorder import _fmt, critic_disagreement, multiplier_spread
-from .runner import (ROLE_AGENT, ROLE_ENV, ROLE_TOPOLOGY, build_game, finish_run, lp_bound,
-                     max_agents, role_rng)
+from environment.evaluation import run_bound
+from recorder.metrics import MetricsFile
+from recorder.summary import finish_run
+from runtime.config import Config, max_agents
+from runtime.seeds import ROLE_AGENT, ROLE_ENV, ROLE_TOPOLOGY, role_rng
+from topology.weights import check_doubly_stochastic_batch, generator_from_config
 
 MODES = ("distributed", "centralized", "independent")
 UNIFORM_BLOCK = 4096  # action uniforms drawn ahead per agent (the same stream as one by one)
@@ -150,48 +152,21 @@ def batched_consensus(local: BatchState, constraint_before, weights, gamma: floa
 
 class WeightStream:
     """Xi^0, Xi^1, ... over n agents from the topology's generator, in round order: the
-    matrices topology/service.py would emit for a market that never changes."""
+    matrices topology/service.py would emit for a market that never changes (its batches, drawn
+    and checked as it does)."""
 
     def __init__(self, cfg: Config, n: int, rng: np.random.Generator):
-        from .runner import weight_generator
-
-        self.generator = weight_generator(cfg)
-        self.er = cfg.topology == "erdos_renyi"
-        self.p = cfg.edge_prob
+        self.generator = generator_from_config(cfg)
         self.n, self.rng = n, rng
         self.block, self.i = None, 0
-        self.iu, self.ju = np.triu_indices(n, k=1)
 
     def next(self) -> np.ndarray:
         if self.block is None or self.i == len(self.block):
-            self.block, self.i = self._generate(WEIGHT_BLOCK), 0
+            self.block, self.i = self.generator.batch(self.n, WEIGHT_BLOCK, self.rng), 0
+            check_doubly_stochastic_batch(self.block, tol=1e-9)
         xi = self.block[self.i]
         self.i += 1
         return xi
-
-    def _generate(self, count: int) -> np.ndarray:
-        n = self.n
-        if not self.er or n == 1:
-            mats = np.stack([self.generator(n, self.rng) for _ in range(count)])
-        else:
-            # ErdosRenyiMetropolis, count times: one rng.random(n(n-1)/2) per matrix is the same
-            # stream as one draw of count * n(n-1)/2; Metropolis weights as metropolis_weights.
-            u = self.rng.random(count * self.iu.size).reshape(count, self.iu.size)
-            adj = np.zeros((count, n, n), dtype=bool)
-            adj[:, self.iu, self.ju] = u < self.p
-            adj |= adj.transpose(0, 2, 1)
-            deg = adj.sum(axis=2)
-            pair_max = np.maximum(deg[:, :, None], deg[:, None, :])
-            mats = np.where(adj, 1.0 / (1.0 + pair_max), 0.0)
-            diag = 1.0 - mats.sum(axis=2)
-            mats[:, np.arange(n), np.arange(n)] = diag
-        # the service checks every matrix doubly stochastic with a positive diagonal
-        if not (np.all(np.abs(mats.sum(axis=2) - 1.0) <= 1e-9)
-                and np.all(np.abs(mats.sum(axis=1) - 1.0) <= 1e-9)
-                and np.all(mats >= 0) and np.all(np.diagonal(mats, axis1=1, axis2=2) > 0)):
-            raise RuntimeError("the weight generator produced a matrix that is not doubly "
-                               "stochastic with a positive diagonal")
-        return mats
 
 
 class Uniforms:
@@ -210,60 +185,6 @@ class Uniforms:
         return u
 
 
-# -- metrics.csv as the recorder writes it --------------------------------------------------------
-
-
-class MetricsWriter:
-    """metrics.csv in exactly the format of cmarl/recorder.py, from the arrays; keeps ``final``
-    and ``rows_written`` as the recorder does, for runner.finish_run."""
-
-    def __init__(self, out_dir: str, cfg: Config, game, ids):
-        self.max_agents = max_agents(cfg)
-        self.K = game.n_constraints
-        self.ids = list(ids)
-        self.evaluate = game.exact
-        if self.K == 1:
-            lam_cols = [f"lambda_{n}" for n in range(self.max_agents)]
-            g = ["G"]
-        else:
-            lam_cols = [f"lambda_{n}_{k}" for n in range(self.max_agents) for k in range(self.K)]
-            g = [f"G_{k}" for k in range(self.K)]
-        self.header = ["round", "live", *lam_cols, "lambda_mean", "lambda_spread",
-                       "critic_disagreement", "J", *g]
-        os.makedirs(out_dir, exist_ok=True)
-        self.fh = open(os.path.join(out_dir, "metrics.csv"), "w")
-        self.fh.write(",".join(self.header) + "\n")
-        self.rows_written = 0
-        self.steps = cfg.steps
-        self.final = None
-        self.last_row = -1
-
-    def row(self, r: int, state: BatchState, tables: np.ndarray | None) -> None:
-        lams = state.multiplier
-        cells = [""] * (self.max_agents * self.K)
-        values = lams.tolist()
-        for i, n in enumerate(self.ids):
-            for k in range(self.K):
-                cells[n * self.K + k] = repr(values[i][k])
-        J = G = None
-        if tables is not None:
-            J, G = self.evaluate(tables, tuple(self.ids))
-        row = [str(r), str(len(self.ids)), *cells, _fmt(lams.mean()), _fmt(multiplier_spread(lams)),
-               _fmt(critic_disagreement(state.critic)), _fmt(J)]
-        row += [_fmt(None if G is None else G[k]) for k in range(self.K)]
-        self.fh.write(",".join(row) + "\n")
-        self.rows_written += 1
-        self.last_row = r
-        if tables is not None or r == self.steps:
-            self.final = {"round": r, "live": len(self.ids), "ids": self.ids,
-                          "multipliers": lams.copy(), "J": J,
-                          "G": None if G is None else np.asarray(G, dtype=float),
-                          "policy": tables if J is not None else None}
-
-    def close(self) -> None:
-        self.fh.close()
-
-
 # -- the run --------------------------------------------------------------------------------------
 
 
@@ -276,17 +197,16 @@ def policy_tables(theta: np.ndarray, actor_table: np.ndarray) -> np.ndarray:
 
 
 def run_fast(cfg: Config, out_dir: str, mode: str = "distributed", progress=None,
-             figures: bool = True) -> dict:
+             figures: bool = True, bound=None) -> dict:
     """One run of cfg on the fast path; writes the run directory of run_loopback (config.toml,
     metrics.csv, summary.json, policy.npy, figures) and returns the summary."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
-    game = build_game(cfg)
-    lp = lp_bound(cfg, game)
-    check_lambda_max(cfg, lp[1])
+    game = game_from_config(cfg)
+    bound = run_bound(cfg, game) if bound is None else bound
     ids = list(range(cfg.agents))
     bg = BatchedCournot(game, ids)
-    writer = MetricsWriter(out_dir, cfg, game, ids)
+    writer = MetricsFile(out_dir, max_agents(cfg), game.n_constraints)
     started = time.perf_counter()
     try:
         _loop(cfg, bg, writer, mode, progress)
@@ -294,13 +214,13 @@ def run_fast(cfg: Config, out_dir: str, mode: str = "distributed", progress=None
         writer.close()
     wall = time.perf_counter() - started
     extra = {"engine": "fast", "mode": mode}
-    return finish_run(cfg, out_dir, game, lp, writer, wall, transport="fast", live=ids,
+    return finish_run(cfg, out_dir, game, bound, writer, wall, transport="fast", live=ids,
                       events=[], dropped=0, extra=extra, figures=figures)
 
 
-def _loop(cfg: Config, bg: BatchedCournot, writer: MetricsWriter, mode: str, progress) -> None:
+def _loop(cfg: Config, bg: BatchedCournot, writer: MetricsFile, mode: str, progress) -> None:
     n, T = bg.n, cfg.steps
-    steps = step_sizes(cfg)
+    steps = StepSizes.from_config(cfg)
     b = np.asarray(bg.game.b, dtype=float)
     theta_max, lambda_max = cfg.theta_max, cfg.lambda_max
     env_rng = role_rng(cfg.seed, ROLE_ENV)
@@ -319,7 +239,12 @@ def _loop(cfg: Config, bg: BatchedCournot, writer: MetricsWriter, mode: str, pro
 
     s0 = bg.game.initial_state(env_rng)
     a0 = act(s0)
-    writer.row(0, state, policy_tables(state.theta, psi))  # the agents' first report
+    exact, ids = bg.game.exact, bg.ids
+
+    def row(r, tables):
+        writer.write(r, ids, state.multiplier, state.critic, tables, exact)
+
+    row(0, policy_tables(state.theta, psi))  # the agents' first report
     s1, c1, g1 = bg.step(s0, a0, env_rng)
     a1 = act(s1)
     s_now, a_now = s0, a0
@@ -341,7 +266,7 @@ def _loop(cfg: Config, bg: BatchedCournot, writer: MetricsWriter, mode: str, pro
         done = t + 1
         if done % log_every == 0 or done == T:
             evaluate = done % eval_every == 0 or done == T
-            writer.row(done, state, policy_tables(state.theta, psi) if evaluate else None)
+            row(done, policy_tables(state.theta, psi) if evaluate else None)
             if progress is not None:
                 progress(done)
         if done < T:

@@ -10,9 +10,9 @@ from __future__ import annotations
 import sys
 from collections import Counter
 
-from .keys import Keys
-from .messages import MessageError, Stop, decode
-from .transport import Transport
+from runtime.keys import Keys
+from runtime.messages import MessageError, Stop, decode
+from runtime.transport import Transport
 
 
 class Role:

@@ -18,15 +18,8 @@ import time
 
 import zenoh
 
-from .transport import (
-    Closeable,
-    Handler,
-    LivelinessHandler,
-    QueryHandler,
-    Transport,
-    TransportError,
-    key_matches,
-)
+from runtime.transport import (Closeable, Handler, LivelinessHandler, QueryHandler, Transport,
+    TransportError, key_matches)
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 

@@ -10,7 +10,7 @@ seed's game (``--learn``: features, steps 1-10 before the action, step 11 after 
 measures the floor that the per-message cost of Zenoh and Python sets on this machine, beside
 the real run:
 
-    python3 -m bench.lockstep [--agents 5] [--steps 5000] [--neighbours 2] [--learn]
+    python3 -m lab.prototypes.lockstep [--agents 5] [--steps 5000] [--neighbours 2] [--learn]
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import threading
 import time
 import uuid
 
-from bench.common import peer_session
+from lab.prototypes.common import peer_session
 
 
 def _await_matching(publishers, timeout: float = 30.0) -> None:
@@ -105,16 +105,16 @@ class _Learner:
 
         from agent.learner import (AgentState, Transition, consensus_update, local_update,
                                    sample_action, softmax_policy)
-        from agent.role import step_sizes
-        from cmarl.config import load_config
-        from cmarl.runner import build_game
+        from agent.learner import StepSizes
+        from runtime.config import load_config
+        from environment import game_from_config
 
         self.np, self.n = np, n
         self.local_update, self.consensus_update = local_update, consensus_update
         self.sample_action, self.softmax_policy = sample_action, softmax_policy
         self.Transition = Transition
         cfg = load_config("paper", None, {"agents": agents})
-        self.cfg, self.game, self.steps = cfg, build_game(cfg), step_sizes(cfg)
+        self.cfg, self.game, self.steps = cfg, game_from_config(cfg), StepSizes.from_config(cfg)
         self.b = np.asarray(self.game.b, dtype=float)
         self.state = AgentState.initial(self.game.actor_dim, self.game.critic_dim,
                                         len(self.b), cfg.lambda_init)
@@ -341,7 +341,7 @@ def main(argv=None) -> int:
     ap.add_argument("--learn", action="store_true",
                     help="run cmarl's learning code on the seed's game instead of busy work")
     args = ap.parse_args(argv)
-    from bench.common import router
+    from lab.prototypes.common import router
 
     try:
         with router() as endpoint:

@@ -19,7 +19,7 @@ from typing import ClassVar
 import msgpack
 import numpy as np
 
-VERSION = 1
+VERSION = 2  # 2: JoinRequest without its unused resume_round
 
 MAX_INT = 2**53  # ids and rounds above this are refused: no legitimate run gets there
 MAX_LIST = 1 << 16  # member lists and batches: bound what a hostile sender can make us allocate
@@ -326,12 +326,11 @@ class Stop(Message):
     reason: str
 
 
-@message("join_request", agent=optional(_int), resume_round=optional(_int))
+@message("join_request", agent=optional(_int))
 class JoinRequest(Message):
     """A starting agent asks the topology service for an id (None: any free id)."""
 
     agent: int | None
-    resume_round: int | None
 
 
 @message("join_reply", agent=_int, accepted=_BOOL, reason=_TEXT, round=_int)

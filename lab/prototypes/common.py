@@ -27,7 +27,7 @@ def peer_session(endpoint: str, lease_ms: int = 2000):
     import os
     import tempfile
 
-    from cmarl.zenoh_transport import make_config, open_session
+    from runtime.zenoh_transport import make_config, open_session
 
     if endpoint.startswith("unixsock-stream/"):
         listen = [f"unixsock-stream/{tempfile.gettempdir()}/cmarl-bench-{os.getpid()}.sock"]

@@ -12,7 +12,7 @@ import tomllib
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
-from .messages import MAX_LIST
+from runtime.messages import MAX_LIST
 
 GENERATORS = ("erdos_renyi", "ring", "complete", "pairwise")
 FEATURES = ("paper", "structured")
@@ -289,3 +289,13 @@ def check_lambda_max(cfg: Config, lambda_star) -> None:
             f"lambda_max={cfg.lambda_max} is not well above the optimal multiplier "
             f"{top:.4g} of this game (LP bound); set lambda_max to at least {1.5 * top:.3g}"
         )
+
+
+def align_log_every(preset: str | None, overrides: dict) -> dict:
+    """A user who asks for evaluations every E rounds should not have to align log_every: unless
+    log_every is set too, it becomes gcd(the preset's log_every, E). Edits and returns
+    ``overrides``."""
+    if overrides.get("eval_every") is not None and "log_every" not in overrides:
+        log_every = PRESETS.get(preset, {}).get("log_every", Config.log_every)
+        overrides["log_every"] = math.gcd(log_every, overrides["eval_every"])
+    return overrides

@@ -13,26 +13,16 @@ rounds), never their costs or their generators.
 
 from __future__ import annotations
 
-import os
 
 import numpy as np
 
-from .keys import Keys
-from .messages import TICK_SLACK, Document, Event, Report, Tick
-from .role import Role
-from .transport import Transport
+from runtime.config import Config, max_agents
+from runtime.keys import Keys
+from runtime.messages import TICK_SLACK, Document, Event, Report, Tick
+from runtime.role import Role
 
-
-def critic_disagreement(critics: np.ndarray) -> float:
-    """sqrt(mean_n ||w_n - w_bar||^2): how far the critics are from consensus."""
-    critics = np.asarray(critics, dtype=float)
-    return float(np.sqrt(np.mean(np.sum((critics - critics.mean(axis=0)) ** 2, axis=1))))
-
-
-def multiplier_spread(multipliers: np.ndarray) -> float:
-    """max_n lambda_n - min_n lambda_n, the largest over constraints."""
-    multipliers = np.asarray(multipliers, dtype=float)
-    return float(np.max(multipliers.max(axis=0) - multipliers.min(axis=0)))
+from .metrics import MetricsFile, multiplier_spread
+from runtime.transport import Transport
 
 
 MAX_EVENTS = 100_000  # joins and leaves a run keeps (summary.json); further ones are counted
@@ -40,12 +30,16 @@ MAX_REASON = 200  # characters of an event's reason kept
 STATUS_EVENTS = 100  # the last events a status document carries
 
 
-def _fmt(x) -> str:
-    return "" if x is None else repr(float(x))
-
-
 class Recorder(Role):
     name = "recorder"
+
+    @classmethod
+    def from_config(cls, cfg: Config, game, transport: Transport, keys: Keys, out_dir: str,
+                    log=None) -> "Recorder":
+        """The run's recorder, writing ``out_dir``/metrics.csv."""
+        return cls(transport, keys, out_dir, max_agents(cfg), game.n_constraints, game.b,
+                   cfg.steps, cfg.log_every, game.exact, range(cfg.agents),
+                   (game.n_states, game.n_actions, game.critic_dim), log=log)
 
     def __init__(self, transport: Transport, keys: Keys, out_dir: str, max_agents: int,
                  n_constraints: int, b, steps: int, log_every: int, evaluate, initial_agents,
@@ -63,15 +57,11 @@ class Recorder(Role):
         self.joined_at: dict[int, int] = {n: -1 for n in initial_agents}  # step it entered
         self.n_states, self.n_actions, self.critic_dim = shapes
         self.dead: set[int] = set()
-        self.last_row = -1
-        self.rows_written = 0
-        self.final: dict | None = None  # the last row's values and policies, for the summary
         self.events: list[dict] = []
         self.last_eval = None  # (round, J, G)
         self.latest_report = 0
         self.tick_round = 0
-        self._fd = None
-        self.header = self._header()
+        self.metrics: MetricsFile | None = None  # opened by start()
 
     @property
     def progress(self) -> int:
@@ -79,21 +69,21 @@ class Recorder(Role):
         round, whichever is later (after a cut-off of our own link, reports tell us first)."""
         return max(self.tick_round, self.latest_report)
 
-    def _lambda_cols(self):
-        if self.K == 1:
-            return [f"lambda_{n}" for n in range(self.max_agents)]
-        return [f"lambda_{n}_{k}" for n in range(self.max_agents) for k in range(self.K)]
+    # the metrics file's account of what it wrote: the last row, how many, the final values
+    @property
+    def last_row(self) -> int:
+        return -1 if self.metrics is None else self.metrics.last_row
 
-    def _header(self):
-        g = ["G"] if self.K == 1 else [f"G_{k}" for k in range(self.K)]
-        return ["round", "live", *self._lambda_cols(), "lambda_mean", "lambda_spread",
-                "critic_disagreement", "J", *g]
+    @property
+    def rows_written(self) -> int:
+        return 0 if self.metrics is None else self.metrics.rows_written
+
+    @property
+    def final(self) -> dict | None:
+        return None if self.metrics is None else self.metrics.final
 
     def start(self) -> None:
-        os.makedirs(self.out_dir, exist_ok=True)
-        path = os.path.join(self.out_dir, "metrics.csv")
-        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        os.write(self._fd, (",".join(self.header) + "\n").encode())
+        self.metrics = MetricsFile(self.out_dir, self.max_agents, self.K)
         t = self.transport
         self._handles = [
             t.subscribe(self.keys.reports, self.on_report),
@@ -107,10 +97,8 @@ class Recorder(Role):
 
     def close(self) -> None:
         super().close()
-        if self._fd is not None:
-            os.fsync(self._fd)
-            os.close(self._fd)
-            self._fd = None
+        if self.metrics is not None:
+            self.metrics.close()
 
     def on_stop(self, key: str, payload: bytes) -> None:
         super().on_stop(key, payload)
@@ -240,22 +228,9 @@ class Recorder(Role):
         ids = sorted(reports)
         lams = np.array([reports[n].multiplier for n in ids])
         critics = [reports[n].critic for n in ids]
-        same_dim = len({c.shape for c in critics}) == 1
-        lam_cells = [""] * (self.max_agents * self.K)
-        for n in ids:
-            for k in range(self.K):
-                lam_cells[n * self.K + k] = _fmt(reports[n].multiplier[k])
-        J, G = None, None
+        critics = np.stack(critics) if len({c.shape for c in critics}) == 1 else None
         tables = [reports[n].policy_table() for n in ids]
-        if all(tb is not None for tb in tables):
-            J, G = self.evaluate(np.stack(tables), tuple(ids))
+        tables = np.stack(tables) if all(tb is not None for tb in tables) else None
+        J, G = self.metrics.write(r, ids, lams, critics, tables, self.evaluate)
+        if J is not None:
             self.last_eval = (r, float(J), [float(g) for g in G])
-        row = [str(r), str(len(ids)), *lam_cells, _fmt(lams.mean()), _fmt(multiplier_spread(lams)),
-               _fmt(critic_disagreement(np.stack(critics)) if same_dim else None), _fmt(J)]
-        row += [_fmt(None if G is None else G[k]) for k in range(self.K)]
-        os.write(self._fd, (",".join(row) + "\n").encode())
-        self.last_row = r
-        self.rows_written += 1
-        entry = {"round": r, "live": len(ids), "ids": ids, "multipliers": lams,
-                 "J": J, "G": None if G is None else np.asarray(G, dtype=float)}
-        self.final = dict(entry, policy=np.stack(tables) if J is not None else None)

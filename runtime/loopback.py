@@ -1,99 +1,16 @@
-"""The one Transport interface, and its in-process loopback implementation.
+"""The in-process loopback Transport: every role of a run on one deterministic bus.
 
-A transport moves bytes between roles under Zenoh-style key expressions: ``*`` matches one chunk
-of a key, ``**`` any number of chunks. It also carries liveliness tokens (a role is live while
-its token is declared) and request/reply queries (used to join a run).
-
-Handlers run wherever the implementation delivers: the loopback bus calls them on the thread that
-runs the bus, in FIFO order, so an in-process run is deterministic; the Zenoh transport calls them
-on Zenoh's threads and the process shell moves them onto its own loop (see ``cmarl.shell``).
+Every put, token change and subscription notice is queued and delivered in FIFO order on the
+thread that pumps the bus, so the same roles with the same seed always see the same messages.
 """
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
 from collections import deque
-from typing import Callable
 
-Handler = Callable[[str, bytes], None]
-LivelinessHandler = Callable[[str, bool], None]
-QueryHandler = Callable[[bytes], bytes]
+from runtime.transport import (Closeable, Handler, LivelinessHandler, QueryHandler, Transport,
+    TransportError, key_matches)
 
-
-class TransportError(RuntimeError):
-    """The transport cannot do what was asked (closed, no reply, cannot connect)."""
-
-
-class Closeable(ABC):
-    @abstractmethod
-    def close(self) -> None: ...
-
-
-class Transport(ABC):
-    """What a role may do with the network. Keys are full keys, including the run prefix."""
-
-    @abstractmethod
-    def put(self, key: str, payload: bytes) -> None:
-        """Send ``payload`` reliably to every subscriber whose expression matches ``key``."""
-
-    @abstractmethod
-    def subscribe(self, key_expr: str, handler: Handler) -> Closeable:
-        """Call ``handler(key, payload)`` for every put matching ``key_expr``."""
-
-    @abstractmethod
-    def declare_token(self, key: str) -> Closeable:
-        """Hold a liveliness token at ``key`` until closed (or the process dies)."""
-
-    @abstractmethod
-    def watch_liveliness(self, key_expr: str, handler: LivelinessHandler) -> Closeable:
-        """Call ``handler(key, alive)`` for tokens under ``key_expr``, current ones first."""
-
-    @abstractmethod
-    def serve(self, key: str, handler: QueryHandler) -> Closeable:
-        """Answer queries on ``key`` with ``handler(request) -> reply``."""
-
-    @abstractmethod
-    def query(self, key: str, payload: bytes, timeout: float) -> bytes:
-        """Ask the queryable at ``key``; raise TransportError when none answers in time."""
-
-    @abstractmethod
-    def await_subscribers(self, keys: list[str], timeout: float) -> list[str]:
-        """Wait until a put on each key would reach a subscriber (a put before that is lost);
-        return the keys still without one after ``timeout`` seconds."""
-
-    @abstractmethod
-    def close(self) -> None:
-        """Release everything; idempotent."""
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-
-# -- key expressions ------------------------------------------------------------------------------
-
-
-def key_matches(expr: str, key: str) -> bool:
-    """Zenoh key-expression intersection for the subset cmarl uses (``*`` and ``**``)."""
-    return _match(expr.split("/"), key.split("/"))
-
-
-def _match(pat: list[str], key: list[str]) -> bool:
-    if not pat:
-        return not key
-    head = pat[0]
-    if head == "**":
-        return any(_match(pat[1:], key[i:]) for i in range(len(key) + 1))
-    if not key:
-        return False
-    if head == "*" or head == key[0]:
-        return _match(pat[1:], key[1:])
-    return False
-
-
-# -- loopback -------------------------------------------------------------------------------------
 
 
 class _Entry(Closeable):
@@ -122,7 +39,6 @@ class LoopbackBus:
         self.queryables: dict[str, QueryHandler] = {}
         self.tokens: dict[str, int] = {}
         self._route_cache: dict[str, list] = {}
-        self.delivered = 0
 
     # routing
     def _routes(self, key: str):
@@ -149,7 +65,6 @@ class LoopbackBus:
             fn, args = queue.popleft()
             fn(*args)
             n += 1
-        self.delivered += n
         return n
 
 
@@ -199,6 +114,16 @@ class LoopbackTransport(Transport):
             raise TransportError(f"a queryable already serves {key}")
         self.bus.queryables[key] = handler
         return self._own(_Queryable(self.bus, key))
+
+    def use_inbox(self, inbox: str) -> None:
+        """Nothing to set up: every delivery on the bus is already on the pumping thread."""
+        self._check()
+
+    def pump(self, timeout: float) -> int:
+        """Deliver everything queued on the bus (every role's messages: one thread runs them
+        all); there is nothing to wait for, so ``timeout`` is not used."""
+        self._check()
+        return self.bus.run()
 
     def await_subscribers(self, keys: list[str], timeout: float) -> list[str]:
         # One thread, nothing to wait for: a subscriber is there now or not.

@@ -1,0 +1,133 @@
+"""`cmarl agent`: one agent as its own process.
+
+Without ``--id`` it asks the topology service for a free id and the round it starts at; with
+``--id`` and ``--checkpoint-dir`` it resumes from its checkpoint; without ``--config`` it fetches
+the run's config from the topology service.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+import time
+
+from environment import game_from_config
+from runtime.config import Config, load_config
+from runtime.files import atomic_write
+from runtime.keys import Keys
+from runtime.messages import Document, JoinReply, JoinRequest
+from runtime.shell import ask, serve, session_for, setup
+from runtime.transport import Transport, TransportError
+
+from . import checkpoint as ckpt
+from .role import AgentRole
+
+LINGER = 30.0  # seconds a finished agent waits for the run's Stop before it exits anyway
+
+
+def fetch_config(transport: Transport, keys: Keys, timeout: float) -> Config:
+    """The run's resolved config, from the topology service (for agents that join by hand)."""
+    doc = ask(transport, keys.config, b"", Document, timeout,
+               f"no run {keys.run_id!r} answers at this endpoint")
+    with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as fh:
+        fh.write(doc.body)
+        path = fh.name
+    try:
+        return load_config(None, path)
+    finally:
+        os.unlink(path)
+
+
+def ask_to_join(transport: Transport, keys: Keys, agent_id, timeout: float) -> JoinReply:
+    reply = ask(transport, keys.join, JoinRequest(agent_id).encode(), JoinReply, timeout,
+                 f"the topology service of run {keys.run_id!r} did not answer the join request")
+    if not reply.accepted:
+        raise TransportError(f"join refused: {reply.reason}")
+    return reply
+
+
+def main(args) -> int:
+    flag, keys = setup(args)
+    t = None
+    try:
+        if args.config:
+            cfg = load_config(None, args.config)
+            t = session_for(args, lease_ms=cfg.lease_ms)
+        else:
+            t = session_for(args)
+            cfg = fetch_config(t, keys, args.connect_timeout)
+            if cfg.lease_ms != 2000:  # the run's lease, on this process too (SPEC 6)
+                t.close()
+                t = session_for(args, lease_ms=cfg.lease_ms)
+        game = game_from_config(cfg)
+        wanted = args.id
+        if wanted is None and args.id_file and os.path.exists(args.id_file):
+            with open(args.id_file, "rb") as fh:  # a restarted container asks for its id again
+                text = fh.read(64).decode("ascii", errors="replace").strip()
+            if not (text.isascii() and text.isdigit() and len(text) <= 9):
+                print(f"cmarl agent: {args.id_file} must hold an agent id, got {text[:20]!r}",
+                      file=sys.stderr)
+                return 2
+            wanted = int(text)
+        saved = None
+        if wanted is not None and not args.checkpoint_dir:
+            print(f"[agent {wanted}] no --checkpoint-dir: starts afresh (to resume a run's agent, "
+                  f"pass --checkpoint-dir DIR/checkpoints of its run directory)",
+                  file=sys.stderr, flush=True)
+        if wanted is not None and args.checkpoint_dir:
+            saved = ckpt.load(args.checkpoint_dir, wanted,
+                              (game.actor_dim, game.critic_dim, game.n_constraints))
+        reply = ask_to_join(t, keys, wanted, args.connect_timeout)
+        n = reply.agent
+        if args.id_file:
+            atomic_write(args.id_file, f"{n}\n".encode())
+        t.use_inbox(keys.agent_inbox(n))
+        state = rng = None
+        if saved is not None:
+            state, rng, done = saved
+            print(f"[agent {n}] resumes from its checkpoint of round {done} (lambda = "
+                  + ", ".join(repr(float(x)) for x in state.multiplier) + ")",
+                  file=sys.stderr, flush=True)
+
+        def save_checkpoint(agent):
+            state, done = agent.committed
+            ckpt.save(args.checkpoint_dir, agent.id, state, agent.rng, done)
+
+        checkpoint = save_checkpoint if args.checkpoint_dir else None
+
+        role = AgentRole.from_config(cfg, game, t, keys, n, state=state, rng=rng,
+                                     first_gossip_round=reply.round, checkpoint=checkpoint,
+                                     env_timeout=args.connect_timeout)
+        if wanted is None:
+            role.log(f"joined with id {n}; in the consensus weights from round {reply.round}")
+        linger = {}
+
+        def done() -> bool:
+            # Finished learning, stay live until the run's Stop: if our token went before the
+            # recorder had our last report, it would write the last row without us.
+            if role.stopped or role.failed:
+                return True
+            if not role.finished:
+                return False
+            return time.monotonic() > linger.setdefault("until", time.monotonic() + LINGER)
+
+        why = serve(role, t, flag, watch_parent=not args.detached, until=done)
+        why = "failed" if role.failed else "stopped" if role.stopped else why
+        if why != "finished" and checkpoint is not None:  # what it has, on every other way out
+            checkpoint(role)
+        role.log(f"exits: {why} after {role.rounds_done} rounds; dropped "
+                 f"{dict(role.dropped) or 'nothing'}")
+        if role.failed:
+            print(f"cmarl agent: {role.failed}", file=sys.stderr)
+            return 1
+    except (TransportError, ckpt.CheckpointError) as exc:
+        print(f"cmarl agent: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        print(f"cmarl agent: {exc.filename}: {exc.strerror}", file=sys.stderr)
+        return 2
+    finally:
+        if t is not None:
+            t.close()
+    return 0

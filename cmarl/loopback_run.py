@@ -1,0 +1,110 @@
+"""A run with every role on one in-process loopback bus: deterministic for a given config.
+
+The same role objects as a distributed run, each built by its ``from_config``, each with its own
+LoopbackTransport on one LoopbackBus; the bus delivers in FIFO order on this thread.
+"""
+
+from __future__ import annotations
+
+import time
+
+from agent.role import AgentRole
+from environment import game_from_config
+from environment.evaluation import Bound, run_bound
+from environment.server import EnvironmentServer
+from recorder.recorder import Recorder
+from recorder.summary import finish_run
+from runtime.config import Config
+from runtime.keys import Keys
+from runtime.loopback import LoopbackBus, LoopbackTransport
+from runtime.messages import JoinReply, JoinRequest, decode
+from topology.service import TopologyService
+
+
+class LoopbackRun:
+    """Every role on one in-process bus; deterministic for a given config.
+
+    ``advance(until)`` delivers messages until the environment reaches step ``until`` (or the
+    run ends); tests use it to act on a run between steps (kill, freeze or add an agent)."""
+
+    def __init__(self, cfg: Config, out_dir: str, quiet: bool = False, clock=None,
+                 bound: Bound | None = None):
+        self.cfg = cfg
+        self.out_dir = out_dir
+        self.log = (lambda text: None) if quiet else None
+        self.game = game_from_config(cfg)
+        self.bound = run_bound(cfg, self.game) if bound is None else bound
+        self.bus = LoopbackBus()
+        self.keys = Keys("loopback")
+        self.recorder = Recorder.from_config(cfg, self.game, LoopbackTransport(self.bus),
+                                             self.keys, out_dir, log=self.log)
+        self.agents = [AgentRole.from_config(cfg, self.game, LoopbackTransport(self.bus),
+                                             self.keys, n, log=self.log)
+                       for n in range(cfg.agents)]
+        self.topology = TopologyService.from_config(cfg, LoopbackTransport(self.bus), self.keys,
+                                                    log=self.log)
+        self.env = EnvironmentServer.from_config(cfg, self.game, LoopbackTransport(self.bus),
+                                                 self.keys, log=self.log)
+        if clock is not None:
+            self.env.clock = clock
+            for a in self.agents:
+                a.clock = clock
+        self.wall = 0.0
+
+    def start(self) -> None:
+        self.recorder.start()
+        for a in self.agents:
+            a.start()
+        self.topology.start()
+        self.env.start()
+
+    def add_agent(self, agent_id: int | None = None):
+        """A new agent joins as over Zenoh: a join query for an id, then its role starts."""
+        t = LoopbackTransport(self.bus)
+        reply = decode(t.query(self.keys.join, JoinRequest(agent_id).encode(), 1.0),
+                       JoinReply)
+        if not reply.accepted:
+            raise RuntimeError(reply.reason)
+        agent = AgentRole.from_config(self.cfg, self.game, t, self.keys, reply.agent,
+                                      log=self.log, first_gossip_round=reply.round)
+        agent.clock = self.env.clock
+        self.agents.append(agent)
+        agent.start()
+        return agent
+
+    def advance(self, until: int | None = None, progress=None) -> None:
+        started = time.perf_counter()
+        while self.bus.pending() and (until is None or self.env.k < until):
+            self.bus.run(max_deliveries=20000 if until is None else 1)
+            if progress is not None:
+                progress(min(self.env.k, self.cfg.steps))
+        self.wall += time.perf_counter() - started
+
+    def roles(self):
+        return [self.recorder, *self.agents, self.topology, self.env]
+
+    def finish(self, figures: bool = True) -> dict:
+        self.recorder.flush_all()
+        for r in self.roles():
+            r.close()
+        if not self.recorder.complete:
+            failed = [r for r in self.roles() if r.failed]
+            why = ""
+            if failed:
+                more = f"; and {len(failed) - 1} more" if len(failed) > 1 else ""
+                why = f" ({failed[0].name}: {failed[0].failed}{more})"
+            raise RuntimeError(f"the loopback run stopped at round {self.recorder.last_row} of "
+                               f"{self.cfg.steps}{why}")
+        dropped = sum(sum(r.dropped.values()) for r in self.roles())
+        return finish_run(self.cfg, self.out_dir, self.game, self.bound, self.recorder, self.wall,
+                          transport="loopback", live=self.recorder.final["ids"],
+                          events=self.env.events, dropped=dropped, figures=figures)
+
+
+def run_loopback(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
+                 figures: bool = True, bound: Bound | None = None) -> dict:
+    """Every role on one in-process bus; deterministic for a given config."""
+    run = LoopbackRun(cfg, out_dir, quiet=quiet, bound=bound)
+    run.start()
+    run.advance(progress=progress)
+    return run.finish(figures=figures)

@@ -1,0 +1,54 @@
+"""`cmarl recorder`: the recorder as its own process (Docker). It writes the run directory and,
+when the last round is in, the summary and figures, then tells every role to stop."""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+from environment import game_from_config
+from environment.evaluation import lp_bound
+from runtime.config import load_config
+from runtime.files import atomic_write
+from runtime.messages import Stop
+from runtime.shell import serve, session_for, setup
+
+from .recorder import Recorder
+from .summary import finish_recorded_run
+
+
+def main(args) -> int:
+    flag, keys = setup(args)
+    cfg = load_config(None, args.config)
+    game = game_from_config(cfg)
+    bound = lp_bound(game)
+    try:
+        os.makedirs(args.out, exist_ok=True)
+        atomic_write(os.path.join(args.out, "config.toml"), cfg.as_toml().encode())
+    except OSError as exc:
+        print(f"cmarl recorder: cannot write the run directory {args.out}: {exc.strerror}",
+              file=sys.stderr)
+        return 2
+    with session_for(args, lease_ms=cfg.lease_ms) as t:
+        t.use_inbox(f"{keys.prefix}/metrics/**")
+        role = Recorder.from_config(cfg, game, t, keys, args.out)
+        clock = {}
+
+        def complete():
+            if "start" not in clock and role.last_row >= 0:
+                clock["start"] = time.perf_counter()
+            return role.complete
+
+        why = serve(role, t, flag, watch_parent=False, until=complete)
+        if why != "finished":
+            role.flush_all()
+            role.log(f"exits: {why} at round {role.last_row}")
+            return 1
+        wall = time.perf_counter() - clock["start"]
+        t.put(keys.stop, Stop("run complete").encode())
+        summary = finish_recorded_run(cfg, args.out, game, bound, role, wall,
+                                      extra={"run_id": args.run})
+        role.log(f"run complete: J = {summary['J']:.6g}, G - b = {summary['G_minus_b']}, "
+                 f"live {summary['live_agents']}, {summary['steps_per_s']:.0f} rounds/s")
+    return 0

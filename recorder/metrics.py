@@ -1,0 +1,85 @@
+"""metrics.csv: the one writer of it, for every engine (the recorder role and the fast path).
+
+One row per logged round: ``round``, ``live``, ``lambda_<n>`` for every id the run can hand out
+(``lambda_<n>_<k>`` with several constraints), ``lambda_mean``, ``lambda_spread``,
+``critic_disagreement``, and at evaluation rounds the exact ``J`` and ``G``. No wall-clock value:
+two runs with the same seed write the same bytes. Each row is one write of a whole line, so a
+crash leaves whole rows.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+
+def critic_disagreement(critics: np.ndarray) -> float:
+    """sqrt(mean_n ||w_n - w_bar||^2): how far the critics are from consensus."""
+    critics = np.asarray(critics, dtype=float)
+    return float(np.sqrt(np.mean(np.sum((critics - critics.mean(axis=0)) ** 2, axis=1))))
+
+
+def multiplier_spread(multipliers: np.ndarray) -> float:
+    """max_n lambda_n - min_n lambda_n, the largest over constraints."""
+    multipliers = np.asarray(multipliers, dtype=float)
+    return float(np.max(multipliers.max(axis=0) - multipliers.min(axis=0)))
+
+
+def fmt(x) -> str:
+    return "" if x is None else repr(float(x))
+
+
+class MetricsFile:
+    """``out_dir``/metrics.csv, opened afresh; ``final`` holds the last row's values (and the
+    policies, at an evaluation row) for the run's summary."""
+
+    def __init__(self, out_dir: str, max_agents: int, n_constraints: int):
+        self.max_agents, self.K = max_agents, n_constraints
+        if self.K == 1:
+            lam_cols = [f"lambda_{n}" for n in range(max_agents)]
+            g = ["G"]
+        else:
+            lam_cols = [f"lambda_{n}_{k}" for n in range(max_agents) for k in range(self.K)]
+            g = [f"G_{k}" for k in range(self.K)]
+        self.header = ["round", "live", *lam_cols, "lambda_mean", "lambda_spread",
+                       "critic_disagreement", "J", *g]
+        os.makedirs(out_dir, exist_ok=True)
+        self._fd = os.open(os.path.join(out_dir, "metrics.csv"),
+                           os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.write(self._fd, (",".join(self.header) + "\n").encode())
+        self.last_row = -1
+        self.rows_written = 0
+        self.final: dict | None = None
+
+    def write(self, r: int, ids, multipliers: np.ndarray, critics: np.ndarray | None,
+              tables: np.ndarray | None, evaluate):
+        """The row of round ``r`` for agents ``ids`` (ascending), with their multipliers (N, K),
+        critics (N, d; None when their sizes differ) and, at an evaluation round, their policy
+        tables (N, S, A), judged by ``evaluate(tables, ids) -> (J, G)``. Returns (J, G)."""
+        ids = list(ids)
+        cells = [""] * (self.max_agents * self.K)
+        values = multipliers.tolist()
+        for i, n in enumerate(ids):
+            for k in range(self.K):
+                cells[n * self.K + k] = repr(values[i][k])
+        J = G = None
+        if tables is not None:
+            J, G = evaluate(tables, tuple(ids))
+        row = [str(r), str(len(ids)), *cells, fmt(multipliers.mean()),
+               fmt(multiplier_spread(multipliers)),
+               fmt(None if critics is None else critic_disagreement(critics)), fmt(J)]
+        row += [fmt(None if G is None else G[k]) for k in range(self.K)]
+        os.write(self._fd, (",".join(row) + "\n").encode())
+        self.last_row = r
+        self.rows_written += 1
+        self.final = {"round": r, "live": len(ids), "ids": ids, "multipliers": multipliers,
+                      "J": J, "G": None if G is None else np.asarray(G, dtype=float),
+                      "policy": tables if J is not None else None}
+        return J, G
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.fsync(self._fd)
+            os.close(self._fd)
+            self._fd = None

@@ -1,0 +1,99 @@
+"""The end of a run: its summary.json, config.toml, policy.npy and figures, and the table
+`cmarl run` prints. One writer for every engine: loopback, Zenoh (in the launcher or in the
+recorder's own process) and the fast path."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from environment.evaluation import Bound
+from runtime.config import Config
+from runtime.files import atomic_write, write_json, write_npy
+
+
+def finish_run(cfg: Config, out_dir: str, game, bound: Bound, metrics, wall: float,
+               transport: str, live, events, dropped: int, extra: dict | None = None,
+               figures: bool = True) -> dict:
+    """config.toml, summary.json, policy.npy and (unless ``figures`` is off) the two figures,
+    from the final row of ``metrics`` (a MetricsFile, or the recorder that holds one).
+    ``events`` are (round, agent, event, reason) tuples."""
+    final = metrics.final
+    lams = final["multipliers"]
+    J, G = final["J"], final["G"]
+    summary = {
+        "steps": cfg.steps,
+        "agents": cfg.agents,
+        "seed": cfg.seed,
+        "transport": transport,
+        "features": cfg.features,
+        "J": J,
+        "G": None if G is None else [float(g) for g in G],
+        "b": [float(x) for x in np.atleast_1d(game.b)],
+        "G_minus_b": None if G is None else [float(g - bb) for g, bb in zip(G, np.atleast_1d(game.b))],
+        "lambda_mean": [float(x) for x in lams.mean(axis=0)],
+        "lambda_spread": float(np.max(lams.max(axis=0) - lams.min(axis=0))),
+        "lp_bound": {"J_star": bound.j_star, "lambda_star": [float(x) for x in bound.lambda_star]},
+        "J_over_J_star": None if J is None or bound.j_star == 0 else J / bound.j_star,
+        "steps_per_s": cfg.steps / wall if wall > 0 else None,
+        "wall_s": wall,
+        "live_agents": sorted(int(x) for x in live),
+        "events": [{"round": r, "agent": a, "event": w, "reason": why}
+                   for (r, a, w, why) in events],
+        "dropped_messages": dropped,
+        "metrics_rows": metrics.rows_written,
+    }
+    if extra:
+        summary.update(extra)
+    atomic_write(os.path.join(out_dir, "config.toml"), cfg.as_toml().encode())
+    if final.get("policy") is not None:
+        write_npy(os.path.join(out_dir, "policy.npy"), final["policy"])
+    write_json(os.path.join(out_dir, "summary.json"), summary)
+    if figures:
+        from .plots import draw_figures
+
+        draw_figures(out_dir)
+    return summary
+
+
+def finish_recorded_run(cfg: Config, out_dir: str, game, bound: Bound, recorder, wall: float,
+                        extra: dict | None = None) -> dict:
+    """finish_run for a Zenoh run, from what its recorder saw: who reported the last row,
+    the join and leave events, the messages it refused."""
+    events = [(e["round"], e["agent"], e["event"], e["reason"]) for e in recorder.events]
+    return finish_run(cfg, out_dir, game, bound, recorder, wall, transport="zenoh",
+                      live=recorder.final["ids"], events=events,
+                      dropped=sum(recorder.dropped.values()), extra=extra)
+
+
+def print_summary(s: dict, out: str) -> None:
+    def f(x, spec=".6g"):
+        return "-" if x is None else format(x, spec)
+
+    g = s["G"][0] if s.get("G") else None
+    gb = s["G_minus_b"][0] if s.get("G_minus_b") else None
+    rows = [
+        ("rounds", f(s["steps"], "d")),
+        ("agents live at the end", ", ".join(map(str, s["live_agents"]))),
+        ("exact J (final joint policy)", f(s["J"])),
+        ("LP bound J*", f(s["lp_bound"]["J_star"])),
+        ("J / J*", f(s.get("J_over_J_star"), ".4f")),
+        ("exact G", f(g)),
+        ("G - b", f(gb, "+.5f")),
+        ("mean multiplier", ", ".join(f(x) for x in s["lambda_mean"])),
+        ("LP multiplier lambda*", ", ".join(f(x) for x in s["lp_bound"]["lambda_star"])),
+        ("multiplier spread", f(s["lambda_spread"], ".3e")),
+        ("rounds per second", f(s["steps_per_s"], ".1f")),
+        ("wall time (s)", f(s["wall_s"], ".2f")),
+        ("join/leave events", str(len(s.get("events", [])))),
+        ("messages dropped", str(s.get("dropped_messages", 0))),
+    ]
+    width = max(len(k) for k, _ in rows)
+    print()
+    print("-" * (width + 24))
+    for k, v in rows:
+        print(f"{k:<{width}}  {v}")
+    print("-" * (width + 24))
+    print(f"wrote {out}/: config.toml metrics.csv summary.json policy.npy "
+          f"multipliers.png objective.png")

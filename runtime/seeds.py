@@ -1,0 +1,12 @@
+"""Every generator of a run derives from its one seed by role and agent id (SPEC 6): numpy
+SeedSequence spawn keys, never time or process ids."""
+
+from __future__ import annotations
+
+import numpy as np
+
+ROLE_ENV, ROLE_TOPOLOGY, ROLE_AGENT = 1, 2, 3
+
+
+def role_rng(seed: int, role: int, agent: int = 0) -> np.random.Generator:
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(role, agent))))
