@@ -8,20 +8,25 @@ clock or keeps globals; the agent role (agent/role.py) only moves bytes to and f
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+
+from .dual import DualRule, tracking_step
 
 
 @dataclass(frozen=True)
 class AgentState:
-    """What agent n owns and nobody else sees whole: theta_n, w_n, lambda_n, G_n, L_n."""
+    """What agent n owns and nobody else sees whole: theta_n, w_n, lambda_n, G_n, L_n, and y_n,
+    its tracking estimate of the network-average constraint estimate (agent/dual.py)."""
 
     theta: np.ndarray  # actor parameters (actor_dim,)
     critic: np.ndarray  # w_n (critic_dim,)
     multiplier: np.ndarray  # lambda_n (K,)
     constraint_avg: np.ndarray  # G_n, running estimate of its constraint costs (K,)
     lagrangian_avg: float  # L_n, running estimate of its Lagrangian cost
+    tracker: np.ndarray  # y_n^t (K,)
+    tracker_prev: np.ndarray  # y_n^{t-1} (K,), for the derivative term
 
     @staticmethod
     def initial(actor_dim: int, critic_dim: int, n_constraints: int, lambda_init: float):
@@ -31,6 +36,8 @@ class AgentState:
             multiplier=np.full(n_constraints, float(lambda_init)),
             constraint_avg=np.zeros(n_constraints),
             lagrangian_avg=0.0,
+            tracker=np.zeros(n_constraints),  # y^0 = G^0
+            tracker_prev=np.zeros(n_constraints),
         )
 
 
@@ -164,11 +171,14 @@ class LocalResult:
 
 
 def local_update(state: AgentState, x: Transition, t: int, steps: StepSizes, b: np.ndarray,
-                 theta_max: float) -> LocalResult:
-    """Steps 1 and 4-10 of round t for one agent."""
+                 theta_max: float, dual: DualRule | None = None) -> LocalResult:
+    """Steps 1 and 4-10 of round t for one agent; step 1 with the multiplier of ``dual``
+    (default the paper's: lambda_n^t)."""
     alpha, beta, _gamma = steps.at(t)
     w = state.critic
-    l = lagrangian_cost(x.cost, x.constraint_costs, state.multiplier, b)  # (1)
+    lam = state.multiplier if dual is None else \
+        dual.lagrangian_multiplier(state.multiplier, state.tracker, state.tracker_prev, b)
+    l = lagrangian_cost(x.cost, x.constraint_costs, lam, b)  # (1)
     q_now = float(x.phi_now @ w)
     q_next = float(x.phi_next @ w)
     delta = td_error(l, state.lagrangian_avg, q_next, q_now)  # (4)
@@ -179,21 +189,40 @@ def local_update(state: AgentState, x: Transition, t: int, steps: StepSizes, b: 
     adv = advantage(w, q_now, x.phi_alternatives, pi)  # (8), with w^t and pi(.|s^t)
     score = log_policy_gradient(pi, x.psi_now, x.own_action)  # (9)
     theta = actor_step(state.theta, beta, adv, score, theta_max)  # (10)
-    new = AgentState(theta, critic, state.multiplier, constraint_avg, lagrangian_avg)
+    new = AgentState(theta, critic, state.multiplier, constraint_avg, lagrangian_avg,
+                     state.tracker, state.tracker_prev)
     return LocalResult(new, state.constraint_avg)
 
 
 def consensus_update(local: LocalResult, t: int, weights: np.ndarray, critics: np.ndarray,
                      multipliers: np.ndarray, steps: StepSizes, b: np.ndarray,
-                     lambda_max: float) -> AgentState:
-    """Step 11: mix w~ and lambda^t over the round-t neighbours (rows in ascending id, own
-    included), then the projected multiplier step with G_n^t."""
+                     lambda_max: float, trackers: np.ndarray | None = None,
+                     dual: DualRule | None = None) -> AgentState:
+    """Step 11: mix w~, lambda^t and y^t over the round-t neighbours (rows in ascending id, own
+    included), then the projected multiplier step with G_n^t (the integral term of ``dual``)
+    and the tracking step y^{t+1} = mixed y + G^{t+1} - G^t. Without ``trackers`` the agent's
+    tracker mixes with itself alone."""
     _alpha, _beta, gamma = steps.at(t)
-    critic = consensus(weights, critics)
-    multiplier = multiplier_step(consensus(weights, multipliers), gamma,
-                                 local.constraint_avg_before, b, lambda_max)
     s = local.state
-    return AgentState(s.theta, critic, multiplier, s.constraint_avg, s.lagrangian_avg)
+    critic = consensus(weights, critics)
+    mixed = consensus(weights, multipliers)
+    if dual is None:
+        multiplier = multiplier_step(mixed, gamma, local.constraint_avg_before, b, lambda_max)
+    else:
+        multiplier = dual.integral_step(mixed, gamma, local.constraint_avg_before, b)
+    mixed_y = s.tracker if trackers is None else consensus(weights, trackers)
+    tracker = tracking_step(mixed_y, s.constraint_avg, local.constraint_avg_before)
+    return AgentState(s.theta, critic, multiplier, s.constraint_avg, s.lagrangian_avg,
+                      tracker, s.tracker)
+
+
+def restart_tracker(local: LocalResult) -> LocalResult:
+    """A change of the market restarts the tracking: y_n^t := G_n^t (and y_n^{t-1} too, so
+    the derivative restarts), in the round whose two steps saw different markets. Every agent
+    of that round sees the same two markets, so all restart together, and sum y = sum G holds
+    again over the new market (a departed agent would otherwise take its y_n - G_n with it)."""
+    g = local.constraint_avg_before
+    return LocalResult(replace(local.state, tracker=g, tracker_prev=g), g)
 
 
 def policy_table(theta: np.ndarray, psi_of_state) -> np.ndarray:

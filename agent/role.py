@@ -31,6 +31,7 @@ from runtime.role import Role
 from runtime.seeds import ROLE_AGENT, role_rng
 from runtime.transport import Transport
 
+from .dual import DualRule
 from .learner import (
     AgentState,
     LocalResult,
@@ -39,6 +40,7 @@ from .learner import (
     consensus_update,
     local_update,
     policy_table,
+    restart_tracker,
     sample_action,
     softmax_policy,
 )
@@ -72,6 +74,7 @@ class AgentRole(Role):
         self.game = game
         self.rng = rng
         self.steps = StepSizes.from_config(cfg)
+        self.dual = DualRule.from_config(cfg)
         self.b = np.asarray(game.b, dtype=float)
         self.state = state or AgentState.initial(game.actor_dim, game.critic_dim,
                                                  game.n_constraints, cfg.lambda_init)
@@ -272,7 +275,9 @@ class AgentRole(Role):
             own_action=actions_now[i],
         )
         t = self.round
-        local = local_update(self.state, x, t, self.steps, self.b, self.cfg.theta_max)
+        local = local_update(self.state, x, t, self.steps, self.b, self.cfg.theta_max, self.dual)
+        if members_next != members_now:
+            local = restart_tracker(local)
         self.state = local.state  # theta^{t+1} already; critic is w~ until the mixing
         participants = frozenset(members_now) & frozenset(members_next)
         self.mixing = _Mixing(t, local, participants)
@@ -311,7 +316,8 @@ class AgentRole(Role):
     def on_gossip(self, msg: Gossip) -> None:
         if msg.recipient != self.id:
             return self.drop("gossip for another agent")
-        if msg.critic.shape != self.state.critic.shape or msg.multiplier.shape != self.b.shape:
+        if msg.critic.shape != self.state.critic.shape or msg.multiplier.shape != self.b.shape \
+                or msg.tracker.shape != self.b.shape:
             return self.drop("gossip vectors of the wrong size")
         current = self.mixing.round if self.mixing is not None else (self.round or 0)
         if msg.round < current:
@@ -323,7 +329,7 @@ class AgentRole(Role):
         box = self.inbox.setdefault(msg.round, {})
         if msg.sender in box:
             return self.drop("duplicate gossip")
-        box[msg.sender] = (msg.critic, msg.multiplier)
+        box[msg.sender] = (msg.critic, msg.multiplier, msg.tracker)
         if self.mixing is not None and self.mixing.round == msg.round:
             self._try_finish_mixing()
 
@@ -348,8 +354,8 @@ class AgentRole(Role):
                 keep_w.append(xi)
             else:
                 own += xi  # absent neighbour: its weight folds into ours (SPEC 6)
-        critic, lam = m.local.state.critic, m.local.state.multiplier
-        if not math.isfinite(float(critic.sum()) + float(lam.sum())
+        critic, lam, y = m.local.state.critic, m.local.state.multiplier, m.local.state.tracker
+        if not math.isfinite(float(critic.sum()) + float(lam.sum()) + float(y.sum())
                              + float(m.local.state.theta.sum())):
             # gossip of it would be refused by every neighbour: say why, rather than stall
             return self.fail(f"the learning diverged at round {m.round}: the critic, the "
@@ -357,7 +363,7 @@ class AgentRole(Role):
                              f"(step sizes alpha0, beta0 or gamma0 too large?)")
         for j in keep_ids:
             self.transport.put(self.keys.gossip(j, self.id),
-                               Gossip(m.round, self.id, j, critic, lam).encode())
+                               Gossip(m.round, self.id, j, critic, lam, y).encode())
         pos = sum(1 for j in keep_ids if j < self.id)
         keep_ids.insert(pos, self.id)
         keep_w.insert(pos, own)
@@ -376,18 +382,23 @@ class AgentRole(Role):
         ids, w = m.row
         # Neighbours that left after the row was made: fold their weight into ours.
         own_extra = sum(xi for j, xi in zip(ids, w) if j != self.id and j not in box)
-        weights, critics, lams = [], [], []
+        weights, critics, lams, trackers = [], [], [], []
         for j, xi in zip(ids, w):
             if j == self.id:
                 weights.append(xi + own_extra)
-                critics.append(m.local.state.critic)
-                lams.append(m.local.state.multiplier)
+                own = m.local.state
+                critics.append(own.critic)
+                lams.append(own.multiplier)
+                trackers.append(own.tracker)
             elif j in box:
                 weights.append(xi)
-                critics.append(box[j][0])
-                lams.append(box[j][1])
+                critic, lam, y = box[j]
+                critics.append(critic)
+                lams.append(lam)
+                trackers.append(y)
         self.state = consensus_update(m.local, m.round, np.asarray(weights), critics, lams,
-                                      self.steps, self.b, self.cfg.lambda_max)
+                                      self.steps, self.b, self.cfg.lambda_max, trackers,
+                                      self.dual)
         self.committed = (self.state, m.round + 1)
         self.inbox.pop(m.round, None)
         for r in [r for r in self.inbox if r <= m.round]:

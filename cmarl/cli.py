@@ -48,7 +48,9 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _config_args(p: argparse.ArgumentParser, run: bool = True) -> None:
-    p.add_argument("--preset", default="paper", help="paper (the seed's settings) or tuned")
+    p.add_argument("--preset", default="tuned",
+                   help="tuned (the default: the method with a PID dual), paper (the seed's "
+                        "settings exactly) or oracle (told the LP multiplier; a reference)")
     p.add_argument("--config", metavar="FILE", help="TOML file of config keys (flat)")
     p.add_argument("--agents", type=int, metavar="N", help="number of agents")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

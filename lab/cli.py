@@ -13,7 +13,7 @@ def add_commands(sub) -> dict:
     code}. The commands' modules are imported when one runs, not here."""
     p = sub.add_parser("sweep", help="seeds x grid of config keys in parallel workers, "
                                      "with an aggregate over seeds")
-    p.add_argument("--preset", default="paper", help="paper or tuned")
+    p.add_argument("--preset", default="tuned", help="tuned, paper or oracle")
     p.add_argument("--config", metavar="FILE", help="TOML file of config keys (flat)")
     p.add_argument("--agents", type=int, metavar="N")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.dual import DualRule, tracking_step
 from agent.learner import StepSizes
 from environment import game_from_config
 from environment.batched import BatchedCournot
@@ -61,13 +62,16 @@ class BatchState:
     multiplier: np.ndarray  # (N, K)
     constraint_avg: np.ndarray  # (N, K)
     lagrangian_avg: np.ndarray  # (N,)
+    tracker: np.ndarray  # (N, K)
+    tracker_prev: np.ndarray  # (N, K)
 
     @staticmethod
     def initial(n: int, actor_dim: int, critic_dim: int, n_constraints: int,
                 lambda_init: float) -> "BatchState":
         return BatchState(np.zeros((n, actor_dim)), np.zeros((n, critic_dim)),
                           np.full((n, n_constraints), float(lambda_init)),
-                          np.zeros((n, n_constraints)), np.zeros(n))
+                          np.zeros((n, n_constraints)), np.zeros(n),
+                          np.zeros((n, n_constraints)), np.zeros((n, n_constraints)))
 
 
 _add, _max = np.add.reduce, np.maximum.reduce
@@ -89,7 +93,8 @@ def batched_sample(pi: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 
 def batched_local_update(state: BatchState, cost, g, phi_alternatives, phi_next, psi_now, own,
-                         alpha: float, beta: float, b, theta_max: float, rows=None):
+                         alpha: float, beta: float, b, theta_max: float, rows=None,
+                         dual: DualRule | None = None):
     """Steps 1 and 4-10 of round t for every agent (agent/learner.py ``local_update``), with
     (alpha, beta) = StepSizes.at(t)[:2].
 
@@ -99,7 +104,9 @@ def batched_local_update(state: BatchState, cost, g, phi_alternatives, phi_next,
     rows = np.arange(len(own)) if rows is None else rows
     w = state.critic
     L = state.lagrangian_avg
-    l = cost + _add(state.multiplier * (g - b), axis=1)  # (1)
+    lam = state.multiplier if dual is None else \
+        dual.lagrangian_multiplier(state.multiplier, state.tracker, state.tracker_prev, b)
+    l = cost + _add(lam * (g - b), axis=1)  # (1)
     q_alt = np.matmul(phi_alternatives, w[:, :, None])[:, :, 0]  # Q(s^t, (a', a_-n); w^t)
     q_now = q_alt[rows, own]  # Q(s^t, a^t; w^t)
     q_next = _add(phi_next * w, axis=1)
@@ -114,7 +121,8 @@ def batched_local_update(state: BatchState, cost, g, phi_alternatives, phi_next,
     theta = state.theta - (beta * adv)[:, None] * score  # (10)
     if theta_max != np.inf:
         theta = np.minimum(np.maximum(theta, -theta_max), theta_max)  # P_Theta
-    return BatchState(theta, critic, state.multiplier, constraint_avg, lagrangian_avg), G
+    return BatchState(theta, critic, state.multiplier, constraint_avg, lagrangian_avg,
+                      state.tracker, state.tracker_prev), G
 
 
 def mix(weights: np.ndarray, vectors: np.ndarray) -> np.ndarray:
@@ -125,26 +133,41 @@ def mix(weights: np.ndarray, vectors: np.ndarray) -> np.ndarray:
 
 
 def batched_consensus(local: BatchState, constraint_before, weights, gamma: float, b,
-                      lambda_max: float, mode: str = "distributed") -> BatchState:
-    """Step 11 for every agent (learner ``consensus_update``), or its baseline variants:
-    the multiplier step P_Lambda[mixed + gamma_t (G_n^t - b)] with Lambda = [0, lambda_max]."""
+                      lambda_max: float, mode: str = "distributed",
+                      dual: DualRule | None = None) -> BatchState:
+    """Step 11 for every agent (learner ``consensus_update``), or its baseline variants: the
+    multiplier step P_Lambda[mixed + gamma_t (G_n^t - b)] with Lambda = [0, lambda_max] (the
+    integral term of ``dual``), and the tracking step of agent/dual.py.
+
+    Baselines: ``centralized`` shares one multiplier stepped on the exact mean of the G_n^t, and
+    its tracker is the exact mean of the G_n^{t+1}; ``independent`` steps each multiplier on its
+    own G_n^t, and its tracker is its own G_n^{t+1}."""
+    G = local.constraint_avg  # G^{t+1}
+
+    def step(mixed, g_before):
+        if dual is None:
+            return np.minimum(np.maximum(mixed + gamma * (g_before - b), 0.0), lambda_max)
+        return dual.integral_step(mixed, gamma, g_before, b)
+
     if mode == "centralized":
         n = local.critic.shape[0]
         critic = np.broadcast_to(local.critic.mean(axis=0), local.critic.shape).copy()
-        shared = np.clip(local.multiplier[0] + gamma * (constraint_before.mean(axis=0) - b),
-                         0.0, lambda_max)
+        shared = step(local.multiplier[0], constraint_before.mean(axis=0))
         multiplier = np.broadcast_to(shared, (n, shared.size)).copy()
+        tracker = np.broadcast_to(G.mean(axis=0), G.shape).copy()
     elif mode == "independent":
         critic = local.critic
-        multiplier = np.minimum(np.maximum(local.multiplier + gamma * (constraint_before - b),
-                                           0.0), lambda_max)
+        multiplier = step(local.multiplier, constraint_before)
+        tracker = G.copy()
     else:
         k = local.multiplier.shape[1]
-        both = mix(weights, np.concatenate((local.critic, local.multiplier), axis=1))
-        critic, mixed = both[:, :-k], both[:, -k:]
-        multiplier = np.minimum(np.maximum(mixed + gamma * (constraint_before - b), 0.0),
-                                lambda_max)
-    return BatchState(local.theta, critic, multiplier, local.constraint_avg, local.lagrangian_avg)
+        mixed = mix(weights, np.concatenate((local.critic, local.multiplier, local.tracker),
+                                            axis=1))
+        critic, lam, y = mixed[:, :-2 * k], mixed[:, -2 * k:-k], mixed[:, -k:]
+        multiplier = step(lam, constraint_before)
+        tracker = tracking_step(y, G, constraint_before)
+    return BatchState(local.theta, critic, multiplier, G, local.lagrangian_avg, tracker,
+                      local.tracker)
 
 
 # -- the random streams ---------------------------------------------------------------------------
@@ -223,6 +246,7 @@ def _loop(cfg: Config, bg: BatchedCournot, writer: MetricsFile, mode: str, progr
     steps = StepSizes.from_config(cfg)
     b = np.asarray(bg.game.b, dtype=float)
     theta_max, lambda_max = cfg.theta_max, cfg.lambda_max
+    dual = DualRule.from_config(cfg)
     env_rng = role_rng(cfg.seed, ROLE_ENV)
     uniforms = Uniforms([role_rng(cfg.seed, ROLE_AGENT, i) for i in range(n)])
     weights = WeightStream(cfg, n, role_rng(cfg.seed, ROLE_TOPOLOGY)) \
@@ -257,12 +281,12 @@ def _loop(cfg: Config, bg: BatchedCournot, writer: MetricsFile, mode: str, progr
         alpha, beta, gamma = steps.at(t)
         local, g_before = batched_local_update(
             state, c_next, g_next, alts_now, alts_next[rows, a_next], psi_at[s_now], a_now,
-            alpha, beta, b, theta_max, rows)
+            alpha, beta, b, theta_max, rows, dual)
         if t + 2 <= T:
             a_after = batched_sample(batched_softmax(local.theta, psi_at[s_after]),
                                      uniforms.next())
         xi = weights.next() if weights is not None else None
-        state = batched_consensus(local, g_before, xi, gamma, b, lambda_max, mode)
+        state = batched_consensus(local, g_before, xi, gamma, b, lambda_max, mode, dual)
         done = t + 1
         if done % log_every == 0 or done == T:
             evaluate = done % eval_every == 0 or done == T

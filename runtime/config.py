@@ -18,6 +18,7 @@ GENERATORS = ("erdos_renyi", "ring", "complete", "pairwise")
 FEATURES = ("paper", "structured")
 TRANSPORTS = ("loopback", "zenoh")
 GAMES = ("cournot",)
+DUALS = ("paper", "pid")  # agent/dual.py
 
 
 class ConfigError(ValueError):
@@ -60,6 +61,13 @@ class Config:
     theta_max: float = _f(math.inf, "actor box [-theta_max, theta_max]^d; inf turns it off")
     lambda_max: float = _f(30.0, "multiplier box [0, lambda_max]; must exceed the LP multiplier")
     lambda_init: float = _f(0.0, "initial multiplier estimate of every agent")
+    # -- the dual rule (agent/dual.py)
+    dual: str = _f("paper", "multiplier rule: paper (the projected gossiped step) or pid (that "
+                   "step as the I term, plus P and D terms on a gossiped tracking estimate)")
+    pid_kp: float = _f(0.0, "pid: proportional gain Kp on y_n - (b - pid_margin)")
+    pid_kd: float = _f(0.0, "pid: derivative gain Kd on y_n^t - y_n^(t-1)")
+    pid_margin: float = _f(0.0, "pid: the P and D terms aim at b - pid_margin")
+    pid_i_margin: float = _f(0.0, "pid: the I term steps on G_n - (b - pid_i_margin)")
     # -- consensus weights
     topology: str = _f("erdos_renyi", "weight generator: erdos_renyi, ring, complete, pairwise")
     edge_prob: float = _f(0.5, "edge probability of the fresh Erdos-Renyi graph of each round")
@@ -98,25 +106,41 @@ def _toml_value(v) -> str:
     raise TypeError(f"cannot write {v!r} as TOML")
 
 
+_STRUCTURED = {  # structured features and step sizes chosen for the Cournot game
+    "features": "structured",
+    "alpha0": 1.0,
+    "alpha_exp": 0.55,
+    "alpha_t0": 100.0,
+    "beta0": 4.0,
+    "beta_exp": 0.65,
+    "beta_t0": 1000.0,
+    "gamma0": 1.0,
+    "gamma_exp": 0.75,
+    "gamma_t0": 1000.0,
+    "theta_max": 2.5,
+    "lambda_max": 25.0,
+}
+
 PRESETS: dict[str, dict] = {
-    # The seed's experiment as the paper specifies it: random features, paper step sizes.
+    # The seed's experiment as the paper specifies it: random features, paper step sizes, the
+    # paper's projected dual step.
     "paper": {},
-    # Structured features, step sizes chosen for the game (docs/results.md says how).
+    # What `cmarl run` does by default: the paper's method with structured features and the
+    # distributed PID dual (agent/dual.py), from lambda = 0; nothing taken from the LP
+    # (docs/results.md says how it was chosen and what it reaches).
     "tuned": {
-        "features": "structured",
-        "alpha0": 1.0,
-        "alpha_exp": 0.55,
-        "alpha_t0": 100.0,
-        "beta0": 4.0,
-        "beta_exp": 0.65,
-        "beta_t0": 1000.0,
-        "gamma0": 1.0,
-        "gamma_exp": 0.75,
-        "gamma_t0": 1000.0,
-        "theta_max": 2.5,
-        "lambda_max": 25.0,
-        "lambda_init": 13.4,
+        **_STRUCTURED,
+        "steps": 50000,
+        "beta0": 16.0,
+        "gamma0": 50.0,
+        "lambda_init": 0.0,
+        "dual": "pid",
+        "pid_kp": 6000.0,
+        "pid_margin": 0.003,
     },
+    # A reference that is told the answer: the paper's dual started at lambda_init = 13.4, just
+    # above the LP multiplier lambda* = 12.33. Kept to compare against; no learner knows it.
+    "oracle": {**_STRUCTURED, "lambda_init": 13.4},
 }
 
 _FIELDS = {f.name: f for f in fields(Config)}
@@ -256,6 +280,11 @@ def validate(cfg: Config) -> Config:
         0 <= cfg.lambda_init <= cfg.lambda_max,
         f"lambda_init must lie in [0, lambda_max={cfg.lambda_max}], got {cfg.lambda_init}",
     )
+    need(cfg.dual in DUALS, f"dual must be one of {', '.join(DUALS)}, got {cfg.dual!r}")
+    for name in ("pid_kp", "pid_kd", "pid_margin", "pid_i_margin"):
+        value = getattr(cfg, name)
+        need(math.isfinite(value) and 0 <= value <= 1e6,
+             f"{name} must be a finite number in [0, 1e6], got {value}")
     need(cfg.topology in GENERATORS, f"topology must be one of {', '.join(GENERATORS)}")
     need(0 < cfg.edge_prob <= 1, f"edge_prob must lie in (0, 1], got {cfg.edge_prob}")
     # the environment ticks every 8 steps and an agent needs the row of round k-3 at step k

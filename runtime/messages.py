@@ -19,7 +19,7 @@ from typing import ClassVar
 import msgpack
 import numpy as np
 
-VERSION = 2  # 2: JoinRequest without its unused resume_round
+VERSION = 3  # 3: Gossip carries the tracker y_n (2: JoinRequest lost resume_round)
 
 MAX_INT = 2**53  # ids and rounds above this are refused: no legitimate run gets there
 MAX_LIST = 1 << 16  # member lists and batches: bound what a hostile sender can make us allocate
@@ -247,16 +247,19 @@ class Action(Message):
     action: int
 
 
-@message("gossip", round=_int, sender=_int, recipient=_int, critic=_vector, multiplier=_vector)
+@message("gossip", round=_int, sender=_int, recipient=_int, critic=_vector, multiplier=_vector,
+         tracker=_vector)
 class Gossip(Message):
-    """Agent -> one neighbour: the consensus inputs of round t, w~_n (critic after its TD step)
-    and lambda_n^t (multiplier before mixing)."""
+    """Agent -> one neighbour: the consensus inputs of round t, w~_n (critic after its TD step),
+    lambda_n^t (multiplier before mixing) and y_n^t (its tracking estimate of the network-average
+    constraint estimate, agent/dual.py)."""
 
     round: int
     sender: int
     recipient: int
     critic: np.ndarray
     multiplier: np.ndarray
+    tracker: np.ndarray
 
 
 @message("weights", agent=_int, first_round=_int, ids=_ints_list, weights=_vector_list)
@@ -452,6 +455,8 @@ def _check_report(msg: Report) -> None:
 def _check_gossip(msg: Gossip) -> None:
     if msg.sender == msg.recipient:
         raise MessageError("gossip: sender and recipient are the same agent")
+    if msg.tracker.shape != msg.multiplier.shape:
+        raise MessageError("gossip: tracker and multiplier must have one entry per constraint")
 
 
 def _check_event(msg: Event) -> None:

@@ -159,7 +159,7 @@ def read_csv(path):
 
 def test_run_writes_reloadable_config(run_dir):
     cfg = load_config(None, run_dir / "config.toml")
-    assert cfg == load_config("paper", None, {"steps": 300, "eval_every": 100, "log_every": 10,
+    assert cfg == load_config("tuned", None, {"steps": 300, "eval_every": 100, "log_every": 10,
                                               "transport": "loopback"})
     assert cfg.steps == 300 and cfg.eval_every == 100
     assert cfg.log_every == 10  # gcd(default log_every, eval_every)

@@ -13,6 +13,7 @@ import json
 import numpy as np
 import pytest
 
+from agent.dual import DualRule
 from agent.learner import (AgentState, LocalResult, StepSizes, Transition, consensus_update,
                            local_update, sample_action, softmax_policy)
 from runtime.config import load_config
@@ -101,22 +102,32 @@ def test_batched_sample_equals_sample_action():
 
 def random_states(rng, dc, da):
     return [AgentState(rng.normal(size=da), rng.normal(size=dc), rng.random(1) * 5,
-                       rng.random(1), float(rng.normal())) for _ in range(N)]
+                       rng.random(1), float(rng.normal()), rng.random(1), rng.random(1))
+            for _ in range(N)]
 
 
 def stack(states) -> BatchState:
     return BatchState(np.stack([s.theta for s in states]), np.stack([s.critic for s in states]),
                       np.stack([s.multiplier for s in states]),
                       np.stack([s.constraint_avg for s in states]),
-                      np.array([s.lagrangian_avg for s in states]))
+                      np.array([s.lagrangian_avg for s in states]),
+                      np.stack([s.tracker for s in states]),
+                      np.stack([s.tracker_prev for s in states]))
+
+
+PID = {"dual": "pid", "pid_kp": 40.0, "pid_kd": 300.0, "pid_margin": 0.01,
+       "pid_i_margin": 0.02}
 
 
 @pytest.mark.parametrize("features", FEATURES)
 @pytest.mark.parametrize("theta_max", [np.inf, 0.7])
-def test_batched_local_and_consensus_updates_equal_the_learner(features, theta_max):
-    cfg = load_config("tuned", None, {"theta_max": float(theta_max)}) if theta_max != np.inf \
-        else load_config("paper")
+@pytest.mark.parametrize("dual", ["paper", "pid"])
+def test_batched_local_and_consensus_updates_equal_the_learner(features, theta_max, dual):
+    over = PID if dual == "pid" else {}
+    cfg = load_config("tuned", None, {"theta_max": float(theta_max), **over}) \
+        if theta_max != np.inf else load_config("paper", None, over)
     steps = StepSizes.from_config(cfg)
+    rule = DualRule.from_config(cfg)
     game = game_of(features)
     bg = BatchedCournot(game, range(N))
     b = np.asarray(game.b)
@@ -130,32 +141,35 @@ def test_batched_local_and_consensus_updates_equal_the_learner(features, theta_m
         alpha, beta, gamma = steps.at(t)
         local, g_before = batched_local_update(
             stack(states), cost, g, alts, alts_next[np.arange(N), a_next], bg.actor_table[:, s],
-            a, alpha, beta, b, cfg.theta_max)
+            a, alpha, beta, b, cfg.theta_max, dual=rule)
         refs = []
         for n in range(N):
             x = Transition(float(cost[n]), g[n], alts[n, a[n]], alts_next[n, a_next[n]], alts[n],
                            game.actor_features(n, s), int(a[n]))
-            ref = local_update(states[n], x, t, steps, b, cfg.theta_max)
+            ref = local_update(states[n], x, t, steps, b, cfg.theta_max, rule)
             refs.append(ref)
-            for name in ("theta", "critic", "multiplier", "constraint_avg"):
+            for name in ("theta", "critic", "multiplier", "constraint_avg", "tracker",
+                         "tracker_prev"):
                 np.testing.assert_allclose(getattr(local, name)[n], getattr(ref.state, name),
                                            rtol=1e-13, atol=1e-13, err_msg=name)
             assert local.lagrangian_avg[n] == pytest.approx(ref.state.lagrangian_avg, abs=1e-13)
             assert np.array_equal(g_before[n], ref.constraint_avg_before)
         # consensus with a fresh Erdos-Renyi matrix: the agents' rows hold the nonzero entries
         xi = WeightStream(cfg, N, role_rng(t, ROLE_TOPOLOGY)).next()
-        mixed = batched_consensus(local, g_before, xi, gamma, b, cfg.lambda_max)
+        mixed = batched_consensus(local, g_before, xi, gamma, b, cfg.lambda_max, dual=rule)
         for n in range(N):
             nz = np.flatnonzero(xi[n] > 0)
-            ref = consensus_update(LocalResult(AgentState(local.theta[n], local.critic[n],
-                                                          local.multiplier[n],
-                                                          local.constraint_avg[n],
-                                                          float(local.lagrangian_avg[n])),
-                                               g_before[n]),
-                                   t, xi[n, nz], [local.critic[j] for j in nz],
-                                   [local.multiplier[j] for j in nz], steps, b, cfg.lambda_max)
+            own = AgentState(local.theta[n], local.critic[n], local.multiplier[n],
+                             local.constraint_avg[n], float(local.lagrangian_avg[n]),
+                             local.tracker[n], local.tracker_prev[n])
+            ref = consensus_update(LocalResult(own, g_before[n]), t, xi[n, nz],
+                                   [local.critic[j] for j in nz],
+                                   [local.multiplier[j] for j in nz], steps, b, cfg.lambda_max,
+                                   [local.tracker[j] for j in nz], rule)
             assert np.array_equal(mixed.critic[n], ref.critic)  # same order: the same bits
             assert np.array_equal(mixed.multiplier[n], ref.multiplier)
+            assert np.array_equal(mixed.tracker[n], ref.tracker)
+            assert np.array_equal(mixed.tracker_prev[n], ref.tracker_prev)
 
 
 def test_policy_tables_equal_the_learner():
@@ -196,8 +210,10 @@ def assert_same_metrics(dir_a, dir_b, tol=1e-9):
 
 @pytest.mark.parametrize("preset,overrides", [
     ("paper", {}),  # random features
-    ("tuned", {}),  # structured features, projections, offsets
-    ("tuned", {"topology": "pairwise", "lambda_init": 5.0, "noise": 0.1, "agents": 3}),
+    ("tuned", {}),  # structured features, projections, offsets, the PID dual
+    ("tuned", {"topology": "pairwise", "lambda_init": 5.0, "noise": 0.1, "agents": 3,
+               "pid_kd": 500.0, "pid_i_margin": 0.002}),
+    ("oracle", {}),  # the paper's dual on structured features
 ])
 def test_fast_path_equals_the_per_agent_runtime(tmp_path, preset, overrides):
     cfg = load_config(preset, None, {"steps": 2000, "seed": 11, **overrides})
@@ -224,7 +240,7 @@ def baselines(tmp_path_factory):
     out = {}
     for mode in ("distributed", "centralized", "independent"):
         d = tmp_path_factory.mktemp(mode)
-        cfg = load_config("tuned", None, {"steps": 4000, "seed": 2})
+        cfg = load_config("oracle", None, {"steps": 4000, "seed": 2})  # the paper's dual
         run_fast(cfg, str(d), mode=mode, figures=False)
         head, body = read_rows(d / "metrics.csv")
         rows = [dict(zip(head, r)) for r in body]
@@ -252,7 +268,7 @@ def test_independent_learners_do_not_reach_consensus(baselines):
     dist, _ = baselines["distributed"]
     spread_ind = float(ind[-1]["lambda_spread"])
     lam = lam_of(ind[-1])
-    lam_init = load_config("tuned").lambda_init
+    lam_init = load_config("oracle").lambda_init
     # agent 4 has m = 0: its own constraint cost is always below b, so its multiplier only
     # falls; agent 2 (m = 0.5) sees the largest constraint costs and the largest multiplier
     assert lam[4] == lam.min() < lam_init < lam[2] == lam.max()

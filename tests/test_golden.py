@@ -19,7 +19,7 @@ GOLDEN = os.path.join(os.path.dirname(__file__), "golden")
 UNTIMED = ("steps_per_s", "wall_s", "transport", "endpoint", "run_id", "engine", "mode")
 CASES = {  # folder: (preset, steps)
     "paper-seed7-3000": ("paper", 3000),
-    "tuned-seed7-1000": ("tuned", 1000),
+    "tuned-seed7-1000": ("oracle", 1000),  # recorded when this was the tuned preset
     "paper-seed7-1000": ("paper", 1000),
 }
 
@@ -83,3 +83,26 @@ def test_fast_path_is_golden_to_1e9(tmp_path, name):
                 assert math.isclose(float(a), float(b), rel_tol=0, abs_tol=1e-9), (g[0], a, b)
                 checked += 1
     assert checked >= 9 * (len(want) - 1)  # every agent's multiplier and the spreads, every row
+
+
+@pytest.mark.zenoh
+def test_the_pid_dual_is_the_same_on_every_transport(tmp_path):
+    """The tuned preset gossips the tracker y_n as well: loopback and Zenoh write the same
+    bytes, and the fast path the same numbers to 1e-9."""
+    from cmarl.launcher import run_zenoh
+    from cmarl.loopback_run import run_loopback
+    from lab.fast import run_fast
+
+    cfg = load_config("tuned", None, {"seed": 3, "steps": 1500})
+    assert cfg.dual == "pid" and cfg.pid_kp > 0
+    run_loopback(cfg, str(tmp_path / "loopback"), quiet=True, figures=False)
+    run_zenoh(cfg, str(tmp_path / "zenoh"), quiet=True)
+    run_fast(cfg, str(tmp_path / "fast"), figures=False)
+    for f in ("metrics.csv", "policy.npy"):
+        assert read(tmp_path / "zenoh" / f) == read(tmp_path / "loopback" / f), f
+    assert summary_of(tmp_path / "zenoh") == summary_of(tmp_path / "loopback")
+    got, want = rows(tmp_path / "fast"), rows(tmp_path / "loopback")
+    assert got[0] == want[0] and len(got) == len(want) == 1 + 1500 // cfg.log_every + 1
+    for g, w in zip(got[1:], want[1:]):
+        for a, b in zip(g, w):
+            assert (a == b == "") or math.isclose(float(a), float(b), rel_tol=0, abs_tol=1e-9)

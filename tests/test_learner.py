@@ -51,6 +51,8 @@ def tiny_state() -> AgentState:
         multiplier=np.array([0.5]),
         constraint_avg=np.array([0.2]),
         lagrangian_avg=0.1,
+        tracker=np.array([0.3]),
+        tracker_prev=np.array([0.25]),
     )
 
 
@@ -381,7 +383,8 @@ def test_local_update_projection_applies():
 
 def test_local_update_advantage_uses_old_critic():
     # with w^t = 0 the advantage is 0 whatever the TD step does to w~: theta must not move
-    st = AgentState(np.array([0.5, -0.25]), np.zeros(3), np.array([0.5]), np.array([0.2]), 0.1)
+    st = AgentState(np.array([0.5, -0.25]), np.zeros(3), np.array([0.5]), np.array([0.2]), 0.1,
+                    np.array([0.3]), np.array([0.25]))
     res = local_update(st, tiny_transition(), T, PAPER_STEPS, B, math.inf)
     np.testing.assert_array_equal(res.state.theta, [0.5, -0.25])
     assert np.any(res.state.critic != 0.0)  # while w~ did move

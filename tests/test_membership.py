@@ -7,7 +7,7 @@ import csv
 import numpy as np
 import pytest
 
-from runtime.config import load_config
+from runtime.config import PRESETS, load_config
 from cmarl.loopback_run import LoopbackRun
 
 
@@ -19,6 +19,9 @@ def rows(out_dir):
 def lambdas(row):
     return {int(k[7:]): float(v) for k, v in row.items()
             if k.startswith("lambda_") and k[7:].isdigit() and v != ""}
+
+
+TUNED = {key: value for key, value in PRESETS["tuned"].items() if key != "steps"}
 
 
 def make(tmp_path, name, **over):
@@ -242,3 +245,26 @@ def test_an_agent_that_dies_after_the_last_step_does_not_stall_the_last_row(tmp_
     s = run.finish()
     assert int(rows(run.out_dir)[-1]["round"]) == 200
     assert s["live_agents"] == [0, 1, 3, 4]
+
+
+@pytest.mark.parametrize("change", ["leave", "join"])
+def test_the_pid_trackers_restart_on_a_market_change_and_track_the_survivors(tmp_path, change):
+    """agent/dual.py: after a kill or a join every agent of the market restarts y_n := G_n in
+    the same round, so sum_n y_n = sum_n G_n holds over the new market (a leaver would
+    otherwise take its y_n - G_n along), and the trackers agree again."""
+    run, _ = make(tmp_path, change, steps=1500, **TUNED)
+    run.advance(until=600)
+    if change == "leave":
+        kill(run, 2)
+    else:
+        run.add_agent()
+    run.advance()
+    s = run.finish()
+    live = [a for a in run.agents if a.id in s["live_agents"]]
+    assert len(live) == (4 if change == "leave" else 6)
+    y = np.array([a.state.tracker[0] for a in live])
+    G = np.array([a.state.constraint_avg[0] for a in live])
+    assert y.sum() == pytest.approx(G.sum(), abs=1e-9)
+    assert y.max() - y.min() < 0.05  # each tracks the network average, not its own G_n
+    assert G.max() - G.min() > 0.3  # whose spread is wide: m_n differs from agent to agent
+    assert all(np.isfinite(a.state.multiplier).all() for a in live)

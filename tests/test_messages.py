@@ -30,8 +30,8 @@ SAMPLES: dict[str, list[Message]] = {
     ],
     "action": [Action(7, 2, 9), Action(0, 0, 0), Action(MAX_INT - 1, 3, MAX_INT - 1)],
     "gossip": [
-        Gossip(3, 1, 2, TRICKY, f8(-0.0)),
-        Gossip(0, 0, 1, np.zeros(0), f8(1 / 3, 2 / 3)),
+        Gossip(3, 1, 2, TRICKY, f8(-0.0), f8(0.7512)),
+        Gossip(0, 0, 1, np.zeros(0), f8(1 / 3, 2 / 3), f8(-1e-300, 5.0)),
     ],
     "weights": [
         Weights(1, 10, ((0, 1), (1,), (1, 2, 3)),
@@ -108,7 +108,7 @@ def test_round_trip_bit_identical(msg):
 
 
 def test_tricky_floats_survive_bit_for_bit():
-    out = decode(Gossip(3, 1, 2, TRICKY, f8(-0.0)).encode())
+    out = decode(Gossip(3, 1, 2, TRICKY, f8(-0.0), f8(5e-324)).encode())
     assert np.signbit(out.critic[0]) and out.critic[0] == 0.0  # -0.0 stays -0.0
     assert out.critic[1] == 1e-300
     assert out.critic[2] == 1 / 3
@@ -131,9 +131,10 @@ def test_observation_flags():
 
 def test_encoding_layout():
     assert body(Action(7, 2, 9)) == [VERSION, "action", 7, 2, 9]
-    b = body(Gossip(3, 1, 2, f8(1.5), f8(-0.0)))
+    b = body(Gossip(3, 1, 2, f8(1.5), f8(-0.0), f8(0.25)))
     assert b[:5] == [VERSION, "gossip", 3, 1, 2]
     assert b[5] == struct.pack("<d", 1.5) and b[6] == struct.pack("<d", -0.0)
+    assert b[7] == struct.pack("<d", 0.25) and len(b) == 8
 
 
 # --------------------------------------------------------------------------- hostile input
@@ -303,7 +304,7 @@ def test_nan_and_inf_refused_in_scalars_and_arrays():
             b = body(SAMPLES["observation"][1])
             b[8] = nan_bytes(3, pos, bad)  # constraint_costs
             assert_refused(pack(b))
-        for field_index in (5, 6):  # gossip critic, multiplier
+        for field_index in (5, 6, 7):  # gossip critic, multiplier, tracker
             b = body(SAMPLES["gossip"][0])
             b[field_index] = nan_bytes(4, 3, bad)
             assert_refused(pack(b))
@@ -390,6 +391,14 @@ def test_report_policy_rows_must_be_distributions():
     assert_refused(rep([0.5, 0.5, 1.0, 0.0], n_states=4, n_actions=1))  # rows of one: 0.5
     assert_refused(rep([], n_states=0, n_actions=2))  # empty table
     assert_refused(rep([1.0, 0.0, 0.0, 1.0], n_states=MAX_INT - 1, n_actions=MAX_INT - 1))
+
+
+def test_gossip_tracker_of_another_size_than_the_multiplier_refused():
+    for tracker in (f8(), f8(0.1, 0.2)):
+        b = body(SAMPLES["gossip"][0])
+        b[7] = tracker.tobytes()
+        with pytest.raises(MessageError, match="tracker"):
+            decode(pack(b))
 
 
 def test_gossip_to_itself_refused():

@@ -204,9 +204,10 @@ def _hostile_burst(t, keys: Keys, r: int, rng) -> int:
     nan = np.array([np.nan, 1.0])
     good = {
         "obs": Observation(r + 500, 0, (0, 1), (0, 0), 1, 0.0, np.zeros(1)).encode(),
-        "gossip": Gossip(r + 1, 7, 0, np.zeros(20), np.zeros(1)).encode(),  # 7: not a neighbour
-        "old_gossip": Gossip(1, 1, 0, np.zeros(20), np.zeros(1)).encode(),  # a past round
-        "shape_gossip": Gossip(r + 1, 1, 0, vec, vec).encode(),  # wrong shapes
+        # 7: not a neighbour
+        "gossip": Gossip(r + 1, 7, 0, np.zeros(20), np.zeros(1), np.zeros(1)).encode(),
+        "old_gossip": Gossip(1, 1, 0, np.zeros(20), np.zeros(1), np.zeros(1)).encode(),  # past round
+        "shape_gossip": Gossip(r + 1, 1, 0, vec, vec, vec).encode(),  # wrong shapes
         "weights_other": Weights(1, r + 100, ((1,),), (np.ones(1),)).encode(),
         "old_action": Action(1, 0, 3).encode(),
         "action_bad_value": Action(r, 0, 99).encode(),
@@ -221,7 +222,8 @@ def _hostile_burst(t, keys: Keys, r: int, rng) -> int:
         "far_event": Event(2**53 - 1, 0, "leave", "forged").encode(),
         "report_stranger": Report(r, 9, np.zeros(1), np.zeros(20), None, 10, 10).encode(),
     }
-    nan_gossip = msgpack.packb([VERSION, "gossip", r + 1, 1, 0, np.zeros(20).tobytes(), nan.tobytes()])
+    nan_gossip = msgpack.packb([VERSION, "gossip", r + 1, 1, 0, np.zeros(20).tobytes(),
+                                nan.tobytes(), nan.tobytes()])
     wrong_version = msgpack.packb([99, "action", r, 0, 1])
     junk = [rng.bytes(int(n)) for n in rng.integers(0, 300, 20)] + [b"", wrong_version, nan_gossip,
                                                                      msgpack.packb({"a": 1})]
