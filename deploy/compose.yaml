@@ -1,7 +1,7 @@
 # cmarl as containers (Compose Specification; docker compose v2 and docker-compose 1.29).
 #
 #   deploy/build.sh                                   # images: base from Debian, wheels from PyPI
-#   CMARL_AGENTS=5 CMARL_STEPS=20000 docker compose -f deploy/compose.yaml up --scale agent=5
+#   CMARL_AGENTS=5 docker compose -f deploy/compose.yaml up --scale agent=5
 #
 # The run directory appears in ${CMARL_RUNS_DIR:-deploy/runs}/<CMARL_RUN>/ (bind mount).
 x-cmarl: &cmarl
@@ -9,9 +9,9 @@ x-cmarl: &cmarl
   init: true
   environment:
     CMARL_RUN: ${CMARL_RUN:-compose}
-    CMARL_PRESET: ${CMARL_PRESET:-paper}
+    CMARL_PRESET: ${CMARL_PRESET:-tuned}
     CMARL_AGENTS: ${CMARL_AGENTS:-5}
-    CMARL_STEPS: ${CMARL_STEPS:-20000}
+    CMARL_STEPS: ${CMARL_STEPS:-}
     CMARL_SEED: ${CMARL_SEED:-0}
     CMARL_SET: ${CMARL_SET:-}
     CMARL_CONNECT: tcp/router:7447

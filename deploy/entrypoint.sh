@@ -2,7 +2,7 @@
 # Entry point of the cmarl image: `ROLE [extra cmarl flags]`, configured by environment:
 #   CMARL_RUN      run id (key prefix cmarl/<run>/, and the folder /runs/<run>)   [compose]
 #   CMARL_CONNECT  the router's endpoint                                          [tcp/router:7447]
-#   CMARL_PRESET, CMARL_AGENTS, CMARL_STEPS, CMARL_SEED   the experiment          [paper, 5, 20000, 0]
+#   CMARL_PRESET, CMARL_AGENTS, CMARL_STEPS, CMARL_SEED   the experiment  [tuned, 5, preset's, 0]
 #   CMARL_SET      extra "key=value key=value" config overrides
 #   /config/cmarl.toml   optional config file (mounted); /config/zenoh.json5 optional Zenoh config
 set -eu
@@ -14,8 +14,8 @@ if [ -z "${CMARL_ZENOH_CONFIG:-}" ] && [ -f /config/zenoh.json5 ]; then
   export CMARL_ZENOH_CONFIG=/config/zenoh.json5
 fi
 config() {
-  set -- --preset "${CMARL_PRESET:-paper}" --agents "${CMARL_AGENTS:-5}" \
-    --steps "${CMARL_STEPS:-20000}" --seed "${CMARL_SEED:-0}"
+  set -- --preset "${CMARL_PRESET:-tuned}" --agents "${CMARL_AGENTS:-5}" --seed "${CMARL_SEED:-0}"
+  [ -n "${CMARL_STEPS:-}" ] && set -- "$@" --steps "$CMARL_STEPS"
   [ -f /config/cmarl.toml ] && set -- "$@" --config /config/cmarl.toml
   for kv in ${CMARL_SET:-}; do set -- "$@" --set "$kv"; done
   cmarl config "$@" > /tmp/cmarl-config.toml

@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 from cmarl.progress import Progress
+from lab.targets import LEVELS, TOL, time_to_target
 from environment import game_from_config
 from environment.evaluation import lp_bound
 from runtime.config import (ConfigError, align_log_every, check_lambda_max, load_config,
@@ -290,6 +291,11 @@ def write_aggregate(runs: list[dict], out: str) -> dict:
             lo, med, hi = _quartiles(vals)
             row[f"{key}_median"], row[f"{key}_q25"], row[f"{key}_q75"] = med, lo, hi
         row["G_minus_b_max"] = float(np.max(finals["G_minus_b"]))
+        for level in LEVELS:  # time to target: a run that never gets there counts as inf
+            reached = [time_to_target(r["dir"], level)["reached"] for r in rs]
+            row[f"to_{level}_median"] = float(np.median([math.inf if x is None else x
+                                                          for x in reached]))
+            row[f"to_{level}_runs"] = sum(x is not None for x in reached)
         table.append(row)
         rounds = per_run_curves[0][0]
         if all(np.array_equal(c[0], rounds) for c in per_run_curves):
@@ -324,8 +330,14 @@ def _write_csv(path, rows):
 
 def aggregate_markdown(table) -> str:
     head = ("| point | seeds | rounds | J median [IQR] | J/J* median | G-b median [IQR] | "
-            "G-b max | lambda spread median | rounds/s |\n"
-            "|---|---|---|---|---|---|---|---|---|\n")
+            "G-b max | lambda spread median | rounds/s | rounds to 0.95 | rounds to 0.98 |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|\n")
+
+    def to(r, level):
+        med = r.get(f"to_{level}_median", math.inf)
+        got = r.get(f"to_{level}_runs", 0)
+        return f"{med:,.0f} ({got}/{r['seeds']})" if math.isfinite(med) else f"- ({got}/{r['seeds']})"
+
     lines = []
     for r in table:
         lines.append(
@@ -333,10 +345,12 @@ def aggregate_markdown(table) -> str:
             f"[{r['J_q25']:.4f}, {r['J_q75']:.4f}] | {r['J_over_J_star_median']:.4f} | "
             f"{r['G_minus_b_median']:+.4f} [{r['G_minus_b_q25']:+.4f}, {r['G_minus_b_q75']:+.4f}]"
             f" | {r['G_minus_b_max']:+.4f} | {r['lambda_spread_median']:.2e} | "
-            f"{r['steps_per_s_median']:,.0f} |")
+            f"{r['steps_per_s_median']:,.0f} | {to(r, 0.95)} | {to(r, 0.98)} |")
     j_star = table[0]["J_star"] if table else math.nan
     return (f"LP bound J* = {j_star:.6g}; final values of each run, median and interquartile "
-            f"range over seeds.\n\n" + head + "\n".join(lines) + "\n")
+            f"range over seeds; rounds to J/J* >= 0.95 (0.98) with |G - b| <= {TOL} at an "
+            f"evaluation: median over seeds (runs that got there).\n\n" + head
+            + "\n".join(lines) + "\n")
 
 
 def _draw_aggregate(out, table, curves):

@@ -130,9 +130,9 @@ PRESETS: dict[str, dict] = {
     # (docs/results.md says how it was chosen and what it reaches).
     "tuned": {
         **_STRUCTURED,
-        "steps": 50000,
+        "steps": 30000,
         "beta0": 16.0,
-        "gamma0": 50.0,
+        "gamma0": 200.0,
         "lambda_init": 0.0,
         "dual": "pid",
         "pid_kp": 6000.0,

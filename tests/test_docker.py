@@ -56,9 +56,10 @@ class Compose:
         self.port = free_port()
         self.runs = str(tmp_path / "runs")
         os.makedirs(self.runs)
+        # the paper preset: these runs test the deployment, not the learning
         self.env = dict(os.environ, CMARL_RUN=self.run_id, CMARL_STEPS=str(steps),
                         CMARL_AGENTS=str(agents), CMARL_ROUTER_PORT=str(self.port),
-                        CMARL_RUNS_DIR=self.runs)
+                        CMARL_RUNS_DIR=self.runs, CMARL_PRESET="paper")
 
     def __call__(self, *args, timeout=300, check=True):
         r = subprocess.run([*COMPOSE, "-p", self.project, "-f", "compose.yaml", *args],

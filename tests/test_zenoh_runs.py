@@ -83,7 +83,8 @@ def test_zenoh_run_is_byte_identical_to_loopback(tmp_path):
     steps = 2000
     run = Launched(str(tmp_path / "zenoh"), "--steps", str(steps), "--seed", "3")
     assert run.wait() == 0
-    cfg = load_config("paper", None, {"steps": steps, "seed": 3, "transport": "loopback"})
+    cfg = load_config(None, tmp_path / "zenoh" / "config.toml", {"transport": "loopback"})
+    assert (cfg.steps, cfg.seed) == (steps, 3)
     run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
     a = (tmp_path / "zenoh" / "metrics.csv").read_bytes()
     b = (tmp_path / "loop" / "metrics.csv").read_bytes()
@@ -268,7 +269,8 @@ def test_hostile_messages_leave_the_run_unharmed(tmp_path):
     s = run.summary()
     assert s["live_agents"] == [0, 1, 2, 3, 4] and s["events"] == []
     # nothing of it reached the learning: the trajectory is the fault-free one, bit for bit
-    cfg = load_config("paper", None, {"steps": steps, "seed": seed, "transport": "loopback"})
+    cfg = load_config(None, tmp_path / "run" / "config.toml", {"transport": "loopback"})
+    assert (cfg.steps, cfg.seed) == (steps, seed)
     run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
     assert (tmp_path / "run" / "metrics.csv").read_bytes() == \
         (tmp_path / "loop" / "metrics.csv").read_bytes()

@@ -25,13 +25,16 @@ def zenoh_transport(endpoint: str, inbox: str | None = None):
 
 
 class Launched:
-    """A `cmarl run --transport zenoh` child, its ready line parsed; ended by pid."""
+    """A `cmarl run --transport zenoh` child, its ready line parsed; ended by pid. The paper
+    preset unless ``args`` name another: these runs test the runtime, whose figures (spreads,
+    rounds) the paper's dual makes simple to state."""
 
     def __init__(self, out_dir: str, *args: str, timeout: float = 240.0):
         self.out_dir = out_dir
+        preset = [] if "--preset" in args else ["--preset", "paper"]
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "cmarl.cli", "run", "--transport", "zenoh", "--quiet",
-             "--out", out_dir, *args],
+             "--out", out_dir, *preset, *args],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO)
         self.timeout = timeout
         self.endpoint = self.run_id = "\0"  # until the ready line names them
