@@ -1,5 +1,4 @@
-"""Agent checkpoints: theta, w, lambda, G, L, y (the tracker, and its value a round before), the
-generator state and the round, in one .npz
+"""Agent checkpoints: theta, w, lambda, G, L, the generator state and the round, in one .npz
 written atomically (temporary file, fsync, rename), so that a crash leaves the old checkpoint or
 the new one, never half of either."""
 
@@ -34,8 +33,6 @@ def save(directory: str, agent_id: int, state: AgentState, rng: np.random.Genera
         multiplier=state.multiplier,
         constraint_avg=state.constraint_avg,
         lagrangian_avg=np.array(state.lagrangian_avg),
-        tracker=state.tracker,
-        tracker_prev=state.tracker_prev,
         rng_state=np.array(json.dumps(rng.bit_generator.state)),
         round=np.array(round_done),
         agent=np.array(agent_id),
@@ -64,8 +61,11 @@ def load(directory: str, agent_id: int, expect_dims: tuple[int, int, int]):
             multiplier=np.array(data["multiplier"], dtype=float),
             constraint_avg=np.array(data["constraint_avg"], dtype=float),
             lagrangian_avg=float(data["lagrangian_avg"]),
-            tracker=np.array(data["tracker"], dtype=float),
-            tracker_prev=np.array(data["tracker_prev"], dtype=float),
+            # the tracker restarts from the agent's own estimate, y_n := G_n: the agents in the
+            # market restarted theirs when it left or as it comes back (agent/dual.py), so
+            # sum y = sum G holds again with it
+            tracker=np.array(data["constraint_avg"], dtype=float),
+            tracker_prev=np.array(data["constraint_avg"], dtype=float),
         )
         rng = np.random.Generator(np.random.PCG64())
         rng.bit_generator.state = json.loads(str(data["rng_state"]))
@@ -77,11 +77,10 @@ def load(directory: str, agent_id: int, expect_dims: tuple[int, int, int]):
     dims = (state.theta.size, state.critic.size, state.multiplier.size)
     if dims != tuple(expect_dims):
         raise CheckpointError(f"{path} has dimensions {dims}, this run needs {tuple(expect_dims)}")
-    for name in ("tracker", "tracker_prev"):
-        if getattr(state, name).shape != state.multiplier.shape:
-            raise CheckpointError(f"{path}: {name} has {getattr(state, name).size} entries, "
-                                  f"the multiplier {state.multiplier.size}")
-    for name in ("theta", "critic", "multiplier", "constraint_avg", "tracker", "tracker_prev"):
+    if state.constraint_avg.shape != state.multiplier.shape:
+        raise CheckpointError(f"{path}: constraint_avg has {state.constraint_avg.size} entries, "
+                              f"the multiplier {state.multiplier.size}")
+    for name in ("theta", "critic", "multiplier", "constraint_avg"):
         if not np.all(np.isfinite(getattr(state, name))):
             raise CheckpointError(f"{path}: {name} is not finite")
     return state, rng, round_done

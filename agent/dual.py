@@ -25,9 +25,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-DUALS = ("paper", "pid")
-
-
 @dataclass(frozen=True)
 class DualRule:
     kind: str  # "paper" or "pid"

@@ -206,10 +206,8 @@ def consensus_update(local: LocalResult, t: int, weights: np.ndarray, critics: n
     s = local.state
     critic = consensus(weights, critics)
     mixed = consensus(weights, multipliers)
-    if dual is None:
-        multiplier = multiplier_step(mixed, gamma, local.constraint_avg_before, b, lambda_max)
-    else:
-        multiplier = dual.integral_step(mixed, gamma, local.constraint_avg_before, b)
+    dual = DualRule("paper", lambda_max) if dual is None else dual
+    multiplier = dual.integral_step(mixed, gamma, local.constraint_avg_before, b)
     mixed_y = s.tracker if trackers is None else consensus(weights, trackers)
     tracker = tracking_step(mixed_y, s.constraint_avg, local.constraint_avg_before)
     return AgentState(s.theta, critic, multiplier, s.constraint_avg, s.lagrangian_avg,

@@ -6,8 +6,8 @@ Message flow of agent n (SPEC 6, pipelined):
   the local update (steps 1, 4-10) runs, then a_n^k ~ pi_{theta^{k-1}}(.|s^k) goes out at once,
   then the gossip of round t starts. The round-t update needs lambda^t and w^t, the result of the
   gossip of round t-1: that had a whole environment round trip to finish.
-- ``Weights`` brings rows of Xi^t ahead of need; ``Gossip(t)`` from a neighbour brings its w~ and
-  lambda^t. When every neighbour of round t has spoken, step 11 mixes them.
+- ``Weights`` brings rows of Xi^t ahead of need; ``Gossip(t)`` from a neighbour brings its w~,
+  lambda^t and tracker y^t. When every neighbour of round t has spoken, step 11 mixes them.
 
 Who takes part in the gossip of round t: exactly the agents that did the update of round t, that
 is the agents in the market at steps t and t+1 (every agent sees those two joint actions). A

@@ -58,15 +58,19 @@ class LoopbackRun:
         self.topology.start()
         self.env.start()
 
-    def add_agent(self, agent_id: int | None = None):
-        """A new agent joins as over Zenoh: a join query for an id, then its role starts."""
+    def add_agent(self, agent_id: int | None = None, resume=None):
+        """A new agent joins as over Zenoh: a join query for an id, then its role starts;
+        ``resume`` = (state, rng) from its checkpoint (agent/checkpoint.load), as a restarted
+        agent does."""
+        state, rng = resume if resume is not None else (None, None)
         t = LoopbackTransport(self.bus)
         reply = decode(t.query(self.keys.join, JoinRequest(agent_id).encode(), 1.0),
                        JoinReply)
         if not reply.accepted:
             raise RuntimeError(reply.reason)
         agent = AgentRole.from_config(self.cfg, self.game, t, self.keys, reply.agent,
-                                      log=self.log, first_gossip_round=reply.round)
+                                      state=state, rng=rng, log=self.log,
+                                      first_gossip_round=reply.round)
         agent.clock = self.env.clock
         self.agents.append(agent)
         agent.start()

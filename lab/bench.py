@@ -46,9 +46,9 @@ def share(before: dict | None, after: dict | None, kind: str) -> float | None:
     return (after[kind] - before[kind]) / total if total > 0 else None
 
 
-def measure_zenoh(n_agents: int = 5, steps: int = 4000, preset: str = "paper", **overrides) -> dict:
+def measure_zenoh(n_agents: int = 5, steps: int = 4000, preset: str = "paper",
+                  **overrides) -> dict:
     """One multi-process run on this machine; CPU and memory from the reaped children."""
-    from runtime.config import load_config
     from cmarl.launcher import run_zenoh
 
     over = {"agents": n_agents, "steps": steps, "transport": "zenoh",

@@ -28,7 +28,6 @@ Modes (the baselines of docs/results.md):
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass
 
@@ -143,11 +142,10 @@ def batched_consensus(local: BatchState, constraint_before, weights, gamma: floa
     its tracker is the exact mean of the G_n^{t+1}; ``independent`` steps each multiplier on its
     own G_n^t, and its tracker is its own G_n^{t+1}."""
     G = local.constraint_avg  # G^{t+1}
+    rule = DualRule("paper", lambda_max) if dual is None else dual
 
     def step(mixed, g_before):
-        if dual is None:
-            return np.minimum(np.maximum(mixed + gamma * (g_before - b), 0.0), lambda_max)
-        return dual.integral_step(mixed, gamma, g_before, b)
+        return rule.integral_step(mixed, gamma, g_before, b)
 
     if mode == "centralized":
         n = local.critic.shape[0]

@@ -11,15 +11,14 @@ import itertools
 import json
 import math
 import os
-import sys
 import time
 
 import numpy as np
 
 from cmarl.progress import Progress
-from lab.targets import LEVELS, TOL, time_to_target
 from environment import game_from_config
 from environment.evaluation import lp_bound
+from lab.targets import LEVELS, TOL, time_to_target
 from runtime.config import (ConfigError, align_log_every, check_lambda_max, load_config,
                             parse_override)
 
@@ -349,8 +348,8 @@ def aggregate_markdown(table) -> str:
     j_star = table[0]["J_star"] if table else math.nan
     return (f"LP bound J* = {j_star:.6g}; final values of each run, median and interquartile "
             f"range over seeds; rounds to J/J* >= 0.95 (0.98) with |G - b| <= {TOL} at an "
-            f"evaluation: median over seeds (runs that got there).\n\n" + head
-            + "\n".join(lines) + "\n")
+            f"evaluation: median over seeds, a run that never got there counting as never "
+            f"(in brackets: how many got there).\n\n" + head + "\n".join(lines) + "\n")
 
 
 def _draw_aggregate(out, table, curves):

@@ -13,17 +13,15 @@ rounds), never their costs or their generators.
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from runtime.config import Config, max_agents
 from runtime.keys import Keys
 from runtime.messages import TICK_SLACK, Document, Event, Report, Tick
 from runtime.role import Role
-
-from .metrics import MetricsFile, multiplier_spread
 from runtime.transport import Transport
 
+from .metrics import MetricsFile, multiplier_spread
 
 MAX_EVENTS = 100_000  # joins and leaves a run keeps (summary.json); further ones are counted
 MAX_REASON = 200  # characters of an event's reason kept

@@ -12,6 +12,8 @@ from environment.evaluation import Bound
 from runtime.config import Config
 from runtime.files import atomic_write, write_json, write_npy
 
+from .metrics import multiplier_spread
+
 
 def finish_run(cfg: Config, out_dir: str, game, bound: Bound, metrics, wall: float,
                transport: str, live, events, dropped: int, extra: dict | None = None,
@@ -33,7 +35,7 @@ def finish_run(cfg: Config, out_dir: str, game, bound: Bound, metrics, wall: flo
         "b": [float(x) for x in np.atleast_1d(game.b)],
         "G_minus_b": None if G is None else [float(g - bb) for g, bb in zip(G, np.atleast_1d(game.b))],
         "lambda_mean": [float(x) for x in lams.mean(axis=0)],
-        "lambda_spread": float(np.max(lams.max(axis=0) - lams.min(axis=0))),
+        "lambda_spread": multiplier_spread(lams),
         "lp_bound": {"J_star": bound.j_star, "lambda_star": [float(x) for x in bound.lambda_star]},
         "J_over_J_star": None if J is None or bound.j_star == 0 else J / bound.j_star,
         "steps_per_s": cfg.steps / wall if wall > 0 else None,

@@ -13,7 +13,7 @@ cmarl/<run>/env/action/<n>              agent n -> environment       Action
 cmarl/<run>/tick                        environment -> all roles     Tick (every few rounds)
 cmarl/<run>/metrics/report/<n>          agent n -> recorder          Report
 cmarl/<run>/metrics/event               topology, env -> recorder    Event (join / leave)
-cmarl/<run>/stop                        runner -> all roles          Stop
+cmarl/<run>/stop                        launcher -> all roles        Stop
 cmarl/<run>/join                        agent -> topology (query)    JoinRequest / JoinReply
 cmarl/<run>/config                      anyone -> topology (query)   Document (the run's TOML)
 cmarl/<run>/status                      anyone -> recorder (query)   Document (JSON snapshot)

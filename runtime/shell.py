@@ -9,10 +9,8 @@ The caller closes the session on every path (a with-block or try/finally).
 
 from __future__ import annotations
 
-import json
 import os
 import signal
-import sys
 import time
 
 from .keys import Keys

@@ -78,16 +78,6 @@ class Transport(ABC):
         one if none is; return how many ran."""
 
     @abstractmethod
-    def use_inbox(self, inbox: str) -> None:
-        """``inbox`` (ending in ``/**``) holds this role's frequent messages; call it before
-        subscribing under it."""
-
-    @abstractmethod
-    def pump(self, timeout: float) -> int:
-        """Run the handlers that are due on this thread, waiting up to ``timeout`` seconds for
-        one if none is; return how many ran."""
-
-    @abstractmethod
     def close(self) -> None:
         """Release everything; idempotent."""
 

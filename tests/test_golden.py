@@ -19,7 +19,7 @@ GOLDEN = os.path.join(os.path.dirname(__file__), "golden")
 UNTIMED = ("steps_per_s", "wall_s", "transport", "endpoint", "run_id", "engine", "mode")
 CASES = {  # folder: (preset, steps)
     "paper-seed7-3000": ("paper", 3000),
-    "tuned-seed7-1000": ("oracle", 1000),  # recorded when this was the tuned preset
+    "oracle-seed7-1000": ("oracle", 1000),  # recorded when this was the tuned preset
     "paper-seed7-1000": ("paper", 1000),
 }
 
@@ -46,7 +46,7 @@ def assert_same_run(out, name):
     assert summary_of(out) == summary_of(gold)
 
 
-@pytest.mark.parametrize("name", ["paper-seed7-3000", "tuned-seed7-1000"])
+@pytest.mark.parametrize("name", ["paper-seed7-3000", "oracle-seed7-1000"])
 def test_loopback_run_is_golden(tmp_path, name):
     from cmarl.loopback_run import run_loopback
 
@@ -67,7 +67,7 @@ def rows(path):
         return list(csv.reader(fh))
 
 
-@pytest.mark.parametrize("name", ["paper-seed7-3000", "tuned-seed7-1000"])
+@pytest.mark.parametrize("name", ["paper-seed7-3000", "oracle-seed7-1000"])
 def test_fast_path_is_golden_to_1e9(tmp_path, name):
     from lab.fast import run_fast
 

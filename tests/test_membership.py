@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from runtime.config import PRESETS, load_config
+from agent import checkpoint as ckpt
 from cmarl.loopback_run import LoopbackRun
 
 
@@ -247,21 +248,30 @@ def test_an_agent_that_dies_after_the_last_step_does_not_stall_the_last_row(tmp_
     assert s["live_agents"] == [0, 1, 3, 4]
 
 
-@pytest.mark.parametrize("change", ["leave", "join"])
+@pytest.mark.parametrize("change", ["leave", "join", "resume"])
 def test_the_pid_trackers_restart_on_a_market_change_and_track_the_survivors(tmp_path, change):
     """agent/dual.py: after a kill or a join every agent of the market restarts y_n := G_n in
     the same round, so sum_n y_n = sum_n G_n holds over the new market (a leaver would
     otherwise take its y_n - G_n along), and the trackers agree again."""
     run, _ = make(tmp_path, change, steps=1500, **TUNED)
     run.advance(until=600)
-    if change == "leave":
-        kill(run, 2)
-    else:
+    if change == "join":
         run.add_agent()
+    else:
+        victim = next(a for a in run.agents if a.id == 2)
+        state, done = victim.committed
+        ckpt.save(str(tmp_path), 2, state, victim.rng, done)
+        kill(run, 2)
+    if change == "resume":  # back from its checkpoint, with a tracker of its own
+        run.advance(until=800)
+        saved_state, rng, _round = ckpt.load(str(tmp_path), 2, (100, 30, 1))
+        assert np.array_equal(saved_state.tracker, saved_state.constraint_avg)
+        run.agents = [a for a in run.agents if a.id != 2]
+        run.add_agent(2, resume=(saved_state, rng))
     run.advance()
     s = run.finish()
     live = [a for a in run.agents if a.id in s["live_agents"]]
-    assert len(live) == (4 if change == "leave" else 6)
+    assert len(live) == {"leave": 4, "join": 6, "resume": 5}[change]
     y = np.array([a.state.tracker[0] for a in live])
     G = np.array([a.state.constraint_avg[0] for a in live])
     assert y.sum() == pytest.approx(G.sum(), abs=1e-9)

@@ -103,11 +103,10 @@ class _Learner:
     def __init__(self, n: int, agents: int):
         import numpy as np
 
-        from agent.learner import (AgentState, Transition, consensus_update, local_update,
-                                   sample_action, softmax_policy)
-        from agent.learner import StepSizes
-        from runtime.config import load_config
+        from agent.learner import (AgentState, StepSizes, Transition, consensus_update,
+                                   local_update, sample_action, softmax_policy)
         from environment import game_from_config
+        from runtime.config import load_config
 
         self.np, self.n = np, n
         self.local_update, self.consensus_update = local_update, consensus_update

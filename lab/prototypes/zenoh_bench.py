@@ -32,7 +32,7 @@ def main(argv=None) -> int:
 
 
 def _bench(args) -> int:
-    from lab.bench import measure, raw_round_trip
+    from lab.bench import measure_zenoh, raw_round_trip
     from runtime.config import load_config
     from cmarl.loopback_run import run_loopback
 
@@ -60,7 +60,7 @@ def _bench(args) -> int:
     with tempfile.TemporaryDirectory() as out:
         loop = run_loopback(cfg, out, quiet=True)["steps_per_s"]
     print(f"loopback, {args.agents} agents in one process: {loop:,.0f} rounds/s")
-    z = measure(args.agents, args.steps, args.preset)
+    z = measure_zenoh(args.agents, args.steps, args.preset)
     per_round_us = 1e6 / z["rounds_per_s"]
     print(f"zenoh, {z['processes']} processes ({args.agents} agents): "
           f"{z['rounds_per_s']:,.0f} rounds/s = {per_round_us:.0f} us a round = "
