@@ -226,8 +226,10 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
             if dead:
                 p = dead[0]
                 name = p["role"] if p["agent"] is None else f"agent-{p['agent']}"
+                log = os.path.join(out_dir, "logs", f"{name}.log")
+                said = f": {_last_line(log)}" if p["proc"].returncode > 0 else ""
                 raise RuntimeError(f"the {name} process exited with code "
-                                   f"{p['proc'].returncode} (see {out_dir}/logs/{name}.log)")
+                                   f"{p['proc'].returncode}{said} (see {log})")
         wall = time.perf_counter() - (started or time.perf_counter())
         transport.put(keys.stop, Stop("run complete").encode())
         recorder.close()

@@ -403,8 +403,8 @@ def test_an_agent_without_an_environment_gives_up_with_an_error(tmp_path):
 
 
 def test_a_diverging_zenoh_run_fails_fast_with_the_agents_reason(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "cmarl.cli", "run", "--steps", "300", "--set",
-                        "alpha0=1e300", "--quiet", "--out", str(tmp_path / "run")],
+    r = subprocess.run([sys.executable, "-m", "cmarl.cli", "run", "--preset", "paper", "--steps",
+                        "300", "--set", "alpha0=1e300", "--quiet", "--out", str(tmp_path / "run")],
                        capture_output=True, text=True, timeout=120, cwd=REPO)
     assert r.returncode == 1
     assert "Traceback" not in r.stderr
