@@ -18,7 +18,7 @@ import numpy as np
 from cmarl.progress import Progress
 from environment import game_from_config
 from environment.evaluation import lp_bound
-from lab.targets import LEVELS, TOL, time_to_target
+from lab.targets import LEVELS, TOL, times_to_target
 from runtime.config import (ConfigError, align_log_every, check_lambda_max, load_config,
                             parse_override)
 
@@ -290,8 +290,9 @@ def write_aggregate(runs: list[dict], out: str) -> dict:
             lo, med, hi = _quartiles(vals)
             row[f"{key}_median"], row[f"{key}_q25"], row[f"{key}_q75"] = med, lo, hi
         row["G_minus_b_max"] = float(np.max(finals["G_minus_b"]))
+        targets = [times_to_target(r["dir"]) for r in rs]
         for level in LEVELS:  # time to target: a run that never gets there counts as inf
-            reached = [time_to_target(r["dir"], level)["reached"] for r in rs]
+            reached = [t[level]["reached"] for t in targets]
             row[f"to_{level}_median"] = float(np.median([math.inf if x is None else x
                                                           for x in reached]))
             row[f"to_{level}_runs"] = sum(x is not None for x in reached)

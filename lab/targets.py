@@ -19,9 +19,9 @@ LEVELS = (0.95, 0.98)
 TOL = 0.005
 
 
-def time_to_target(run_dir: str, level: float, tol: float = TOL) -> dict:
-    """{"reached": first evaluated round on target or None, "held_from": the round from which
-    every evaluation to the end is on target, or None}."""
+def times_to_target(run_dir: str, levels=LEVELS, tol: float = TOL) -> dict:
+    """{level: {"reached": first evaluated round on target or None, "held_from": the round from
+    which every evaluation to the end is on target, or None}}, the run's files read once."""
     from recorder.plots import read_metrics
 
     with open(os.path.join(run_dir, "summary.json")) as fh:
@@ -31,14 +31,18 @@ def time_to_target(run_dir: str, level: float, tol: float = TOL) -> dict:
     b = np.asarray(s["b"], dtype=float)
     g_cols = [c for c in cols if c == "G" or c.startswith("G_")]
     gb = np.max(np.abs(np.stack([cols[c][ev] - b[k] for k, c in enumerate(g_cols)])), axis=0)
-    ok = (cols["J"][ev] / s["lp_bound"]["J_star"] >= level) & (gb <= tol)
+    ratio = cols["J"][ev] / s["lp_bound"]["J_star"]
     rounds = cols["round"][ev].astype(int)
-    reached = int(rounds[np.argmax(ok)]) if ok.any() else None
-    held = None
-    if ok.size and ok[-1]:
-        bad = np.flatnonzero(~ok)
-        held = int(rounds[bad[-1] + 1]) if bad.size else int(rounds[0])
-    return {"reached": reached, "held_from": held}
+    out = {}
+    for level in levels:
+        ok = (ratio >= level) & (gb <= tol)
+        reached = int(rounds[np.argmax(ok)]) if ok.any() else None
+        held = None
+        if ok.size and ok[-1]:
+            bad = np.flatnonzero(~ok)
+            held = int(rounds[bad[-1] + 1]) if bad.size else int(rounds[0])
+        out[level] = {"reached": reached, "held_from": held}
+    return out
 
 
 def main(argv=None) -> int:
@@ -52,8 +56,7 @@ def main(argv=None) -> int:
         try:
             with open(os.path.join(d, "summary.json")) as fh:
                 rate = json.load(fh).get("steps_per_s")
-            for level in LEVELS:
-                t = time_to_target(d, level, args.tol)
+            for level, t in times_to_target(d, LEVELS, args.tol).items():
                 wall = "-" if t["reached"] is None or not rate else f"{t['reached'] / rate:.0f}"
                 print(f"| {d} | {level} | {t['reached'] if t['reached'] is not None else '-'} | "
                       f"{t['held_from'] if t['held_from'] is not None else '-'} | {wall} |")
