@@ -17,7 +17,7 @@ from runtime.config import Config, load_config
 from runtime.files import atomic_write
 from runtime.keys import Keys
 from runtime.messages import Document, JoinReply, JoinRequest
-from runtime.shell import ask, serve, session_for, setup
+from runtime.shell import ask, identity_of, serve, session_for, setup
 from runtime.transport import Transport, TransportError
 
 from . import checkpoint as ckpt
@@ -39,16 +39,53 @@ def fetch_config(transport: Transport, keys: Keys, timeout: float) -> Config:
         os.unlink(path)
 
 
+class JoinRefused(TransportError):
+    pass
+
+
 def ask_to_join(transport: Transport, keys: Keys, agent_id, timeout: float) -> JoinReply:
     reply = ask(transport, keys.join, JoinRequest(agent_id).encode(), JoinReply, timeout,
                  f"the topology service of run {keys.run_id!r} did not answer the join request")
     if not reply.accepted:
-        raise TransportError(f"join refused: {reply.reason}")
+        raise JoinRefused(f"join refused: {reply.reason}")
     return reply
 
 
-def main(args) -> int:
-    flag, keys = setup(args)
+def identities(args, remembered: int | None) -> list[str | None]:
+    """The identities to try, in order: none in an open run; the one given; or, from a pool (a
+    directory of agent-<n> identities, as a scaled compose service mounts), every agent's,
+    the remembered id first. Fixes ``args.id`` from a single identity."""
+    path = args.identity
+    if not path:
+        return [None]
+    if os.path.isfile(os.path.join(path, "identity.json")):
+        agent = identity_of(args).agent
+        if agent is None:
+            raise TransportError(f"{path} is not an agent's identity")
+        if args.id is not None and args.id != agent:
+            raise TransportError(f"--id {args.id} does not match the identity {path} "
+                                 f"(agent {agent})")
+        args.id = agent
+        return [path]
+    try:
+        names = os.listdir(path)
+    except OSError as exc:
+        raise TransportError(f"--identity {path}: {exc.strerror}") from None
+    ids = sorted(int(x[6:]) for x in names if x.startswith("agent-") and x[6:].isdigit()
+                 and os.path.isfile(os.path.join(path, x, "identity.json")))
+    if args.id is not None:
+        ids = [args.id] if args.id in ids else []
+    elif remembered in ids:
+        ids.remove(remembered)
+        ids.insert(0, remembered)
+    if not ids:
+        raise TransportError(f"--identity {path} holds no agent identity"
+                             + (f" for id {args.id}" if args.id is not None else ""))
+    return [os.path.join(path, f"agent-{k}") for k in ids]
+
+
+def open_and_join(args, keys: Keys, wanted):
+    """A session, the run's config, and the topology's answer to our join request."""
     t = None
     try:
         if args.config:
@@ -61,15 +98,6 @@ def main(args) -> int:
                 t.close()
                 t = session_for(args, lease_ms=cfg.lease_ms)
         game = game_from_config(cfg)
-        wanted = args.id
-        if wanted is None and args.id_file and os.path.exists(args.id_file):
-            with open(args.id_file, "rb") as fh:  # a restarted container asks for its id again
-                text = fh.read(64).decode("ascii", errors="replace").strip()
-            if not (text.isascii() and text.isdigit() and len(text) <= 9):
-                print(f"cmarl agent: {args.id_file} must hold an agent id, got {text[:20]!r}",
-                      file=sys.stderr)
-                return 2
-            wanted = int(text)
         saved = None
         if wanted is not None and not args.checkpoint_dir:
             print(f"[agent {wanted}] no --checkpoint-dir: starts afresh (to resume a run's agent, "
@@ -79,6 +107,38 @@ def main(args) -> int:
             saved = ckpt.load(args.checkpoint_dir, wanted,
                               (game.actor_dim, game.critic_dim, game.n_constraints))
         reply = ask_to_join(t, keys, wanted, args.connect_timeout)
+        return t, cfg, game, saved, reply
+    except BaseException:
+        if t is not None:
+            t.close()
+        raise
+
+
+def main(args) -> int:
+    flag, keys = setup(args)
+    t = None
+    try:
+        remembered = None
+        if args.id_file and os.path.exists(args.id_file):
+            with open(args.id_file, "rb") as fh:  # a restarted container asks for its id again
+                text = fh.read(64).decode("ascii", errors="replace").strip()
+            if not (text.isascii() and text.isdigit() and len(text) <= 9):
+                print(f"cmarl agent: {args.id_file} must hold an agent id, got {text[:20]!r}",
+                      file=sys.stderr)
+                return 2
+            remembered = int(text)
+        candidates = identities(args, remembered)
+        for i, identity in enumerate(candidates):
+            wanted = args.id if args.id is not None else remembered
+            if identity is not None:
+                args.identity = identity
+                wanted = identity_of(args).agent
+            try:
+                t, cfg, game, saved, reply = open_and_join(args, keys, wanted)
+                break
+            except JoinRefused:
+                if i + 1 == len(candidates):
+                    raise
         n = reply.agent
         if args.id_file:
             atomic_write(args.id_file, f"{n}\n".encode())

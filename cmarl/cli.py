@@ -81,6 +81,24 @@ def build_parser(lab: bool = True) -> argparse.ArgumentParser:
     _config_args(p)
     p.add_argument("--out", metavar="DIR", help="run directory (default runs/<timestamp>)")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no role logs")
+    p.add_argument("--secure", action="store_true",
+                   help="credentials, mutual TLS and an access-controlled router for this run "
+                        "(DIR/secure/); every role a client of the router (docs/security.md)")
+
+    p = sub.add_parser("secure", help="write the credentials of a secure run started by hand "
+                                      "or by compose")
+    p.add_argument("action", choices=("init",), help="init: create them")
+    p.add_argument("dir", metavar="DIR", help="directory to write (created, mode 0700)")
+    p.add_argument("--run", required=True, metavar="RUN_ID", help="the run id they are for")
+    p.add_argument("--max-agents", type=_number_in(1, 1024, int), default=10, metavar="M",
+                   help="agent identities agent-0 .. agent-<M-1> (default 10)")
+    p.add_argument("--host", action="append", default=[], metavar="NAME",
+                   help="a name or address the router is reached by, besides 127.0.0.1 and "
+                        "localhost (repeatable)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="the router's tls/ endpoint (default tls/127.0.0.1:7447; repeatable)")
+    p.add_argument("--mounted-at", metavar="PATH",
+                   help="where the router will see DIR (a container's mount point)")
 
     p = sub.add_parser("bound", help="print the LP bound J* and the optimal multiplier")
     _config_args(p, run=False)
@@ -137,6 +155,11 @@ def _zenoh_args(p) -> None:
                         "(default tcp/127.0.0.1:0; env CMARL_LISTEN)")
     p.add_argument("--zenoh-config", metavar="FILE", default=os.environ.get("CMARL_ZENOH_CONFIG"),
                    help="Zenoh config file for anything else (TLS, access control, endpoints)")
+    p.add_argument("--identity", metavar="DIR", default=os.environ.get("CMARL_IDENTITY"),
+                   help="log in to a secure run as this identity (a directory written by "
+                        "`cmarl secure init` or `cmarl run --secure`; for an agent, also a "
+                        "directory of agent identities to take a free one from; env "
+                        "CMARL_IDENTITY)")
     p.add_argument("--connect-timeout", type=_number_in(0, 86_400, low_open=True), default=30.0,
                    metavar="S",
                    help="seconds to keep trying to reach the router and the run")
@@ -221,6 +244,9 @@ def cmd_run(args) -> int:
         print(f"consensus weights: {cfg.topology}, rho = {rho:.4f} (spectral norm of "
               f"E[Xi^T (I - 11^T/N) Xi]); LP bound J* = {bound.j_star:.6g}, lambda* = "
               + ", ".join(f"{x:.6g}" for x in bound.lambda_star))
+    if args.secure and cfg.transport != "zenoh":
+        raise UsageError("--secure guards the Zenoh transport; the loopback one never leaves "
+                         "this process")
     bar = Progress(cfg.steps, quiet=args.quiet)
     try:
         if cfg.transport == "loopback":
@@ -230,13 +256,36 @@ def cmd_run(args) -> int:
         else:
             from .launcher import run_zenoh
 
-            summary = run_zenoh(cfg, out, progress=bar, quiet=args.quiet, bound=bound)
+            summary = run_zenoh(cfg, out, progress=bar, quiet=args.quiet, bound=bound,
+                                secure=args.secure)
     finally:
         bar.close()
     summary["rho"] = rho
     if not args.quiet:
         print_summary(summary, out)
     return 0 if summary.get("completed", True) else EXIT_FAIL
+
+
+def cmd_secure(args) -> int:
+    from runtime.keys import check_run_id
+
+    from .secure import create
+
+    try:
+        check_run_id(args.run)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    listen = args.listen or ["tls/127.0.0.1:7447"]
+    bad = [e for e in listen if not e.startswith("tls/")]
+    if bad:
+        raise UsageError(f"a secure router listens on tls/ endpoints only, got {bad[0]}")
+    try:
+        path = create(args.dir, args.run, args.max_agents, args.host, listen, args.mounted_at)
+    except OSError as exc:
+        raise UsageError(f"cannot write {args.dir}: {exc.strerror}") from None
+    print(f"credentials of run {args.run!r} in {args.dir}: the router's config {path}; "
+          f"identities env, topology, recorder, observer, agent-0 .. agent-{args.max_agents - 1}")
+    return 0
 
 
 def default_out_dir() -> str:
@@ -272,6 +321,7 @@ def _role(name):
 
 
 COMMANDS = {"run": cmd_run, "bound": cmd_bound, "plot": cmd_plot, "config": cmd_config,
+            "secure": cmd_secure,
             **{n: _role(n) for n in ROLES}}
 
 if __name__ == "__main__":

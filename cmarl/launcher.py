@@ -21,12 +21,15 @@ from environment import game_from_config
 from environment.evaluation import Bound, run_bound
 from recorder.recorder import Recorder
 from recorder.summary import finish_recorded_run
-from runtime.config import Config, ConfigError
+from runtime.config import Config, ConfigError, max_agents
 from runtime.files import atomic_write, write_json
 from runtime.keys import Keys
 from runtime.messages import Stop
+from runtime.secure import load_identity
 from runtime.shell import POLL
 from runtime.zenoh_transport import ZenohTransport, make_config
+
+from .secure import create as create_credentials
 
 STOP_GRACE = 10.0  # seconds children get to exit after Stop before SIGTERM, then SIGKILL
 
@@ -131,11 +134,14 @@ class Children:
 
 def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
               run_id: str | None = None, endpoint: str | None = None,
-              bound: Bound | None = None) -> dict:
+              bound: Bound | None = None, secure: bool = False) -> dict:
+    """With ``secure``, DIR/secure/ gets the run's credentials (cmarl/secure.py), the router
+    enforces its access control, and every role, this process included, is a client of it over
+    mutual TLS with its own identity."""
     game = game_from_config(cfg)
     bound = run_bound(cfg, game) if bound is None else bound
     run_id = run_id or f"run-{uuid.uuid4().hex[:8]}"
-    endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+    endpoint = endpoint or f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}"
     keys = Keys(run_id)
     ckpt_dir = os.path.join(out_dir, "checkpoints")
     if os.path.isdir(ckpt_dir) and os.listdir(ckpt_dir):
@@ -145,8 +151,18 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
     os.makedirs(out_dir, exist_ok=True)
     config_path = os.path.join(out_dir, "config.toml")
     atomic_write(config_path, cfg.as_toml().encode())
-    write_json(os.path.join(out_dir, "endpoint.json"), {"endpoint": endpoint, "run": run_id})
     common = ["--connect", endpoint, "--run", run_id]
+    secure_dir = os.path.join(out_dir, "secure")
+    router_argv = ["router", "--listen", endpoint, "--lease-ms", str(cfg.lease_ms)]
+    if secure:
+        router_argv += ["--zenoh-config", create_credentials(secure_dir, run_id, max_agents(cfg),
+                                                             listen=[endpoint])]
+    write_json(os.path.join(out_dir, "endpoint.json"),
+               {"endpoint": endpoint, "run": run_id,
+                **({"identities": os.path.abspath(secure_dir)} if secure else {})})
+
+    def identity(name: str) -> list[str]:
+        return ["--identity", os.path.join(secure_dir, name)] if secure else []
 
     stop = {}
 
@@ -160,14 +176,19 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
     try:
         # Every child first, our own session after: no process is forked once a session
         # exists here. The environment starts the game only when the recorder's token is up.
-        children.start("router", ["router", "--listen", endpoint, "--lease-ms", str(cfg.lease_ms)])
-        children.start("topology", ["topology", *common, "--config", config_path])
-        children.start("env", ["env", *common, "--config", config_path])
+        children.start("router", router_argv)
+        children.start("topology", ["topology", *common, "--config", config_path,
+                                    *identity("topology")])
+        children.start("env", ["env", *common, "--config", config_path, *identity("env")])
         for n in range(cfg.agents):
             children.start("agent", ["agent", *common, "--config", config_path, "--id", str(n),
-                                     "--checkpoint-dir", ckpt_dir], agent=n)
+                                     "--checkpoint-dir", ckpt_dir, *identity(f"agent-{n}")],
+                           agent=n)
         conf = make_config("peer", [endpoint], ["tcp/127.0.0.1:0"], cfg.lease_ms)
-        transport = ZenohTransport.open(conf, retry_for=30.0, inbox=f"{keys.prefix}/metrics/**")
+        if secure:  # this process is the recorder, and the one identity that may stop the run
+            load_identity(os.path.join(secure_dir, "recorder")).apply(conf)
+        transport = ZenohTransport.open(conf, retry_for=30.0, inbox=keys.metrics_inbox,
+                                        endpoint=endpoint)
         log = (lambda text: None) if quiet else None
         recorder = Recorder.from_config(cfg, game, transport, keys, out_dir, log=log)
         recorder.start()
@@ -237,7 +258,8 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         transport = None
         children.stop_all()
         return finish_recorded_run(cfg, out_dir, game, bound, recorder, wall,
-                                   extra={"run_id": run_id, "endpoint": endpoint})
+                                   extra={"run_id": run_id, "endpoint": endpoint,
+                                          "secure": secure})
     finally:
         if transport is not None:
             try:

@@ -16,6 +16,7 @@ def main(args) -> int:
     flag: dict = {}
     install_signals(flag)
     listen = args.listen or ["tcp/127.0.0.1:7447"]
+    zenoh.try_init_log_from_env()  # RUST_LOG, e.g. zenoh::net::routing::interceptor=trace
     conf = make_config("router", None, listen, args.lease_ms, args.zenoh_config)
     try:
         session = zenoh.open(conf)

@@ -14,7 +14,7 @@ def main(args) -> int:
     cfg = load_config(None, args.config)
     game = game_from_config(cfg)
     with session_for(args, lease_ms=cfg.lease_ms) as t:
-        t.use_inbox(f"{keys.prefix}/env/**")
+        t.use_inbox(keys.env_inbox)
         role = EnvironmentServer.from_config(cfg, game, t, keys)
         why = serve(role, t, flag)
         role.log(f"exits: {why}; dropped {dict(role.dropped) or 'nothing'}")

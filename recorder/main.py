@@ -31,7 +31,7 @@ def main(args) -> int:
               file=sys.stderr)
         return 2
     with session_for(args, lease_ms=cfg.lease_ms) as t:
-        t.use_inbox(f"{keys.prefix}/metrics/**")
+        t.use_inbox(keys.metrics_inbox)
         role = Recorder.from_config(cfg, game, t, keys, args.out)
         clock = {}
 

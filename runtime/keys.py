@@ -61,6 +61,14 @@ class Keys:
         return f"{self.prefix}/env/action/{n}"
 
     @property
+    def env_inbox(self) -> str:
+        return f"{self.prefix}/env/**"
+
+    @property
+    def metrics_inbox(self) -> str:
+        return f"{self.prefix}/metrics/**"
+
+    @property
     def actions(self) -> str:
         return f"{self.prefix}/env/action/*"
 

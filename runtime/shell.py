@@ -15,6 +15,7 @@ import time
 
 from .keys import Keys
 from .messages import MessageError, decode
+from .secure import Identity, load_identity
 from .transport import Transport, TransportError
 from .zenoh_transport import ZenohTransport, make_config
 
@@ -103,14 +104,34 @@ def serve(role, transport: Transport, flag: dict, watch_parent: bool = True,
 
 def session_for(args, mode: str | None = None, lease_ms: int = 2000, listen=None
                 ) -> ZenohTransport:
+    identity = identity_of(args)
     mode = mode or os.environ.get("CMARL_ZENOH_MODE", "peer")
     if mode not in ("peer", "client"):
         raise TransportError(f"CMARL_ZENOH_MODE must be peer or client, got {mode!r}")
-    if mode == "client":
+    if mode == "client" or identity is not None:
         listen = []  # a client reaches everyone through the router
     listen = listen if listen is not None else (args.listen or ["tcp/127.0.0.1:0"])
     conf = make_config(mode, [args.connect], listen, lease_ms, args.zenoh_config)
-    return ZenohTransport.open(conf, retry_for=args.connect_timeout, stopped=stopped)
+    if identity is not None:
+        identity.apply(conf)
+    return ZenohTransport.open(conf, retry_for=args.connect_timeout, stopped=stopped,
+                               endpoint=args.connect)
+
+
+def identity_of(args) -> Identity | None:
+    """The identity a role process was given (--identity or $CMARL_IDENTITY), checked against
+    its run; None in an open run."""
+    path = getattr(args, "identity", None)
+    if not path:
+        return None
+    identity = load_identity(path)
+    if identity.run != args.run:
+        raise TransportError(f"the identity {path} belongs to run {identity.run!r}, "
+                             f"not {args.run!r}")
+    if not args.connect.startswith("tls/"):
+        raise TransportError(f"an identity logs in over TLS: --connect must be a tls/ "
+                             f"endpoint, got {args.connect}")
+    return identity
 
 
 def ask(transport: Transport, key: str, request: bytes, expected, timeout: float, what: str):

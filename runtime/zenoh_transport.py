@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import socket
 import threading
 import time
 
@@ -63,22 +64,49 @@ def make_config(mode: str = "peer", connect: list[str] | None = None,
     return conf
 
 
-def open_session(conf: zenoh.Config, retry_for: float = 30.0, stopped=None) -> zenoh.Session:
+def open_session(conf: zenoh.Config, retry_for: float = 30.0, stopped=None,
+                 endpoint: str | None = None) -> zenoh.Session:
     """Open a session, retrying while the router is not up yet (connect with retry, no sleeps
     in the callers). Raises TransportError after ``retry_for`` seconds, and KeyboardInterrupt
-    between attempts once ``stopped()`` holds (a signal arrived)."""
+    between attempts once ``stopped()`` holds (a signal arrived). Where ``endpoint`` accepts TCP
+    connections and yet three attempts in a row fail, the router is up and refuses us (a wrong
+    password or certificate): that is said at once rather than retried."""
     deadline = time.monotonic() + retry_for
     delay = 0.05
+    refused = 0
     while True:
         try:
             return zenoh.open(conf)
         except Exception as exc:  # zenoh.ZError: cannot connect yet
+            if endpoint is not None and _accepts_tcp(endpoint):
+                refused += 1
+                if refused >= 3:
+                    raise TransportError(
+                        f"the router at {endpoint} refused this session: its credentials or "
+                        f"certificate are not accepted (or it needs credentials: --identity)"
+                    ) from None
+            else:
+                refused = 0
             if time.monotonic() >= deadline:
                 raise TransportError(f"cannot open a Zenoh session: {exc}") from None
             if stopped is not None and stopped():
                 raise KeyboardInterrupt from None
             time.sleep(delay)  # a back-off between connection attempts, not a synchronisation
             delay = min(delay * 2, 1.0)
+
+
+def _accepts_tcp(endpoint: str) -> bool:
+    """Whether a tcp/ or tls/ endpoint's host:port accepts a TCP connection now."""
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.split("#", 1)[0].rpartition(":")
+    if proto not in ("tcp", "tls") or not port.isdigit():
+        return False
+    host = host.strip("[]")
+    try:
+        with socket.create_connection((host, int(port)), timeout=0.5):
+            return True
+    except OSError:
+        return False
 
 
 class _Handle(Closeable):
@@ -141,8 +169,9 @@ class ZenohTransport(Transport):
 
     @classmethod
     def open(cls, conf: zenoh.Config, retry_for: float = 30.0, inbox: str | None = None,
-             stopped=None) -> "ZenohTransport":
-        return cls(open_session(conf, retry_for, stopped), inbox=inbox, stopped=stopped)
+             stopped=None, endpoint: str | None = None) -> "ZenohTransport":
+        return cls(open_session(conf, retry_for, stopped, endpoint), inbox=inbox,
+                   stopped=stopped)
 
     def _tick(self, every: float) -> None:
         while not self._ticker_stop.wait(every):
