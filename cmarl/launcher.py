@@ -30,6 +30,7 @@ from runtime.shell import POLL
 from runtime.zenoh_transport import ZenohTransport, make_config
 
 from .secure import create as create_credentials
+from .secure import identity_dir
 
 STOP_GRACE = 10.0  # seconds children get to exit after Stop before SIGTERM, then SIGKILL
 
@@ -162,7 +163,7 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
                 **({"identities": os.path.abspath(secure_dir)} if secure else {})})
 
     def identity(name: str) -> list[str]:
-        return ["--identity", os.path.join(secure_dir, name)] if secure else []
+        return ["--identity", identity_dir(secure_dir, name)] if secure else []
 
     stop = {}
 

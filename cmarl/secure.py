@@ -7,8 +7,10 @@ For one run id this writes, into one directory (mode 0700)::
     router/               the router's key and certificate, passwords (the usrpwd dictionary),
                           and zenoh.json5: listen over TLS with mutual TLS, usrpwd, and an
                           access_control section with default_permission "deny"
-    env/ topology/ recorder/ observer/ agent-0/ ... agent-<max-1>/    one identity each
-                          (runtime/secure.py: identity.json, key.pem, cert.pem, ca.pem)
+    env/ topology/ recorder/ observer/    one identity each (runtime/secure.py: identity.json,
+                          key.pem, cert.pem, ca.pem)
+    agents/agent-0/ ... agents/agent-<max-1>/    one identity per agent id; the folder is
+                          also a pool that an agent takes a free identity from (compose)
 
 The ACL gives every identity only the keys of its role (see ``acl``). Each rule's key expression
 must include the key of the message or declaration it allows: Zenoh matches a rule only then.
@@ -33,6 +35,12 @@ VALID_DAYS = 30
 
 def _write_secret(path: str, data: bytes) -> None:
     atomic_write(path, data, mode=0o600)
+
+
+def identity_dir(directory: str, name: str) -> str:
+    """Where identity ``name`` of a secure run's credentials lives."""
+    return os.path.join(directory, "agents", name) if name.startswith("agent-") \
+        else os.path.join(directory, name)
 
 
 def _names(max_agents: int) -> list[str]:
@@ -220,8 +228,9 @@ def create(directory: str, run_id: str, max_agents: int, hosts: list[str] = (),
     _write_secret(os.path.join(router, "key.pem"), key)
     atomic_write(os.path.join(router, "cert.pem"), cert)
     lines = []
+    os.makedirs(os.path.join(directory, "agents"), mode=0o700, exist_ok=True)
     for name in _names(max_agents):
-        d = os.path.join(directory, name)
+        d = identity_dir(directory, name)
         os.makedirs(d, mode=0o700, exist_ok=True)
         password = secrets.token_urlsafe(24)
         agent = int(name.split("-", 1)[1]) if name.startswith("agent-") else None

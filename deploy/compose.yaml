@@ -14,7 +14,7 @@ x-cmarl: &cmarl
     CMARL_STEPS: ${CMARL_STEPS:-}
     CMARL_SEED: ${CMARL_SEED:-0}
     CMARL_SET: ${CMARL_SET:-}
-    CMARL_CONNECT: tcp/router:7447
+    CMARL_CONNECT: ${CMARL_CONNECT:-}
   volumes:
     - ${CMARL_RUNS_DIR:-./runs}:/runs
     - ${CMARL_CONFIG_DIR:-./config}:/config:ro

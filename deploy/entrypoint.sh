@@ -5,11 +5,23 @@
 #   CMARL_PRESET, CMARL_AGENTS, CMARL_STEPS, CMARL_SEED   the experiment  [tuned, 5, preset's, 0]
 #   CMARL_SET      extra "key=value key=value" config overrides
 #   /config/cmarl.toml   optional config file (mounted); /config/zenoh.json5 optional Zenoh config
+#   CMARL_SECURE=1 a secure run: credentials from `cmarl secure init` mounted at /secure
+#                  (deploy/compose.secure.yaml); every role a client of the router over mutual
+#                  TLS with its own identity, the router enforcing the run's access control
 set -eu
 role="${1:-agent}"
 [ $# -gt 0 ] && shift
 RUN="${CMARL_RUN:-compose}"
-CONNECT="${CMARL_CONNECT:-tcp/router:7447}"
+if [ "${CMARL_SECURE:-0}" = 1 ]; then
+  CONNECT="${CMARL_CONNECT:-tls/router:7447}"
+  case "$role" in
+    topology|env|recorder|observer) export CMARL_IDENTITY="/secure/$role" ;;
+    status) export CMARL_IDENTITY=/secure/observer ;;
+    agent) export CMARL_IDENTITY=/secure/agents ;;  # a pool: the first free id's identity
+  esac
+else
+  CONNECT="${CMARL_CONNECT:-tcp/router:7447}"
+fi
 if [ -z "${CMARL_ZENOH_CONFIG:-}" ] && [ -f /config/zenoh.json5 ]; then
   export CMARL_ZENOH_CONFIG=/config/zenoh.json5
 fi
@@ -23,6 +35,10 @@ config() {
 common="--connect $CONNECT --run $RUN --listen ${CMARL_LISTEN:-tcp/0.0.0.0:0}"
 case "$role" in
   router)
+    if [ "${CMARL_SECURE:-0}" = 1 ]; then
+      exec cmarl router --listen "${CMARL_ROUTER_LISTEN:-tls/0.0.0.0:7447}" \
+        --zenoh-config /secure/router/zenoh.json5 "$@"
+    fi
     exec cmarl router --listen "${CMARL_ROUTER_LISTEN:-tcp/0.0.0.0:7447}" "$@" ;;
   topology|env)
     config

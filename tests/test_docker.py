@@ -48,12 +48,13 @@ def images():
 
 
 class Compose:
-    def __init__(self, tmp_path, steps: int, agents: int):
+    def __init__(self, tmp_path, steps: int, agents: int, files=("compose.yaml",)):
         from cmarl.launcher import free_port
 
         self.project = f"cmarltest{uuid.uuid4().hex[:8]}"
         self.run_id = f"dockertest-{uuid.uuid4().hex[:6]}"
         self.port = free_port()
+        self.files = [a for f in files for a in ("-f", f)]
         self.runs = str(tmp_path / "runs")
         os.makedirs(self.runs)
         # the paper preset: these runs test the deployment, not the learning
@@ -62,7 +63,7 @@ class Compose:
                         CMARL_RUNS_DIR=self.runs, CMARL_PRESET="paper")
 
     def __call__(self, *args, timeout=300, check=True):
-        r = subprocess.run([*COMPOSE, "-p", self.project, "-f", "compose.yaml", *args],
+        r = subprocess.run([*COMPOSE, "-p", self.project, *self.files, *args],
                            cwd=DEPLOY, env=self.env, capture_output=True, text=True,
                            timeout=timeout)
         if check:
@@ -180,4 +181,48 @@ def test_restarted_agent_container_resumes_from_its_checkpoint(images, tmp_path)
         assert [(e["event"], e["agent"]) for e in s["events"]] == \
             [("leave", int(agent_id)), ("join", int(agent_id))]
     finally:
+        c.down()
+
+
+def test_a_secure_compose_run_completes_and_refuses_strangers(images, tmp_path):
+    from cmarl.secure import create
+    from runtime.transport import TransportError
+    from runtime.zenoh_transport import ZenohTransport, make_config
+    from zhelpers import zenoh_transport
+
+    steps = 3000
+    c = Compose(tmp_path, steps=steps, agents=3, files=("compose.yaml", "compose.secure.yaml"))
+    secure = str(tmp_path / "secure")
+    create(secure, c.run_id, 6, hosts=["router"], listen=["tls/0.0.0.0:7447"],
+           paths_as="/secure")
+    c.env["CMARL_SECURE_DIR"] = secure
+    endpoint = f"tls/127.0.0.1:{c.port}"
+    watcher = None
+    try:
+        c("up", "-d", "--scale", "agent=3", timeout=600)
+        keys = Keys(c.run_id)
+        watcher = zenoh_transport(endpoint, identity=os.path.join(secure, "observer"))
+        state = {"round": 0}
+        watcher.subscribe(keys.tick, lambda k, p: state.__setitem__(
+            "round", max(state["round"], decode(p, Tick).round)))
+        pump_until(watcher, lambda: state["round"] >= 200, 300, "round 200")
+        with pytest.raises(TransportError, match="refused this session"):
+            ZenohTransport.open(make_config("peer", [f"tcp/127.0.0.1:{c.port}"],
+                                            ["tcp/127.0.0.1:0"]), retry_for=20.0,
+                                endpoint=endpoint)
+        watcher.close()
+        watcher = None
+        (recorder,) = c.ids("recorder")
+        r = subprocess.run(["docker", "wait", recorder], capture_output=True, text=True,
+                           timeout=900)
+        assert r.stdout.strip() == "0", c("logs", "recorder", check=False).stdout[-3000:]
+        with open(os.path.join(c.runs, c.run_id, "summary.json")) as fh:
+            s = json.load(fh)
+        assert s["steps"] == steps and s["metrics_rows"] == steps // 10 + 1
+        assert s["live_agents"] == [0, 1, 2] and s["events"] == []
+        logs = c("logs", "--no-color", check=False).stdout
+        assert "Traceback" not in logs
+    finally:
+        if watcher is not None:
+            watcher.close()
         c.down()

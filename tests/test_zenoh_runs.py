@@ -4,7 +4,6 @@ never on sleeps, and ends every process it started by pid."""
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import signal
@@ -18,65 +17,12 @@ import pytest
 
 from runtime.config import load_config
 from runtime.keys import Keys
-from runtime.messages import (VERSION, Action, Event, Gossip, MessageError, Observation, Report,
-                              Tick, Weights, decode)
+from runtime.messages import VERSION, Action, Event, Gossip, Observation, Report, Tick, Weights
 from cmarl.loopback_run import run_loopback
-from zhelpers import REPO, Launched, free_endpoint, pump_until, zenoh_transport
+from zhelpers import (REPO, Launched, Watcher, free_endpoint, lambdas, pump_until, rows,
+                      zenoh_transport)
 
 pytestmark = pytest.mark.zenoh
-
-
-def rows(out_dir):
-    with open(os.path.join(out_dir, "metrics.csv"), newline="") as fh:
-        return list(csv.DictReader(fh))
-
-
-def lambdas(row):
-    return {int(k[7:]): float(v) for k, v in row.items() if k.startswith("lambda_")
-            and k[7:].isdigit() and v != ""}
-
-
-class Watcher:
-    """The test's own Zenoh session on a run: ticks and membership events."""
-
-    def __init__(self, run: Launched):
-        self.keys = Keys(run.run_id)
-        self.t = zenoh_transport(run.endpoint)
-        self.round = 0
-        self.events: list[tuple[float, Event]] = []
-        self.t.subscribe(self.keys.tick, self._tick)
-        self.t.subscribe(self.keys.event, self._event)
-
-    def _tick(self, key, payload):
-        try:  # the hostile test puts junk on these keys too
-            self.round = max(self.round, decode(payload, Tick).round)
-        except MessageError:
-            pass
-
-    def _event(self, key, payload):
-        try:
-            self.events.append((time.monotonic(), decode(payload, Event)))
-        except MessageError:
-            pass
-
-    def until_round(self, r: int, timeout: float = 120.0):
-        pump_until(self.t, lambda: self.round >= r, timeout, f"round {r}")
-
-    def until_event(self, what: str, agent: int, timeout: float = 30.0) -> float:
-        def seen():
-            return any(e.what == what and e.agent == agent for _, e in self.events)
-
-        pump_until(self.t, seen, timeout, f"{what} of agent {agent}")
-        return next(ts for ts, e in self.events if e.what == what and e.agent == agent)
-
-    def signal_until_leave(self, pid: int, agent: int, sig, timeout: float) -> float:
-        """Send ``sig`` to the agent's process; seconds until its leave event arrived."""
-        sent_at = time.monotonic()
-        os.kill(pid, sig)
-        return self.until_event("leave", agent, timeout=timeout) - sent_at
-
-    def close(self):
-        self.t.close()
 
 
 def test_zenoh_run_is_byte_identical_to_loopback(tmp_path):

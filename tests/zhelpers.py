@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import subprocess
 import sys
 import time
+
+from runtime.keys import Keys
+from runtime.messages import Event, MessageError, Tick, decode
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -17,11 +21,16 @@ def free_endpoint() -> str:
     return f"tcp/127.0.0.1:{free_port()}"
 
 
-def zenoh_transport(endpoint: str, inbox: str | None = None):
+def zenoh_transport(endpoint: str, inbox: str | None = None, identity: str | None = None):
+    """A peer session on a run's router; with ``identity`` (a directory of a secure run), a
+    client that logs in as it."""
+    from runtime.secure import load_identity
     from runtime.zenoh_transport import ZenohTransport, make_config
 
     conf = make_config("peer", [endpoint], ["tcp/127.0.0.1:0"], 2000)
-    return ZenohTransport.open(conf, retry_for=20.0, inbox=inbox)
+    if identity is not None:
+        load_identity(identity).apply(conf)
+    return ZenohTransport.open(conf, retry_for=20.0, inbox=inbox, endpoint=endpoint)
 
 
 class Launched:
@@ -103,3 +112,56 @@ def pump_until(transport, predicate, timeout: float, what: str):
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout} s waiting for {what}")
         transport.pump(0.05)
+
+
+def rows(out_dir):
+    with open(os.path.join(out_dir, "metrics.csv"), newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def lambdas(row):
+    return {int(k[7:]): float(v) for k, v in row.items() if k.startswith("lambda_")
+            and k[7:].isdigit() and v != ""}
+
+
+class Watcher:
+    """The test's own Zenoh session on a run: ticks and membership events."""
+
+    def __init__(self, run: "Launched", identity: str | None = None):
+        self.keys = Keys(run.run_id)
+        self.t = zenoh_transport(run.endpoint, identity=identity)
+        self.round = 0
+        self.events: list[tuple[float, Event]] = []
+        self.t.subscribe(self.keys.tick, self._tick)
+        self.t.subscribe(self.keys.event, self._event)
+
+    def _tick(self, key, payload):
+        try:  # the hostile test puts junk on these keys too
+            self.round = max(self.round, decode(payload, Tick).round)
+        except MessageError:
+            pass
+
+    def _event(self, key, payload):
+        try:
+            self.events.append((time.monotonic(), decode(payload, Event)))
+        except MessageError:
+            pass
+
+    def until_round(self, r: int, timeout: float = 120.0):
+        pump_until(self.t, lambda: self.round >= r, timeout, f"round {r}")
+
+    def until_event(self, what: str, agent: int, timeout: float = 30.0) -> float:
+        def seen():
+            return any(e.what == what and e.agent == agent for _, e in self.events)
+
+        pump_until(self.t, seen, timeout, f"{what} of agent {agent}")
+        return next(ts for ts, e in self.events if e.what == what and e.agent == agent)
+
+    def signal_until_leave(self, pid: int, agent: int, sig, timeout: float) -> float:
+        """Send ``sig`` to the agent's process; seconds until its leave event arrived."""
+        sent_at = time.monotonic()
+        os.kill(pid, sig)
+        return self.until_event("leave", agent, timeout=timeout) - sent_at
+
+    def close(self):
+        self.t.close()
