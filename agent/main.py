@@ -39,25 +39,21 @@ def fetch_config(transport: Transport, keys: Keys, timeout: float) -> Config:
         os.unlink(path)
 
 
-class JoinRefused(TransportError):
-    pass
-
-
 def ask_to_join(transport: Transport, keys: Keys, agent_id, timeout: float) -> JoinReply:
     reply = ask(transport, keys.join, JoinRequest(agent_id).encode(), JoinReply, timeout,
                  f"the topology service of run {keys.run_id!r} did not answer the join request")
     if not reply.accepted:
-        raise JoinRefused(f"join refused: {reply.reason}")
+        raise TransportError(f"join refused: {reply.reason}")
     return reply
 
 
-def identities(args, remembered: int | None) -> list[str | None]:
-    """The identities to try, in order: none in an open run; the one given; or, from a pool (a
-    directory of agent-<n> identities, as a scaled compose service mounts), every agent's,
-    the remembered id first. Fixes ``args.id`` from a single identity."""
+def pool_of(args) -> str | None:
+    """The folder of agent identities the agent takes one from (a scaled compose service
+    mounts it), or None when --identity names one identity or there is none. A single identity
+    fixes ``args.id``."""
     path = args.identity
     if not path:
-        return [None]
+        return None
     if os.path.isfile(os.path.join(path, "identity.json")):
         agent = identity_of(args).agent
         if agent is None:
@@ -66,26 +62,30 @@ def identities(args, remembered: int | None) -> list[str | None]:
             raise TransportError(f"--id {args.id} does not match the identity {path} "
                                  f"(agent {agent})")
         args.id = agent
-        return [path]
+        return None
     try:
-        names = os.listdir(path)
+        names = sorted(os.listdir(path))
     except OSError as exc:
         raise TransportError(f"--identity {path}: {exc.strerror}") from None
-    ids = sorted(int(x[6:]) for x in names if x.startswith("agent-") and x[6:].isdigit()
-                 and os.path.isfile(os.path.join(path, x, "identity.json")))
-    if args.id is not None:
-        ids = [args.id] if args.id in ids else []
-    elif remembered in ids:
-        ids.remove(remembered)
-        ids.insert(0, remembered)
-    if not ids:
-        raise TransportError(f"--identity {path} holds no agent identity"
-                             + (f" for id {args.id}" if args.id is not None else ""))
-    return [os.path.join(path, f"agent-{k}") for k in ids]
+    if not any(os.path.isfile(os.path.join(path, x, "identity.json")) for x in names):
+        raise TransportError(f"--identity {path} is neither an identity nor a folder of them")
+    return path
 
 
-def open_and_join(args, keys: Keys, wanted):
-    """A session, the run's config, and the topology's answer to our join request."""
+def pool_identity(pool: str, n: int | None) -> str:
+    """Agent n's identity in ``pool``, or with n None any one (to ask for a free id)."""
+    if n is None:
+        n = min(int(x[6:]) for x in os.listdir(pool) if x.startswith("agent-")
+                and x[6:].isdigit() and os.path.isfile(os.path.join(pool, x, "identity.json")))
+    path = os.path.join(pool, f"agent-{n}")
+    if not os.path.isfile(os.path.join(path, "identity.json")):
+        raise TransportError(f"--identity {pool} holds no identity for agent {n}")
+    return path
+
+
+def open_and_join(args, keys: Keys, wanted, resume: bool = True):
+    """A session, the run's config, the checkpoint to resume from (if ``resume``) and the
+    topology's answer to our join request."""
     t = None
     try:
         if args.config:
@@ -103,7 +103,7 @@ def open_and_join(args, keys: Keys, wanted):
             print(f"[agent {wanted}] no --checkpoint-dir: starts afresh (to resume a run's agent, "
                   f"pass --checkpoint-dir DIR/checkpoints of its run directory)",
                   file=sys.stderr, flush=True)
-        if wanted is not None and args.checkpoint_dir:
+        if wanted is not None and args.checkpoint_dir and resume:
             saved = ckpt.load(args.checkpoint_dir, wanted,
                               (game.actor_dim, game.critic_dim, game.n_constraints))
         reply = ask_to_join(t, keys, wanted, args.connect_timeout)
@@ -127,18 +127,20 @@ def main(args) -> int:
                       file=sys.stderr)
                 return 2
             remembered = int(text)
-        candidates = identities(args, remembered)
-        for i, identity in enumerate(candidates):
-            wanted = args.id if args.id is not None else remembered
-            if identity is not None:
-                args.identity = identity
-                wanted = identity_of(args).agent
-            try:
-                t, cfg, game, saved, reply = open_and_join(args, keys, wanted)
-                break
-            except JoinRefused:
-                if i + 1 == len(candidates):
-                    raise
+        pool = pool_of(args)
+        wanted = args.id if args.id is not None else remembered
+        if pool is not None:
+            args.identity = pool_identity(pool, wanted)
+        t, cfg, game, saved, reply = open_and_join(args, keys, wanted)
+        if pool is not None and wanted is None:
+            # granted a free id while logged in as another agent: log in again as that id's
+            # identity and ask for the id itself (the topology grants it again until our
+            # token appears; its first reply holds the round we enter the weights at). A free
+            # id is a new agent: no checkpoint is resumed.
+            t.close()
+            t = None
+            args.identity = pool_identity(pool, reply.agent)
+            t, cfg, game, saved, _ = open_and_join(args, keys, reply.agent, resume=False)
         n = reply.agent
         if args.id_file:
             atomic_write(args.id_file, f"{n}\n".encode())

@@ -145,6 +145,23 @@ def test_a_wrong_password_or_an_untrusted_certificate_is_a_one_line_error(tmp_pa
 
 
 def test_kill_join_and_restart_work_in_a_secure_run(tmp_path):
+    started: list[subprocess.Popen] = []
+    try:
+        _kill_join_and_restart(tmp_path, started)
+    finally:  # whatever failed, no agent this test started outlives it
+        for p in started:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
+def _kill_join_and_restart(tmp_path, started):
+    def agent(*argv):
+        p = subprocess.Popen(agent_cmd(run, *argv), stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, cwd=REPO)
+        started.append(p)
+        return p
+
     steps = 4000
     out = str(tmp_path / "run")
     run = Launched(out, "--secure", "--steps", str(steps), "--agents", "4",
@@ -152,41 +169,42 @@ def test_kill_join_and_restart_work_in_a_secure_run(tmp_path):
     ids = os.path.join(out, "secure")
     agents = os.path.join(ids, "agents")
     w = Watcher(run, identity=os.path.join(ids, "observer"))
-    joiner = restarted = None
     try:
         w.until_round(400)
         # the operator hands a new agent the identity of a spare id
-        joiner = subprocess.Popen(agent_cmd(run, os.path.join(agents, "agent-6")),
-                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO)
+        joiner = agent(os.path.join(agents, "agent-6"))
         w.until_event("join", 6, timeout=60.0)
+        # or the pool of agent identities, as a scaled compose service: it takes a free id
+        pooled = agent(agents)
+        w.until_event("join", 4, timeout=60.0)
         w.until_round(1000)
         os.kill(run.pid_of_agent(1), signal.SIGKILL)
         w.until_event("leave", 1)
-        restarted = subprocess.Popen(
-            agent_cmd(run, os.path.join(agents, "agent-1"), "--checkpoint-dir",
-                      os.path.join(out, "checkpoints")),
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO)
+        restarted = agent(os.path.join(agents, "agent-1"), "--checkpoint-dir",
+                          os.path.join(out, "checkpoints"))
         w.until_event("join", 1, timeout=60.0)
         status = subprocess.run(
             [sys.executable, "-m", "cmarl.cli", "status", "--connect", run.endpoint, "--run",
              run.run_id, "--identity", os.path.join(ids, "observer")],
             capture_output=True, text=True, timeout=60, cwd=REPO)
         assert status.returncode == 0, status.stderr
-        assert "agents live" in status.stdout
+        assert "6 agents live" in status.stdout
     finally:
         w.close()
     assert run.wait() == 0, run.stderr_text
-    joined = joiner.communicate(timeout=60)[0].decode()
-    assert joiner.returncode == 0, joined
+    for p in (joiner, pooled):
+        said = p.communicate(timeout=60)[0].decode()
+        assert p.returncode == 0, said
+    assert "joined with id 4" in said
     log = restarted.communicate(timeout=60)[0].decode()
     assert restarted.returncode == 0, log
     assert "resumes from its checkpoint of round" in log
     s = run.summary()
-    assert s["live_agents"] == [0, 1, 2, 3, 6]
+    assert s["live_agents"] == [0, 1, 2, 3, 4, 6]
     assert [(e["event"], e["agent"]) for e in s["events"]] == \
-        [("join", 6), ("leave", 1), ("join", 1)]
+        [("join", 6), ("join", 4), ("leave", 1), ("join", 1)]
     final = lambdas(rows(out)[-1])
-    assert sorted(final) == [0, 1, 2, 3, 6]
+    assert sorted(final) == [0, 1, 2, 3, 4, 6]
     assert max(final.values()) - min(final.values()) < 5e-3
 
 
