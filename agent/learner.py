@@ -151,6 +151,41 @@ def consensus(weights: np.ndarray, vectors: np.ndarray) -> np.ndarray:
     return total
 
 
+def trimmed_consensus(weights: np.ndarray, vectors: np.ndarray, own: int, f: int) -> np.ndarray:
+    """W-MSR mixing (LeBlanc, Zhang, Koutsoukos and Sundaram, IEEE JSAC 2013; applied to
+    consensus actor-critic by Figura et al., arXiv 2111.06776): coordinate by coordinate, the
+    neighbour values above row ``own``'s value are ranked and up to ``f`` of the largest are
+    dropped, as are up to ``f`` of the smallest below it; a dropped value's weight goes to the
+    agent's own value, so that each coordinate's weights still sum to one. Rows are in
+    ascending agent id, as ``weights``; ties are broken by that order.
+
+    With F faulty neighbours at most, an honest value stays within the honest values' range on
+    a (2F+1)-robust graph; the price is the exact average: after trimming the weights are no
+    longer doubly stochastic."""
+    v = np.asarray(vectors, dtype=float)
+    w = np.asarray(weights, dtype=float)
+    m = len(w)
+    mine = v[own]
+    keep = np.ones(v.shape, dtype=bool)
+    others = np.array([i for i in range(m) if i != own], dtype=int)
+    if len(others):
+        ov = v[others]  # (m-1, d)
+        # largest first, ties in id order: stable sort of the negated values
+        down = np.argsort(-ov, axis=0, kind="stable")
+        up = np.argsort(ov, axis=0, kind="stable")
+        for c in range(v.shape[1]):
+            above = [i for i in down[:, c] if ov[i, c] > mine[c]][:f]
+            below = [i for i in up[:, c] if ov[i, c] < mine[c]][:f]
+            for i in above + below:
+                keep[others[i], c] = False
+    kw = np.where(keep, w[:, None], 0.0)
+    kw[own] += (w[:, None] * ~keep).sum(axis=0)
+    total = kw[0] * v[0]
+    for i in range(1, m):
+        total = total + kw[i] * v[i]
+    return total
+
+
 def multiplier_step(mixed: np.ndarray, gamma: float, constraint_avg: np.ndarray, b: np.ndarray,
                     lambda_max: float) -> np.ndarray:
     """Step 11 (second line): lambda^{t+1} = P_Lambda[mixed + gamma_t (G_n^t - b)],
@@ -197,18 +232,25 @@ def local_update(state: AgentState, x: Transition, t: int, steps: StepSizes, b: 
 def consensus_update(local: LocalResult, t: int, weights: np.ndarray, critics: np.ndarray,
                      multipliers: np.ndarray, steps: StepSizes, b: np.ndarray,
                      lambda_max: float, trackers: np.ndarray | None = None,
-                     dual: DualRule | None = None) -> AgentState:
+                     dual: DualRule | None = None, trim: tuple[int, int] | None = None
+                     ) -> AgentState:
     """Step 11: mix w~, lambda^t and y^t over the round-t neighbours (rows in ascending id, own
     included), then the projected multiplier step with G_n^t (the integral term of ``dual``)
     and the tracking step y^{t+1} = mixed y + G^{t+1} - G^t. Without ``trackers`` the agent's
-    tracker mixes with itself alone."""
+    tracker mixes with itself alone. ``trim`` = (own row, F) mixes by ``trimmed_consensus``
+    instead of the paper's weighted average."""
     _alpha, _beta, gamma = steps.at(t)
     s = local.state
-    critic = consensus(weights, critics)
-    mixed = consensus(weights, multipliers)
+    if trim is None:
+        mix = consensus
+    else:
+        def mix(w, vectors):
+            return trimmed_consensus(w, vectors, trim[0], trim[1])
+    critic = mix(weights, critics)
+    mixed = mix(weights, multipliers)
     dual = DualRule("paper", lambda_max) if dual is None else dual
     multiplier = dual.integral_step(mixed, gamma, local.constraint_avg_before, b)
-    mixed_y = s.tracker if trackers is None else consensus(weights, trackers)
+    mixed_y = s.tracker if trackers is None else mix(weights, trackers)
     tracker = tracking_step(mixed_y, s.constraint_avg, local.constraint_avg_before)
     return AgentState(s.theta, critic, multiplier, s.constraint_avg, s.lagrangian_avg,
                       tracker, s.tracker)

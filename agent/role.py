@@ -361,6 +361,8 @@ class AgentRole(Role):
             return self.fail(f"the learning diverged at round {m.round}: the critic, the "
                              f"multiplier or the policy parameters are no longer finite "
                              f"(step sizes alpha0, beta0 or gamma0 too large?)")
+        if self.id == self.cfg.faulty_agent:
+            lam = self._faulty(lam)
         for j in keep_ids:
             self.transport.put(self.keys.gossip(j, self.id),
                                Gossip(m.round, self.id, j, critic, lam, y).encode())
@@ -371,6 +373,13 @@ class AgentRole(Role):
         m.expected = set(keep_ids) - {self.id}
         m.started = self.clock()  # the deadline counts from when we could first gossip
         self._try_finish_mixing()
+
+    def _faulty(self, lam: np.ndarray) -> np.ndarray:
+        """What a faulty agent (config faulty_agent) gossips as its multiplier: plausible,
+        inside [0, lambda_max], but not its own. It learns honestly otherwise."""
+        if self.cfg.faulty_gossip == "lambda_max":
+            return np.full_like(lam, self.cfg.lambda_max)
+        return np.clip(lam + self.cfg.faulty_bias, 0.0, self.cfg.lambda_max)
 
     def _try_finish_mixing(self) -> None:
         m = self.mixing
@@ -396,9 +405,12 @@ class AgentRole(Role):
                 critics.append(critic)
                 lams.append(lam)
                 trackers.append(y)
+        trim = None
+        if self.cfg.consensus == "trimmed":
+            trim = ([j for j in ids if j == self.id or j in box].index(self.id), self.cfg.trim_f)
         self.state = consensus_update(m.local, m.round, np.asarray(weights), critics, lams,
                                       self.steps, self.b, self.cfg.lambda_max, trackers,
-                                      self.dual)
+                                      self.dual, trim)
         self.committed = (self.state, m.round + 1)
         self.inbox.pop(m.round, None)
         for r in [r for r in self.inbox if r <= m.round]:

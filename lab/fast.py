@@ -40,7 +40,7 @@ from environment.batched import BatchedCournot
 from environment.evaluation import run_bound
 from recorder.metrics import MetricsFile
 from recorder.summary import finish_run
-from runtime.config import Config, max_agents
+from runtime.config import Config, ConfigError, max_agents
 from runtime.seeds import ROLE_AGENT, ROLE_ENV, ROLE_TOPOLOGY, role_rng
 from topology.weights import check_doubly_stochastic_batch, generator_from_config
 
@@ -223,6 +223,10 @@ def run_fast(cfg: Config, out_dir: str, mode: str = "distributed", progress=None
     metrics.csv, summary.json, policy.npy, figures) and returns the summary."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if cfg.consensus != "mean" or cfg.faulty_agent >= 0:
+        raise ConfigError("the fast path mixes by the paper's mean with honest agents only: "
+                          "run consensus = trimmed or a faulty_agent on the loopback or Zenoh "
+                          "transport")
     game = game_from_config(cfg)
     bound = run_bound(cfg, game) if bound is None else bound
     ids = list(range(cfg.agents))

@@ -19,6 +19,8 @@ FEATURES = ("paper", "structured")
 TRANSPORTS = ("loopback", "zenoh")
 GAMES = ("cournot",)
 DUALS = ("paper", "pid")  # agent/dual.py
+CONSENSUS = ("mean", "trimmed")  # agent/learner.py
+FAULTY_GOSSIP = ("lambda_max", "bias")  # agent/role.py
 
 
 class ConfigError(ValueError):
@@ -68,6 +70,16 @@ class Config:
     pid_kd: float = _f(0.0, "pid: derivative gain Kd on y_n^t - y_n^(t-1)")
     pid_margin: float = _f(0.0, "pid: the P and D terms aim at b - pid_margin")
     pid_i_margin: float = _f(0.0, "pid: the I term steps on G_n - (b - pid_i_margin)")
+    # -- consensus (agent/learner.py)
+    consensus: str = _f("mean", "mixing rule: mean (the paper's weighted average) or trimmed "
+                        "(W-MSR: per coordinate, drop up to trim_f neighbour values above and "
+                        "trim_f below one's own first)")
+    trim_f: int = _f(1, "trimmed: how many neighbour values to drop on each side")
+    faulty_agent: int = _f(-1, "a robustness experiment: this agent gossips wrong values "
+                           "(-1: none)")
+    faulty_gossip: str = _f("lambda_max", "what the faulty agent gossips as its multiplier: "
+                            "lambda_max, or bias (its own plus faulty_bias)")
+    faulty_bias: float = _f(1.0, "bias: added to the faulty agent's gossiped multiplier")
     # -- consensus weights
     topology: str = _f("erdos_renyi", "weight generator: erdos_renyi, ring, complete, pairwise")
     edge_prob: float = _f(0.5, "edge probability of the fresh Erdos-Renyi graph of each round")
@@ -285,6 +297,13 @@ def validate(cfg: Config) -> Config:
         value = getattr(cfg, name)
         need(math.isfinite(value) and 0 <= value <= 1e6,
              f"{name} must be a finite number in [0, 1e6], got {value}")
+    need(cfg.consensus in CONSENSUS,
+         f"consensus must be one of {', '.join(CONSENSUS)}, got {cfg.consensus!r}")
+    need(1 <= cfg.trim_f <= 64, f"trim_f must lie in [1, 64], got {cfg.trim_f}")
+    need(cfg.faulty_agent >= -1, f"faulty_agent must be an agent id or -1, got {cfg.faulty_agent}")
+    need(cfg.faulty_gossip in FAULTY_GOSSIP,
+         f"faulty_gossip must be one of {', '.join(FAULTY_GOSSIP)}, got {cfg.faulty_gossip!r}")
+    need(math.isfinite(cfg.faulty_bias), f"faulty_bias must be finite, got {cfg.faulty_bias}")
     need(cfg.topology in GENERATORS, f"topology must be one of {', '.join(GENERATORS)}")
     need(0 < cfg.edge_prob <= 1, f"edge_prob must lie in (0, 1], got {cfg.edge_prob}")
     # the environment ticks every 8 steps and an agent needs the row of round k-3 at step k
