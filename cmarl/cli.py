@@ -120,6 +120,11 @@ def build_parser(lab: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--lease-ms", type=_number_in(100, 600_000, int), default=2000,
                    help="transport lease (ms, 100-600000)")
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh config file (TLS, ACL, ...)")
+    p.add_argument("--run", metavar="RUN_ID", help="the run this router serves (with "
+                   "--exit-on-stop)")
+    p.add_argument("--exit-on-stop", action="store_true",
+                   help="exit once the run's Stop message passes (a compose service ends "
+                        "with its run)")
 
     for name, text in (("env", "the environment server"), ("topology", "the topology service"),
                        ("agent", "one agent"), ("status", "print the state of a running run"),
@@ -309,7 +314,7 @@ def _role(name):
         from runtime.keys import check_run_id
 
         try:
-            if hasattr(args, "run"):
+            if getattr(args, "run", None) is not None:
                 check_run_id(args.run)
         except ValueError as exc:
             raise UsageError(str(exc)) from None

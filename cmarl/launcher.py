@@ -260,7 +260,7 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         children.stop_all()
         return finish_recorded_run(cfg, out_dir, game, bound, recorder, wall,
                                    extra={"run_id": run_id, "endpoint": endpoint,
-                                          "secure": secure})
+                                          **({"secure": True} if secure else {})})
     finally:
         if transport is not None:
             try:

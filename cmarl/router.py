@@ -8,6 +8,8 @@ import time
 
 import zenoh
 
+from runtime.keys import Keys
+from runtime.messages import MessageError, Stop, decode
 from runtime.shell import Health, install_signals, parent_to_watch
 from runtime.zenoh_transport import make_config
 
@@ -15,6 +17,9 @@ from runtime.zenoh_transport import make_config
 def main(args) -> int:
     flag: dict = {}
     install_signals(flag)
+    if args.exit_on_stop and not args.run:
+        print("cmarl router: --exit-on-stop needs --run", file=sys.stderr)
+        return 2
     listen = args.listen or ["tcp/127.0.0.1:7447"]
     zenoh.try_init_log_from_env()  # RUST_LOG, e.g. zenoh::net::routing::interceptor=trace
     conf = make_config("router", None, listen, args.lease_ms, args.zenoh_config)
@@ -24,6 +29,17 @@ def main(args) -> int:
         print(f"cmarl router: cannot listen on {', '.join(listen)}: {exc}", file=sys.stderr)
         return 1
     with session:
+        if args.exit_on_stop:
+            # a deployment whose router is its own service (compose) ends with the run: once
+            # every role has its Stop, nothing is left for the router to carry
+            def on_stop(sample):
+                try:
+                    decode(sample.payload.to_bytes(), Stop)
+                except MessageError:
+                    return
+                flag.setdefault("stop", "the run's Stop")
+
+            session.declare_subscriber(Keys(args.run).stop, on_stop)
         print(f"cmarl router: ready on {', '.join(listen)}", flush=True)
         health = Health()
         parent, watch = parent_to_watch(True)

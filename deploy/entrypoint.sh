@@ -37,9 +37,11 @@ case "$role" in
   router)
     if [ "${CMARL_SECURE:-0}" = 1 ]; then
       exec cmarl router --listen "${CMARL_ROUTER_LISTEN:-tls/0.0.0.0:7447}" \
-        --zenoh-config /secure/router/zenoh.json5 "$@"
+        --zenoh-config /secure/router/zenoh.json5 --run "$RUN" --exit-on-stop "$@"
     fi
-    exec cmarl router --listen "${CMARL_ROUTER_LISTEN:-tcp/0.0.0.0:7447}" "$@" ;;
+    # the router ends with the run, so that `compose up` returns once every role has ended
+    exec cmarl router --listen "${CMARL_ROUTER_LISTEN:-tcp/0.0.0.0:7447}" --run "$RUN" \
+      --exit-on-stop "$@" ;;
   topology|env)
     config
     exec cmarl "$role" $common --config /tmp/cmarl-config.toml "$@" ;;

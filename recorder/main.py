@@ -44,6 +44,9 @@ def main(args) -> int:
         if why != "finished":
             role.flush_all()
             role.log(f"exits: {why} at round {role.last_row}")
+            # the run cannot complete without us: end every role (and a compose stack's
+            # router) rather than leave them waiting
+            t.put(keys.stop, Stop(f"the recorder ended: {why}").encode())
             return 1
         wall = time.perf_counter() - clock["start"]
         t.put(keys.stop, Stop("run complete").encode())

@@ -220,6 +220,11 @@ def test_a_secure_compose_run_completes_and_refuses_strangers(images, tmp_path):
             s = json.load(fh)
         assert s["steps"] == steps and s["metrics_rows"] == steps // 10 + 1
         assert s["live_agents"] == [0, 1, 2] and s["events"] == []
+        # the stack ends by itself with its run: every container exits, the router with 0
+        every = [i for name in ("router", "topology", "env", "agent") for i in c.ids(name)]
+        codes = subprocess.run(["docker", "wait", *every], capture_output=True, text=True,
+                               timeout=180).stdout.split()
+        assert len(codes) == len(every) and codes[0] == "0", codes
         logs = c("logs", "--no-color", check=False).stdout
         assert "Traceback" not in logs
     finally:

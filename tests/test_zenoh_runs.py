@@ -488,3 +488,30 @@ def _running(pid: int) -> bool:
             return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def test_a_router_told_to_exits_on_its_runs_stop_and_ignores_junk():
+    from runtime.messages import Stop
+
+    endpoint = free_endpoint()
+    router = subprocess.Popen([sys.executable, "-m", "cmarl.cli", "router", "--listen", endpoint,
+                               "--run", "r1", "--exit-on-stop"], stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, cwd=REPO)
+    t = None
+    try:
+        assert "ready" in router.stdout.readline().decode()
+        t = zenoh_transport(endpoint)
+        keys = Keys("r1")
+        assert t.await_subscribers([keys.stop], 20.0) == []  # the router's own subscriber
+        t.put(keys.stop, b"junk")  # not a Stop: ignored
+        t.put(Keys("r2").stop, Stop("another run").encode())
+        assert router.poll() is None
+        t.put(keys.stop, Stop("run complete").encode())
+        assert router.wait(timeout=20) == 0
+    finally:
+        if t is not None:
+            t.close()
+        if router.poll() is None:
+            router.kill()
+            router.wait()
+        router.stdout.close()
