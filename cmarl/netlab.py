@@ -1,0 +1,355 @@
+"""Simulated hosts on this machine: every role of a run in its own network namespace, and the
+network faults of a schedule (`cmarl netfaults`; tests/test_netfaults.py).
+
+A lab is a hub namespace holding one bridge, and one namespace per host, joined to the bridge
+by a veth pair, with an address 10.<a>.<b>.<k>/24 (a, b from the lab's tag). Nothing is added
+to the machine's own namespace: traffic stays on the bridge, and deleting the namespaces
+removes every interface and firewall rule the lab made. Faults:
+
+- cut: drop everything on a host's link (iptables DROP, both ways); heal removes it;
+- loss p: drop each packet on a host's link with probability p (iptables statistic match);
+- latency d: the host's roles reach the router through a userspace TCP relay that holds each
+  chunk d ms in each direction (this kernel has no netem), as Zenoh clients;
+- SIGSTOP / SIGCONT, kill and restart of a role's process, by its pid.
+
+Needs root (network namespaces, iptables). Every process started is ended by its pid, and
+every namespace is deleted, on every exit path (``with NetLab() as lab``).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import uuid
+
+_MADE: list["NetLab"] = []
+
+
+class NetLabError(RuntimeError):
+    pass
+
+
+def available() -> str | None:
+    """None when a lab can be made here, else the reason it cannot."""
+    if os.geteuid() != 0:
+        return "network namespaces need root"
+    for tool in ("ip", "iptables"):
+        if shutil.which(tool) is None:
+            return f"{tool} is not installed"
+    probe = f"cmprobe{os.getpid()}"
+    r = subprocess.run(["ip", "netns", "add", probe], capture_output=True, text=True)
+    if r.returncode != 0:
+        return f"cannot make a network namespace: {r.stderr.strip()}"
+    try:
+        r = subprocess.run(["ip", "netns", "exec", probe, "iptables", "-L", "-n"],
+                           capture_output=True, text=True)
+        if r.returncode != 0:
+            return f"iptables does not work in a namespace: {r.stderr.strip()}"
+    finally:
+        subprocess.run(["ip", "netns", "del", probe], capture_output=True)
+    return None
+
+
+def _run(*argv: str) -> str:
+    r = subprocess.run(list(argv), capture_output=True, text=True)
+    if r.returncode != 0:
+        raise NetLabError(f"{' '.join(argv)}: {r.stderr.strip() or r.stdout.strip()}")
+    return r.stdout
+
+
+class NetLab:
+    def __init__(self, tag: str | None = None):
+        self.tag = tag or uuid.uuid4().hex[:6]
+        n = int(self.tag, 16) if all(c in "0123456789abcdef" for c in self.tag) else 0
+        self.net = f"10.{200 + n % 50}.{(n >> 8) % 250}"
+        self.hub = f"cm{self.tag}-hub"
+        self.hosts: dict[str, tuple[str, str]] = {}  # name -> (namespace, address)
+        self.procs: list[subprocess.Popen] = []
+        self.namespaces: list[str] = []
+
+    # -- the network -----------------------------------------------------------------------------
+
+    def __enter__(self) -> "NetLab":
+        try:
+            self._netns(self.hub)
+            _run("ip", "-n", self.hub, "link", "add", "br0", "type", "bridge")
+            _run("ip", "-n", self.hub, "link", "set", "br0", "up")
+        except BaseException:
+            self.close()
+            raise
+        _MADE.append(self)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _netns(self, name: str) -> None:
+        _run("ip", "netns", "add", name)
+        self.namespaces.append(name)
+        _run("ip", "-n", name, "link", "set", "lo", "up")
+
+    def add_host(self, name: str) -> str:
+        """A new simulated host; returns its address."""
+        if name in self.hosts:
+            raise NetLabError(f"host {name} exists already")
+        k = len(self.hosts) + 1
+        if k > 250:
+            raise NetLabError("a lab holds at most 250 hosts")
+        ns, address = f"cm{self.tag}-{k}", f"{self.net}.{k}"
+        self._netns(ns)
+        # made in the hub with its peer end straight in the host: never in our own namespace
+        _run("ip", "-n", self.hub, "link", "add", f"h{k}", "type", "veth", "peer", "name",
+             "eth0", "netns", ns)
+        _run("ip", "-n", self.hub, "link", "set", f"h{k}", "master", "br0", "up")
+        _run("ip", "-n", ns, "addr", "add", f"{address}/24", "dev", "eth0")
+        _run("ip", "-n", ns, "link", "set", "eth0", "up")
+        self.hosts[name] = (ns, address)
+        return address
+
+    def address(self, host: str) -> str:
+        return self.hosts[host][1]
+
+    def _iptables(self, host: str, *rule: str) -> None:
+        _run("ip", "netns", "exec", self.hosts[host][0], "iptables", *rule)
+
+    def cut(self, host: str) -> None:
+        """Drop every packet to and from ``host`` on its link (a partition of one host)."""
+        self._iptables(host, "-I", "INPUT", "1", "-i", "eth0", "-j", "DROP")
+        self._iptables(host, "-I", "OUTPUT", "1", "-o", "eth0", "-j", "DROP")
+
+    def loss(self, host: str, p: float) -> None:
+        """Drop each packet to and from ``host`` with probability ``p``."""
+        if not 0 < p < 1:
+            raise NetLabError(f"loss must lie in (0, 1), got {p}")
+        for chain, flag in (("INPUT", "-i"), ("OUTPUT", "-o")):
+            self._iptables(host, "-A", chain, flag, "eth0", "-m", "statistic", "--mode",
+                           "random", "--probability", f"{p:.6f}", "-j", "DROP")
+
+    def heal(self, host: str) -> None:
+        """Remove every cut and loss rule of ``host`` (its namespace holds no other rules)."""
+        self._iptables(host, "-F", "INPUT")
+        self._iptables(host, "-F", "OUTPUT")
+
+    # -- processes -------------------------------------------------------------------------------
+
+    def popen(self, host: str, argv: list[str], **kw) -> subprocess.Popen:
+        """``argv`` on ``host`` (`ip netns exec` execs it: the pid is the program's own)."""
+        proc = subprocess.Popen(["ip", "netns", "exec", self.hosts[host][0], *argv], **kw)
+        self.procs.append(proc)
+        return proc
+
+    def relay(self, host: str, port: int, to: str, delay_ms: float) -> subprocess.Popen:
+        """A delaying TCP relay on ``host``'s loopback port ``port`` to ``to`` (host:port)."""
+        proc = self.popen(host, [sys.executable, "-m", "cmarl.relay", "--listen",
+                                 f"127.0.0.1:{port}", "--to", to, "--delay-ms", str(delay_ms)],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        line = proc.stdout.readline().decode()
+        if "ready" not in line:
+            raise NetLabError(f"the relay on {host} did not start: {line.strip()}")
+        return proc
+
+    def close(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                try:
+                    proc.kill()  # by the pid we started; SIGKILL also ends a stopped process
+                except ProcessLookupError:
+                    pass
+                proc.wait()
+            for stream in (proc.stdout, proc.stderr):
+                if stream:
+                    stream.close()
+        self.procs.clear()
+        for ns in reversed(self.namespaces):
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+        self.namespaces.clear()
+        if self in _MADE:
+            _MADE.remove(self)
+
+
+class NetRun:
+    """One run with every role on its own host of ``lab``: the router, the topology service,
+    the environment, the recorder (its own process: it writes ``out_dir``) and the agents,
+    peers that reach each other by address. Agents in ``latency`` (id -> one-way ms) are
+    clients of the router through a delaying relay on their own host instead."""
+
+    ROUTER_PORT = 7447
+    RELAY_PORT = 17447
+
+    def __init__(self, lab: NetLab, cfg, out_dir: str, latency: dict | None = None,
+                 run_id: str | None = None, mode: str = "peer"):
+        from runtime.config import max_agents
+
+        self.lab, self.cfg, self.out_dir = lab, cfg, out_dir
+        self.latency = dict(latency or {})
+        self.run_id = run_id or f"net-{lab.tag}"
+        self.config = os.path.join(out_dir, "config.toml")
+        self.ckpt = os.path.join(out_dir, "checkpoints")
+        self.agents: dict[int, subprocess.Popen] = {}
+        self.roles: dict[str, subprocess.Popen] = {}
+        self.max_agents = max_agents(cfg)
+        if mode not in ("peer", "client"):
+            raise NetLabError(f"mode must be peer or client, got {mode!r}")
+        self.env = dict(os.environ, CMARL_ZENOH_MODE=mode)
+
+    def _log(self, name: str):
+        return open(os.path.join(self.out_dir, "logs", f"{name}.log"), "ab")
+
+    def _role(self, name: str, argv: list[str], env: dict | None = None) -> subprocess.Popen:
+        with self._log(name) as log:
+            return self.lab.popen(name, [sys.executable, "-m", "cmarl.cli", *argv],
+                                  stdin=subprocess.DEVNULL, stdout=log,
+                                  stderr=subprocess.STDOUT, env=env or self.env)
+
+    def start(self) -> "NetRun":
+        from runtime.files import atomic_write
+
+        os.makedirs(os.path.join(self.out_dir, "logs"), exist_ok=True)
+        os.makedirs(self.ckpt, exist_ok=True)
+        atomic_write(self.config, self.cfg.as_toml().encode())
+        router = self.lab.add_host("router")
+        self.endpoint = f"tcp/{router}:{self.ROUTER_PORT}"
+        for name in ("topology", "env", "recorder"):
+            self.lab.add_host(name)
+        for n in range(self.cfg.agents):
+            self.lab.add_host(f"agent-{n}")
+        lease = str(self.cfg.lease_ms)
+        self.roles["router"] = self._role("router", [
+            "router", "--listen", self.endpoint, "--lease-ms", lease, "--run", self.run_id,
+            "--exit-on-stop"])
+        for name in ("topology", "env"):
+            self.roles[name] = self._role(name, [name, *self._common(name), "--config",
+                                                 self.config])
+        self.roles["recorder"] = self._role("recorder", [
+            "recorder", *self._common("recorder"), "--config", self.config, "--out",
+            self.out_dir])
+        for n in range(self.cfg.agents):
+            self.start_agent(n)
+        return self
+
+    def _common(self, host: str) -> list[str]:
+        return ["--connect", self.endpoint, "--run", self.run_id, "--listen",
+                f"tcp/{self.lab.address(host)}:0"]
+
+    def start_agent(self, n: int) -> subprocess.Popen:
+        """Agent n on its host (again, after a kill: from its checkpoint, with its id)."""
+        host = f"agent-{n}"
+        argv = ["agent", *self._common(host), "--config", self.config, "--id", str(n),
+                "--checkpoint-dir", self.ckpt]
+        env = None
+        if n in self.latency:
+            if n not in self.agents:  # one relay for the host's whole life
+                self.lab.relay(host, self.RELAY_PORT,
+                               f"{self.lab.address('router')}:{self.ROUTER_PORT}",
+                               self.latency[n])
+            argv[2] = f"tcp/127.0.0.1:{self.RELAY_PORT}"
+            env = dict(os.environ, CMARL_ZENOH_MODE="client")
+        self.agents[n] = self._role(host, argv, env)
+        return self.agents[n]
+
+    def kill_agent(self, n: int) -> None:
+        p = self.agents[n]
+        if p.poll() is None:
+            p.kill()  # by its pid
+            p.wait()
+
+    def rows(self) -> list[list[str]]:
+        try:
+            with open(os.path.join(self.out_dir, "metrics.csv")) as fh:
+                lines = fh.read().splitlines()
+        except FileNotFoundError:
+            return []
+        return [ln.split(",") for ln in lines[1:] if ln]
+
+    def last_round(self) -> int:
+        rows = self.rows()
+        return int(rows[-1][0]) if rows else -1
+
+    def failed(self) -> str | None:
+        """Why the run cannot go on: a core role that exited early."""
+        for name in ("router", "topology", "env", "recorder"):
+            code = self.roles[name].poll()
+            # 0 is an end, not a failure: the recorder wrote the last row, the environment
+            # played its last step, the router saw the run's Stop
+            if code is not None and code != 0:
+                return f"the {name} process exited with code {code}"
+        return None
+
+
+def main(argv=None) -> int:
+    """`python3 -m cmarl.netlab`: one run across simulated hosts, with faults from the start
+    (--loss AGENT:P, --latency AGENT:MS) or at a round (--cut AGENT:ROUND:SECONDS, healed and
+    the agent restarted from its checkpoint after SECONDS). Prints the summary's figures."""
+    import argparse
+    import json
+    import time
+
+    from runtime.config import ConfigError, load_config
+
+    p = argparse.ArgumentParser(prog="python3 -m cmarl.netlab", description=main.__doc__)
+    p.add_argument("--preset", default="paper")
+    p.add_argument("--agents", type=int, default=5)
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--loss", action="append", default=[], metavar="AGENT:P")
+    p.add_argument("--latency", action="append", default=[], metavar="AGENT:MS")
+    p.add_argument("--cut", action="append", default=[], metavar="AGENT:ROUND:SECONDS")
+    p.add_argument("--time-limit", type=float, default=600.0, metavar="S")
+    args = p.parse_args(argv)
+    why = available()
+    if why:
+        print(f"cmarl netlab: {why}", file=sys.stderr)
+        return 2
+    try:
+        loss = {int(a): float(b) for a, b in (x.split(":") for x in args.loss)}
+        latency = {int(a): float(b) for a, b in (x.split(":") for x in args.latency)}
+        cuts = sorted((int(r), int(a), float(s)) for a, r, s in (x.split(":")
+                                                                 for x in args.cut))
+        cfg = load_config(args.preset, None, {"agents": args.agents, "steps": args.steps,
+                                              "checkpoint_every": 200})
+    except (ValueError, ConfigError) as exc:
+        print(f"cmarl netlab: {exc}", file=sys.stderr)
+        return 2
+    started = time.monotonic()
+    with NetLab() as lab:
+        run = NetRun(lab, cfg, args.out, latency=latency).start()
+        for n, q in loss.items():
+            lab.loss(f"agent-{n}", q)
+        healed: list[tuple[float, int]] = []
+        rec = run.roles["recorder"]
+        while rec.poll() is None:
+            now = time.monotonic()
+            if now - started > args.time_limit or run.failed():
+                print(f"cmarl netlab: {run.failed() or 'time limit reached'} at round "
+                      f"{run.last_round()} (see {args.out}/logs)", file=sys.stderr)
+                return 1
+            while cuts and run.last_round() >= cuts[0][0]:
+                _, n, secs = cuts.pop(0)
+                lab.cut(f"agent-{n}")
+                healed.append((now + secs, n))
+                print(f"round {run.last_round()}: cut agent {n} off for {secs:g} s", flush=True)
+            for due, n in [h for h in healed if h[0] <= now]:
+                healed.remove((due, n))
+                lab.heal(f"agent-{n}")
+                run.kill_agent(n)
+                run.start_agent(n)
+                print(f"round {run.last_round()}: healed agent {n}, restarted", flush=True)
+            time.sleep(0.05)  # between reads of metrics.csv
+        code = rec.returncode
+    try:
+        with open(os.path.join(args.out, "summary.json")) as fh:
+            s = json.load(fh)
+    except (OSError, ValueError):
+        print(f"cmarl netlab: the recorder exited with {code} and wrote no summary",
+              file=sys.stderr)
+        return 1
+    print(f"{s['steps']} rounds, {s['steps_per_s']:.1f} rounds/s, J/J* "
+          f"{s['J_over_J_star']:.4f}, live {s['live_agents']}, events "
+          + ", ".join(f"{e['event']} {e['agent']}@{e['round']}" for e in s["events"]))
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

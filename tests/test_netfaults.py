@@ -1,0 +1,74 @@
+"""Network faults between simulated hosts (cmarl/netlab.py): every role in its own network
+namespace on a bridge: a run between them writes the bytes of the loopback run, and a lossy
+link slows it but loses nothing. (A cut-off agent is not survived yet: docs/netfaults.md.) The tests wait on the recorder's
+metrics rows (the run's own progress, read from its file: no session of ours can sit in the
+lab's namespaces), bounded in time; every namespace and process is removed on every path.
+They skip, with the reason, only where namespaces cannot be made."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+
+import pytest
+
+from cmarl.netlab import NetLab, NetRun, available
+from runtime.config import load_config
+
+WHY_NOT = available()
+pytestmark = [pytest.mark.zenoh,
+              pytest.mark.skipif(WHY_NOT is not None, reason=f"no network lab: {WHY_NOT}")]
+
+
+def wait_for(run: NetRun, predicate, timeout: float, what: str) -> float:
+    """Poll the run's files until ``predicate()``; the seconds it took."""
+    started = time.monotonic()
+    while not predicate():
+        why = run.failed()
+        if why:
+            raise AssertionError(f"{why} while waiting for {what} (see {run.out_dir}/logs)")
+        if time.monotonic() - started > timeout:
+            raise AssertionError(f"no {what} within {timeout} s (at round "
+                                 f"{run.last_round()})")
+        time.sleep(0.05)  # between reads of metrics.csv
+    return time.monotonic() - started
+
+
+def summary(out: str) -> dict:
+    with open(os.path.join(out, "summary.json")) as fh:
+        return json.load(fh)
+
+
+def test_five_percent_loss_on_one_agents_link_loses_no_row(tmp_path):
+    steps = 600
+    out = str(tmp_path / "run")
+    cfg = load_config("paper", None, {"steps": steps, "eval_every": 300, "log_every": 10})
+    with NetLab() as lab:
+        run = NetRun(lab, cfg, out).start()
+        wait_for(run, lambda: run.last_round() >= 0, 120, "the first row")
+        lab.loss("agent-1", 0.05)
+        assert run.roles["recorder"].wait(timeout=600) == 0
+    s = summary(out)
+    assert s["metrics_rows"] == steps // 10 + 1 and s["events"] == []
+    assert all(r[1] == "5" for r in run.rows())  # every row holds all five agents
+    print(f"5 % loss on agent 1's link: {s['steps_per_s']:.0f} rounds/s")
+
+
+def test_a_run_across_namespaces_writes_the_bytes_of_the_loopback_run(tmp_path):
+    from cmarl.loopback_run import run_loopback
+
+    steps = 500
+    cfg = load_config("paper", None, {"steps": steps, "eval_every": 250, "seed": 4})
+    with NetLab() as lab:
+        run = NetRun(lab, cfg, str(tmp_path / "net")).start()
+        assert run.roles["recorder"].wait(timeout=300) == 0
+        namespaces = list(lab.namespaces)
+    assert len(namespaces) == 5 + 4 + 1  # agents, router/topology/env/recorder, the hub
+    left = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    assert not any(ns in left for ns in namespaces), "the lab left namespaces behind"
+    run_loopback(load_config(None, str(tmp_path / "net" / "config.toml"),
+                             {"transport": "loopback"}), str(tmp_path / "loop"), quiet=True)
+    assert (tmp_path / "net" / "metrics.csv").read_bytes() == \
+        (tmp_path / "loop" / "metrics.csv").read_bytes()
