@@ -33,6 +33,7 @@ from .secure import create as create_credentials
 from .secure import identity_dir
 
 STOP_GRACE = 10.0  # seconds children get to exit after Stop before SIGTERM, then SIGKILL
+ROUTER_RESTARTS = 3  # a router that dies is started again on its endpoint, this many times
 
 
 def _last_line(path: str) -> str:
@@ -85,7 +86,8 @@ class Children:
         self.procs: list[dict] = []
         os.makedirs(os.path.join(out_dir, "logs"), exist_ok=True)
 
-    def start(self, role: str, argv: list[str], agent: int | None = None) -> subprocess.Popen:
+    def start(self, role: str, argv: list[str], agent: int | None = None, info: bool = False):
+        """A child; its Popen, or with ``info`` its entry (role, agent, pid, proc)."""
         name = role if agent is None else f"agent-{agent}"
         log = open(os.path.join(self.out_dir, "logs", f"{name}.log"), "ab")
         proc = subprocess.Popen(
@@ -99,7 +101,7 @@ class Children:
         log.close()
         self.procs.append({"role": role, "agent": agent, "pid": proc.pid, "proc": proc})
         self.write()
-        return proc
+        return self.procs[-1] if info else proc
 
     def write(self) -> None:
         write_json(os.path.join(self.out_dir, "processes.json"),
@@ -202,7 +204,12 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
 
         transport.watch_liveliness(f"{keys.prefix}/alive/**", on_alive)
         wanted = {"env", "topology", *(f"agent/{n}" for n in range(cfg.agents))}
-        core = children.role("env") + children.role("topology") + children.role("router")
+        # The router is not among them: the roles are peers that reach each other directly
+        # once introduced, so a run goes on without its router (measured byte-identical). It
+        # is restarted on its endpoint, where the roles reconnect and joiners find the run.
+        core = children.role("env") + children.role("topology")
+        router = children.role("router")[0]
+        restarts: list[dict] = []
         env_proc = children.role("env")[0]["proc"]
         mine = children.role("agent")
         stall_limit = max(60.0, 3 * cfg.round_deadline)
@@ -244,6 +251,19 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
                 why = _last_line(os.path.join(out_dir, "logs", f"{name}.log"))
                 raise RuntimeError(f"every agent process failed; {name} exited with code "
                                    f"{p['proc'].returncode}: {why}")
+            if ready and router["proc"].poll() is not None:
+                code = router["proc"].returncode
+                if len(restarts) >= ROUTER_RESTARTS:
+                    raise RuntimeError(f"the router exited with code {code} after "
+                                       f"{ROUTER_RESTARTS} restarts (see {out_dir}/logs/)")
+                restarts.append({"role": "router", "round": max(recorder.last_row, 0),
+                                 "reason": f"exited with code {code}"})
+                recorder.restarts.append(restarts[-1])
+                if not quiet:
+                    print(f"cmarl: the router exited with code {code} at round "
+                          f"{recorder.last_row}; restarting it on {endpoint}",
+                          file=sys.stderr, flush=True)
+                router = children.start("router", router_argv, info=True)
             dead = [p for p in watched if p["proc"].poll() is not None]
             if dead:
                 p = dead[0]
@@ -260,7 +280,8 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         children.stop_all()
         return finish_recorded_run(cfg, out_dir, game, bound, recorder, wall,
                                    extra={"run_id": run_id, "endpoint": endpoint,
-                                          **({"secure": True} if secure else {})})
+                                          **({"secure": True} if secure else {}),
+                                          **({"restarts": restarts} if restarts else {})})
     finally:
         if transport is not None:
             try:

@@ -43,6 +43,8 @@ def format_status(s: dict) -> str:
     events = s.get("events", [])[-10:]
     for e in events:
         lines.append(f"  event: round {e['round']}: agent {e['agent']} {e['event']} ({e['reason']})")
+    for r in s.get("restarts", [])[-10:]:
+        lines.append(f"  restart: round {r['round']}: the {r['role']} ({r['reason']})")
     total = s.get("events_total", len(events))
     if total > len(events):
         lines.append(f"  ({total} events in all; the run's summary.json will list them)")

@@ -56,6 +56,7 @@ class Recorder(Role):
         self.n_states, self.n_actions, self.critic_dim = shapes
         self.dead: set[int] = set()
         self.events: list[dict] = []
+        self.restarts: list[dict] = []  # of other roles, told by their supervisor (the launcher)
         self.last_eval = None  # (round, J, G)
         self.latest_report = 0
         self.tick_round = 0
@@ -152,6 +153,7 @@ class Recorder(Role):
             "eval_round": self.last_eval[0] if self.last_eval else None,
             "events": self.events[-STATUS_EVENTS:],
             "events_total": len(self.events),
+            "restarts": self.restarts[-STATUS_EVENTS:],
         }
 
     def on_status(self, request: bytes) -> bytes:

@@ -515,3 +515,50 @@ def test_a_router_told_to_exits_on_its_runs_stop_and_ignores_junk():
             router.kill()
             router.wait()
         router.stdout.close()
+
+
+def test_a_killed_router_is_restarted_and_the_run_does_not_notice(tmp_path):
+    """The roles are peers: they go on without their router, byte-identically, and the
+    launcher starts it again on its endpoint, where a joiner then finds the run."""
+    steps, seed = 3000, 3
+    out = str(tmp_path / "run")
+    run = Launched(out, "--steps", str(steps), "--seed", str(seed))
+    w = Watcher(run)
+    joiner = None
+    try:
+        w.until_round(800)
+        first = next(p["pid"] for p in run.processes() if p["role"] == "router")
+        os.kill(first, signal.SIGKILL)
+        # the launcher's processes.json names the new router once it is started
+        deadline = time.monotonic() + 60
+        while len([p for p in run.processes() if p["role"] == "router"]) < 2:
+            assert time.monotonic() < deadline, "the router was not restarted"
+            w.t.pump(0.05)
+        w.until_round(1500)
+        joiner = subprocess.Popen(
+            [sys.executable, "-m", "cmarl.cli", "agent", "--connect", run.endpoint,
+             "--run", run.run_id], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO)
+        w.until_event("join", 5, timeout=60.0)
+        status = subprocess.run(
+            [sys.executable, "-m", "cmarl.cli", "status", "--connect", run.endpoint,
+             "--run", run.run_id], capture_output=True, text=True, timeout=60, cwd=REPO)
+        assert "restart: round" in status.stdout and "the router" in status.stdout, status
+    finally:
+        w.close()
+    assert run.wait() == 0, run.stderr_text
+    joiner.communicate(timeout=60)
+    s = run.summary()
+    (restart,) = s["restarts"]
+    assert restart["role"] == "router" and 700 <= restart["round"] < 1500  # rows lag ticks
+    assert restart["reason"] == "exited with code -9"
+    assert [(e["event"], e["agent"]) for e in s["events"]] == [("join", 5)]
+    join_round = s["events"][0]["round"]
+    # until the join, every row is the loopback run's: the router's loss changed nothing
+    cfg = load_config(None, os.path.join(out, "config.toml"), {"transport": "loopback"})
+    run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
+    ours = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
+    theirs = (tmp_path / "loop" / "metrics.csv").read_text().splitlines()
+    before = [i for i, line in enumerate(theirs[1:], 1)
+              if int(line.split(",", 1)[0]) < join_round]
+    assert len(before) > 100 and [ours[i] for i in before] == [theirs[i] for i in before]
+    assert len(ours) == len(theirs) == steps // 10 + 2
