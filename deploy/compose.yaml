@@ -30,6 +30,9 @@ services:
   router:
     <<: *cmarl
     command: ["router"]
+    # the peers go on without it, and reconnect once it is back (docs/membership.md); it
+    # exits 0 on the run's Stop, and is not restarted then
+    restart: on-failure
     ports:
       - "127.0.0.1:${CMARL_ROUTER_PORT:-7447}:7447"
   topology:

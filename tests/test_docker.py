@@ -231,3 +231,44 @@ def test_a_secure_compose_run_completes_and_refuses_strangers(images, tmp_path):
         if watcher is not None:
             watcher.close()
         c.down()
+
+
+def test_a_killed_router_container_process_is_restarted_and_the_run_unchanged(images, tmp_path):
+    from cmarl.loopback_run import run_loopback
+    from runtime.config import load_config
+
+    steps = 4000
+    c = Compose(tmp_path, steps=steps, agents=3)
+    try:
+        c("up", "-d", "--scale", "agent=3", timeout=600)
+        keys = Keys(c.run_id)
+        w = _client(f"tcp/127.0.0.1:{c.port}")
+        state = {"round": 0}
+        w.subscribe(keys.tick, lambda k, p: state.__setitem__(
+            "round", max(state["round"], decode(p, Tick).round)))
+        pump_until(w, lambda: state["round"] >= 800, 300, "round 800")
+        w.close()
+        (router,) = c.ids("router")
+        top = subprocess.run(["docker", "top", router, "-eo", "pid,args"], capture_output=True,
+                             text=True, check=True).stdout.splitlines()[1:]
+        (pid,) = [int(line.split()[0]) for line in top if " router " in f"{line} "
+                  and "cmarl" in line and "entrypoint" not in line]
+        os.kill(pid, 9)  # the router process of our own container, by its pid
+        (recorder,) = c.ids("recorder")
+        r = subprocess.run(["docker", "wait", recorder], capture_output=True, text=True,
+                           timeout=900)
+        assert r.stdout.strip() == "0", c("logs", "recorder", check=False).stdout[-3000:]
+        restarts = subprocess.run(["docker", "inspect", "-f", "{{.RestartCount}}", router],
+                                  capture_output=True, text=True, check=True).stdout.strip()
+        assert restarts == "1"
+        run_dir = os.path.join(c.runs, c.run_id)
+        with open(os.path.join(run_dir, "summary.json")) as fh:
+            s = json.load(fh)
+        assert s["metrics_rows"] == steps // 10 + 1 and s["events"] == []
+        cfg = load_config(None, os.path.join(run_dir, "config.toml"), {"transport": "loopback"})
+        run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
+        with open(os.path.join(run_dir, "metrics.csv"), "rb") as a, \
+                open(tmp_path / "loop" / "metrics.csv", "rb") as b:
+            assert a.read() == b.read()
+    finally:
+        c.down()
