@@ -278,6 +278,97 @@ class NetRun:
         return None
 
 
+class Soak:
+    """Mixed faults on a NetRun about every ``every`` seconds, from a seeded generator: kill and
+    restart an agent, add one, freeze one (SIGSTOP) past its lease and resume and restart it,
+    and random loss on one agent's link for a while. Each fault is recorded with the time, the
+    round and the agent; ``effects`` matches them to the run's join and leave events."""
+
+    def __init__(self, run: NetRun, seed: int = 0, every: float = 10.0, max_live: int = 8):
+        import random
+
+        self.run, self.rng, self.every, self.max_live = run, random.Random(seed), every, max_live
+        self.faults: list[dict] = []
+        self.pending: list[tuple[float, str, int]] = []  # (when, action, agent)
+        self.lossy: set[int] = set()
+        self.frozen: set[int] = set()
+        self.next_at = None
+        self.started = None
+
+    def _live(self) -> list[int]:
+        return [n for n, p in self.run.agents.items() if p.poll() is None
+                and n not in self.frozen]
+
+    def _note(self, now: float, fault: str, agent: int, **kw) -> None:
+        self.faults.append({"t": round(now - self.started, 2), "round": self.run.last_round(),
+                            "fault": fault, "agent": agent, **kw})
+        print(f"soak t={now - self.started:6.1f}s round {self.run.last_round():6d}: {fault} "
+              f"agent {agent}", flush=True)
+
+    def step(self, now: float) -> None:
+        import signal
+
+        run = self.run
+        if self.started is None:
+            self.started, self.next_at = now, now + self.every
+        for item in [p for p in self.pending if p[0] <= now]:
+            self.pending.remove(item)
+            _, action, n = item
+            if action == "restart":
+                run.kill_agent(n)
+                run.start_agent(n)
+                self.frozen.discard(n)
+                self._note(now, "restart", n)
+            elif action == "heal":
+                self.run.lab.heal(f"agent-{n}")
+                self.lossy.discard(n)
+                self._note(now, "heal loss", n)
+        if now < self.next_at:
+            return
+        self.next_at = now + self.every * self.rng.uniform(0.7, 1.3)
+        live = self._live()
+        busy = {n for _, _, n in self.pending}
+        choices = ["kill", "freeze", "loss"] + (["add"] if len(live) < self.max_live else [])
+        fault = self.rng.choice(choices)
+        idle = [n for n in live if n not in busy and n not in self.lossy]
+        if fault == "add":
+            n = next((k for k in range(run.max_agents) if k not in run.agents), None)
+            if n is None:
+                return
+            run.lab.add_host(f"agent-{n}")
+            run.start_agent(n)
+            self._note(now, "add", n)
+            return
+        if len(idle) < 3:  # keep a market to speak of
+            return
+        n = self.rng.choice(idle)
+        if fault == "kill":
+            run.kill_agent(n)
+            self._note(now, "kill -9", n)
+            self.pending.append((now + 3.0, "restart", n))
+        elif fault == "freeze":
+            os.kill(run.agents[n].pid, signal.SIGSTOP)
+            self.frozen.add(n)
+            self._note(now, "SIGSTOP", n, seconds=4.0)
+            self.pending.append((now + 4.0, "restart", n))  # past the lease: it was dropped
+        else:
+            p = round(self.rng.uniform(0.01, 0.05), 3)
+            run.lab.loss(f"agent-{n}", p)
+            self.lossy.add(n)
+            self._note(now, "loss", n, p=p, seconds=8.0)
+            self.pending.append((now + 8.0, "heal", n))
+
+    def effects(self, events: list[dict]) -> list[dict]:
+        """Each fault with the first leave and the first join of its agent after it."""
+        out = []
+        for f in self.faults:
+            after = [e for e in events if e["agent"] == f["agent"] and e["round"] >= f["round"]]
+            leave = next((e["round"] for e in after if e["event"] == "leave"), None)
+            join = next((e["round"] for e in after if e["event"] == "join"), None)
+            out.append({**f, "left_at": leave, "joined_at": join})
+        return out
+
+
 def main(argv=None) -> int:
     """`python3 -m cmarl.netlab`: one run across simulated hosts, with faults from the start
     (--loss AGENT:P, --latency AGENT:MS) or at a round (--cut AGENT:ROUND:SECONDS, healed and
@@ -297,6 +388,10 @@ def main(argv=None) -> int:
     p.add_argument("--latency", action="append", default=[], metavar="AGENT:MS")
     p.add_argument("--cut", action="append", default=[], metavar="AGENT:ROUND:SECONDS")
     p.add_argument("--time-limit", type=float, default=600.0, metavar="S")
+    p.add_argument("--soak", action="store_true",
+                   help="mixed faults (kill, add, freeze, loss) about every --every seconds")
+    p.add_argument("--every", type=float, default=10.0, metavar="S")
+    p.add_argument("--fault-seed", type=int, default=0)
     args = p.parse_args(argv)
     why = available()
     if why:
@@ -308,7 +403,8 @@ def main(argv=None) -> int:
         cuts = sorted((int(r), int(a), float(s)) for a, r, s in (x.split(":")
                                                                  for x in args.cut))
         cfg = load_config(args.preset, None, {"agents": args.agents, "steps": args.steps,
-                                              "checkpoint_every": 200})
+                                              "checkpoint_every": 200,
+                                              "eval_every": min(args.steps, 5000)})
     except (ValueError, ConfigError) as exc:
         print(f"cmarl netlab: {exc}", file=sys.stderr)
         return 2
@@ -318,6 +414,7 @@ def main(argv=None) -> int:
         for n, q in loss.items():
             lab.loss(f"agent-{n}", q)
         healed: list[tuple[float, int]] = []
+        soak = Soak(run, args.fault_seed, args.every) if args.soak else None
         rec = run.roles["recorder"]
         while rec.poll() is None:
             now = time.monotonic()
@@ -336,6 +433,8 @@ def main(argv=None) -> int:
                 run.kill_agent(n)
                 run.start_agent(n)
                 print(f"round {run.last_round()}: healed agent {n}, restarted", flush=True)
+            if soak is not None and run.last_round() >= 0:
+                soak.step(now)
             time.sleep(0.05)  # between reads of metrics.csv
         code = rec.returncode
     try:
@@ -345,6 +444,21 @@ def main(argv=None) -> int:
         print(f"cmarl netlab: the recorder exited with {code} and wrote no summary",
               file=sys.stderr)
         return 1
+    if soak is not None:
+        from runtime.files import write_json
+
+        s["faults"] = soak.effects(s["events"])
+        rows = run.rows()
+        header = open(os.path.join(args.out, "metrics.csv")).readline().strip().split(",")
+        lam = [i for i, h in enumerate(header) if h.startswith("lambda_") and h[7:].isdigit()]
+        short = [r[0] for r in rows if int(r[1]) != sum(1 for i in lam if r[i] != "")]
+        s["soak"] = {"faults": len(soak.faults), "rows": len(rows),
+                     "rows_expected": s["steps"] // cfg.log_every + 1,
+                     "rows_missing_an_agent": short[:20], "seconds": time.monotonic() - started}
+        write_json(os.path.join(args.out, "summary.json"), s)
+        print(f"soak: {len(soak.faults)} faults, {len(rows)} rows of "
+              f"{s['soak']['rows_expected']}, {len(short)} rows missing an agent, final "
+              f"spread {s['lambda_spread']:.2e}")
     print(f"{s['steps']} rounds, {s['steps_per_s']:.1f} rounds/s, J/J* "
           f"{s['J_over_J_star']:.4f}, live {s['live_agents']}, events "
           + ", ".join(f"{e['event']} {e['agent']}@{e['round']}" for e in s["events"]))

@@ -72,3 +72,22 @@ def test_a_run_across_namespaces_writes_the_bytes_of_the_loopback_run(tmp_path):
                              {"transport": "loopback"}), str(tmp_path / "loop"), quiet=True)
     assert (tmp_path / "net" / "metrics.csv").read_bytes() == \
         (tmp_path / "loop" / "metrics.csv").read_bytes()
+
+
+def test_a_short_soak_of_mixed_faults_loses_no_row(tmp_path):
+    """Kill, add, freeze and loss, every 3 s or so, from a seed: the run completes, every row
+    holds every agent it lists, and summary.json lists each fault with what it did."""
+    from cmarl.netlab import main
+
+    out = str(tmp_path / "soak")
+    assert main(["--soak", "--every", "3", "--steps", "5000", "--out", out,
+                 "--time-limit", "240", "--fault-seed", "2"]) == 0
+    s = summary(out)
+    assert s["soak"]["rows"] == s["soak"]["rows_expected"] == 5000 // 10 + 1
+    assert s["soak"]["rows_missing_an_agent"] == []
+    assert len(s["faults"]) >= 3 and all("round" in f and "fault" in f for f in s["faults"])
+    killed = [f for f in s["faults"] if f["fault"] in ("kill -9", "SIGSTOP")]
+    # every agent killed or frozen past its lease left, and came back
+    assert all(f["left_at"] is not None and f["joined_at"] is not None for f in killed
+               if f["round"] < 4500), killed
+    assert s["lambda_spread"] < 5e-2
