@@ -67,8 +67,10 @@ def pool_of(args) -> str | None:
         names = sorted(os.listdir(path))
     except OSError as exc:
         raise TransportError(f"--identity {path}: {exc.strerror}") from None
-    if not any(os.path.isfile(os.path.join(path, x, "identity.json")) for x in names):
-        raise TransportError(f"--identity {path} is neither an identity nor a folder of them")
+    if not any(x.startswith("agent-") and x[6:].isdigit()
+               and os.path.isfile(os.path.join(path, x, "identity.json")) for x in names):
+        raise TransportError(f"--identity {path} is neither an agent's identity nor a folder "
+                             f"of agent identities (agent-<n>/)")
     return path
 
 

@@ -288,6 +288,8 @@ def cmd_secure(args) -> int:
         path = create(args.dir, args.run, args.max_agents, args.host, listen, args.mounted_at)
     except OSError as exc:
         raise UsageError(f"cannot write {args.dir}: {exc.strerror}") from None
+    except ValueError as exc:  # a --host the certificate cannot name
+        raise UsageError(f"cmarl secure init: {exc}") from None
     print(f"credentials of run {args.run!r} in {args.dir}: the router's config {path}; "
           f"identities env, topology, recorder, observer, agent-0 .. agent-{args.max_agents - 1}")
     return 0

@@ -191,7 +191,7 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         if secure:  # this process is the recorder, and the one identity that may stop the run
             load_identity(os.path.join(secure_dir, "recorder")).apply(conf)
         transport = ZenohTransport.open(conf, retry_for=30.0, inbox=keys.metrics_inbox,
-                                        endpoint=endpoint)
+                                        endpoint=endpoint if secure else None)
         log = (lambda text: None) if quiet else None
         recorder = Recorder.from_config(cfg, game, transport, keys, out_dir, log=log)
         recorder.start()

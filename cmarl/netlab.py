@@ -405,10 +405,27 @@ def main(argv=None) -> int:
         cfg = load_config(args.preset, None, {"agents": args.agents, "steps": args.steps,
                                               "checkpoint_every": 200,
                                               "eval_every": min(args.steps, 5000)})
+        for n in [*loss, *latency, *(a for _, a, _ in cuts)]:
+            if not 0 <= n < args.agents:
+                raise ValueError(f"agent {n} is not one of the run's 0..{args.agents - 1}")
+        for q in loss.values():
+            if not 0 < q < 1:
+                raise ValueError(f"loss must lie in (0, 1), got {q}")
     except (ValueError, ConfigError) as exc:
         print(f"cmarl netlab: {exc}", file=sys.stderr)
         return 2
     started = time.monotonic()
+    try:
+        return _netrun(args, cfg, loss, latency, cuts, started)
+    except NetLabError as exc:
+        print(f"cmarl netlab: {exc}", file=sys.stderr)
+        return 1
+
+
+def _netrun(args, cfg, loss, latency, cuts, started) -> int:
+    import json
+    import time
+
     with NetLab() as lab:
         run = NetRun(lab, cfg, args.out, latency=latency).start()
         for n, q in loss.items():

@@ -20,13 +20,14 @@ def main(args) -> int:
     if args.exit_on_stop and not args.run:
         print("cmarl router: --exit-on-stop needs --run", file=sys.stderr)
         return 2
-    listen = args.listen or ["tcp/127.0.0.1:7447"]
+    # a config file's own listen endpoints stand unless --listen names others
+    listen = args.listen or (None if args.zenoh_config else ["tcp/127.0.0.1:7447"])
     zenoh.try_init_log_from_env()  # RUST_LOG, e.g. zenoh::net::routing::interceptor=trace
     conf = make_config("router", None, listen, args.lease_ms, args.zenoh_config)
     try:
         session = zenoh.open(conf)
     except Exception as exc:
-        print(f"cmarl router: cannot listen on {', '.join(listen)}: {exc}", file=sys.stderr)
+        print(f"cmarl router: cannot listen on {', '.join(listen) if listen else args.zenoh_config}: {exc}", file=sys.stderr)
         return 1
     with session:
         if args.exit_on_stop:
@@ -40,7 +41,7 @@ def main(args) -> int:
                 flag.setdefault("stop", "the run's Stop")
 
             session.declare_subscriber(Keys(args.run).stop, on_stop)
-        print(f"cmarl router: ready on {', '.join(listen)}", flush=True)
+        print(f"cmarl router: ready on {', '.join(listen) if listen else args.zenoh_config}", flush=True)
         health = Health()
         parent, watch = parent_to_watch(True)
         while not flag.get("stop"):

@@ -23,6 +23,7 @@ import datetime
 import ipaddress
 import json
 import os
+import re
 import secrets
 
 from runtime.files import atomic_write
@@ -217,6 +218,13 @@ def create(directory: str, run_id: str, max_agents: int, hosts: list[str] = (),
     keys = Keys(run_id)
     if not 1 <= max_agents <= 1024:
         raise ValueError(f"max_agents must lie in [1, 1024], got {max_agents}")
+    for h in hosts:  # before anything is written: a certificate names ASCII hosts only
+        try:
+            ipaddress.ip_address(h)
+        except ValueError:
+            if not re.fullmatch(r"[A-Za-z0-9]([A-Za-z0-9.-]{0,251}[A-Za-z0-9])?", h):
+                raise ValueError(f"--host {h!r} is neither an IP address nor an ASCII host "
+                                 f"name") from None
     os.makedirs(directory, mode=0o700, exist_ok=True)
     os.chmod(directory, 0o700)
     ca = _Authority(run_id)

@@ -13,6 +13,8 @@ services:
     volumes:
       - ${CMARL_SECURE_DIR:-./secure}/router:/secure/router:ro
       - ${CMARL_SECURE_DIR:-./secure}/ca.pem:/secure/ca.pem:ro
+      # for `compose exec router cmarl-entrypoint status`: the read-only observer identity
+      - ${CMARL_SECURE_DIR:-./secure}/observer:/secure/observer:ro
   topology:
     environment: {CMARL_SECURE: "1"}
     volumes: ["${CMARL_SECURE_DIR:-./secure}/topology:/secure/topology:ro"]

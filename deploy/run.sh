@@ -12,7 +12,7 @@ files=(-f compose.yaml)
 [ "${CMARL_SECURE:-0}" = 1 ] && files+=(-f compose.secure.yaml)
 "${DC[@]}" "${files[@]}" up "$@"
 up=$?
-rec=$("${DC[@]}" "${files[@]}" ps -q recorder)
+rec=$("${DC[@]}" "${files[@]}" ps -a -q recorder)  # -a: it has exited by now
 if [ -z "$rec" ]; then
   echo "deploy/run.sh: no recorder container (compose up exited with $up)" >&2
   exit 1

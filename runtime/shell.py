@@ -115,7 +115,7 @@ def session_for(args, mode: str | None = None, lease_ms: int = 2000, listen=None
     if identity is not None:
         identity.apply(conf)
     return ZenohTransport.open(conf, retry_for=args.connect_timeout, stopped=stopped,
-                               endpoint=args.connect)
+                               endpoint=args.connect if identity is not None else None)
 
 
 def identity_of(args) -> Identity | None:

@@ -68,9 +68,10 @@ def open_session(conf: zenoh.Config, retry_for: float = 30.0, stopped=None,
                  endpoint: str | None = None) -> zenoh.Session:
     """Open a session, retrying while the router is not up yet (connect with retry, no sleeps
     in the callers). Raises TransportError after ``retry_for`` seconds, and KeyboardInterrupt
-    between attempts once ``stopped()`` holds (a signal arrived). Where ``endpoint`` accepts TCP
-    connections and yet three attempts in a row fail, the router is up and refuses us (a wrong
-    password or certificate): that is said at once rather than retried."""
+    between attempts once ``stopped()`` holds (a signal arrived). ``endpoint``, given for a
+    session that logs in (an identity): where it accepts TCP connections and yet three attempts
+    in a row fail, the router is up and refuses us (a wrong password or certificate), which is
+    said at once rather than retried."""
     deadline = time.monotonic() + retry_for
     delay = 0.05
     refused = 0
@@ -83,8 +84,8 @@ def open_session(conf: zenoh.Config, retry_for: float = 30.0, stopped=None,
                 if refused >= 3:
                     raise TransportError(
                         f"the router at {endpoint} refused this session: its credentials or "
-                        f"certificate are not accepted (or it needs credentials: --identity)"
-                    ) from None
+                        f"certificate are not accepted (or it needs credentials: --identity) "
+                        f"({exc})") from None
             else:
                 refused = 0
             if time.monotonic() >= deadline:

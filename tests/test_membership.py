@@ -2,24 +2,13 @@
 
 from __future__ import annotations
 
-import csv
-
 import numpy as np
 import pytest
 
 from runtime.config import PRESETS, load_config
 from agent import checkpoint as ckpt
 from cmarl.loopback_run import LoopbackRun
-
-
-def rows(out_dir):
-    with open(f"{out_dir}/metrics.csv", newline="") as fh:
-        return list(csv.DictReader(fh))
-
-
-def lambdas(row):
-    return {int(k[7:]): float(v) for k, v in row.items()
-            if k.startswith("lambda_") and k[7:].isdigit() and v != ""}
+from zhelpers import lambdas, rows
 
 
 TUNED = {key: value for key, value in PRESETS["tuned"].items() if key != "steps"}

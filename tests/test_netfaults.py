@@ -32,7 +32,10 @@ def wait_for(run: NetRun, predicate, timeout: float, what: str) -> float:
         if time.monotonic() - started > timeout:
             raise AssertionError(f"no {what} within {timeout} s (at round "
                                  f"{run.last_round()})")
-        time.sleep(0.05)  # between reads of metrics.csv
+        try:  # between reads of metrics.csv; ends at once if the recorder exits
+            run.roles["recorder"].wait(timeout=0.05)
+        except subprocess.TimeoutExpired:
+            pass
     return time.monotonic() - started
 
 

@@ -30,7 +30,8 @@ def zenoh_transport(endpoint: str, inbox: str | None = None, identity: str | Non
     conf = make_config("peer", [endpoint], ["tcp/127.0.0.1:0"], 2000)
     if identity is not None:
         load_identity(identity).apply(conf)
-    return ZenohTransport.open(conf, retry_for=20.0, inbox=inbox, endpoint=endpoint)
+    return ZenohTransport.open(conf, retry_for=20.0, inbox=inbox,
+                               endpoint=endpoint if identity is not None else None)
 
 
 class Launched:
