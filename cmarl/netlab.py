@@ -24,9 +24,6 @@ import subprocess
 import sys
 import uuid
 
-_MADE: list["NetLab"] = []
-
-
 class NetLabError(RuntimeError):
     pass
 
@@ -79,7 +76,6 @@ class NetLab:
         except BaseException:
             self.close()
             raise
-        _MADE.append(self)
         return self
 
     def __exit__(self, *exc) -> None:
@@ -145,7 +141,11 @@ class NetLab:
         proc = self.popen(host, [sys.executable, "-m", "cmarl.relay", "--listen",
                                  f"127.0.0.1:{port}", "--to", to, "--delay-ms", str(delay_ms)],
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-        line = proc.stdout.readline().decode()
+        import select
+
+        # its ready line, or a clear error: never a lab that hangs on a relay that stalled
+        ready, _, _ = select.select([proc.stdout], [], [], 10.0)
+        line = proc.stdout.readline().decode() if ready else "(no ready line within 10 s)"
         if "ready" not in line:
             raise NetLabError(f"the relay on {host} did not start: {line.strip()}")
         return proc
@@ -165,8 +165,6 @@ class NetLab:
         for ns in reversed(self.namespaces):
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
         self.namespaces.clear()
-        if self in _MADE:
-            _MADE.remove(self)
 
 
 class NetRun:
