@@ -73,6 +73,16 @@ class Compose:
     def ids(self, service: str) -> list[str]:
         return self("ps", "-q", service).stdout.split()
 
+    def recorder_done(self) -> dict:
+        """Wait for the recorder container to exit 0 (its logs say why not) and return the
+        run's summary.json."""
+        (recorder,) = self.ids("recorder")
+        r = subprocess.run(["docker", "wait", recorder], capture_output=True, text=True,
+                           timeout=900)
+        assert r.stdout.strip() == "0", self("logs", "recorder", check=False).stdout[-3000:]
+        with open(os.path.join(self.runs, self.run_id, "summary.json")) as fh:
+            return json.load(fh)
+
     def down(self):
         self("down", "--remove-orphans", "--timeout", "5", check=False, timeout=180)
 
@@ -81,6 +91,15 @@ def _client(endpoint: str):
     from runtime.zenoh_transport import ZenohTransport, make_config
 
     return ZenohTransport.open(make_config("client", [endpoint], [], 2000), retry_for=60.0)
+
+
+def _until_round(t, keys: Keys, r: int) -> dict:
+    """Follow the run's ticks on transport ``t`` until round ``r``; the state it keeps."""
+    state = {"round": 0}
+    t.subscribe(keys.tick, lambda k, p: state.__setitem__(
+        "round", max(state["round"], decode(p, Tick).round)))
+    pump_until(t, lambda: state["round"] >= r, 300, f"round {r}")
+    return state
 
 
 def test_compose_run_survives_a_kill_and_an_add(images, tmp_path):
@@ -127,12 +146,7 @@ def test_compose_run_survives_a_kill_and_an_add(images, tmp_path):
         watcher.close()
         watcher = None
 
-        (recorder,) = c.ids("recorder")
-        r = subprocess.run(["docker", "wait", recorder], capture_output=True, text=True,
-                           timeout=900)
-        assert r.stdout.strip() == "0", c("logs", "recorder", check=False).stdout[-3000:]
-        with open(os.path.join(c.runs, c.run_id, "summary.json")) as fh:
-            s = json.load(fh)
+        s = c.recorder_done()
         assert s["steps"] == steps and s["metrics_rows"] == steps // 10 + 1
         assert len(s["live_agents"]) == 5
         events = [(e["event"], e["agent"]) for e in s["events"]]
@@ -202,22 +216,14 @@ def test_a_secure_compose_run_completes_and_refuses_strangers(images, tmp_path):
         c("up", "-d", "--scale", "agent=3", timeout=600)
         keys = Keys(c.run_id)
         watcher = zenoh_transport(endpoint, identity=os.path.join(secure, "observer"))
-        state = {"round": 0}
-        watcher.subscribe(keys.tick, lambda k, p: state.__setitem__(
-            "round", max(state["round"], decode(p, Tick).round)))
-        pump_until(watcher, lambda: state["round"] >= 200, 300, "round 200")
+        _until_round(watcher, keys, 200)
         with pytest.raises(TransportError, match="refused this session"):
             ZenohTransport.open(make_config("peer", [f"tcp/127.0.0.1:{c.port}"],
                                             ["tcp/127.0.0.1:0"]), retry_for=20.0,
                                 endpoint=endpoint)
         watcher.close()
         watcher = None
-        (recorder,) = c.ids("recorder")
-        r = subprocess.run(["docker", "wait", recorder], capture_output=True, text=True,
-                           timeout=900)
-        assert r.stdout.strip() == "0", c("logs", "recorder", check=False).stdout[-3000:]
-        with open(os.path.join(c.runs, c.run_id, "summary.json")) as fh:
-            s = json.load(fh)
+        s = c.recorder_done()
         assert s["steps"] == steps and s["metrics_rows"] == steps // 10 + 1
         assert s["live_agents"] == [0, 1, 2] and s["events"] == []
         # the stack ends by itself with its run: every container exits, the router with 0
@@ -243,10 +249,7 @@ def test_a_killed_router_container_process_is_restarted_and_the_run_unchanged(im
         c("up", "-d", "--scale", "agent=3", timeout=600)
         keys = Keys(c.run_id)
         w = _client(f"tcp/127.0.0.1:{c.port}")
-        state = {"round": 0}
-        w.subscribe(keys.tick, lambda k, p: state.__setitem__(
-            "round", max(state["round"], decode(p, Tick).round)))
-        pump_until(w, lambda: state["round"] >= 800, 300, "round 800")
+        _until_round(w, keys, 800)
         w.close()
         (router,) = c.ids("router")
         top = subprocess.run(["docker", "top", router, "-eo", "pid,args"], capture_output=True,
@@ -254,16 +257,11 @@ def test_a_killed_router_container_process_is_restarted_and_the_run_unchanged(im
         (pid,) = [int(line.split()[0]) for line in top if " router " in f"{line} "
                   and "cmarl" in line and "entrypoint" not in line]
         os.kill(pid, 9)  # the router process of our own container, by its pid
-        (recorder,) = c.ids("recorder")
-        r = subprocess.run(["docker", "wait", recorder], capture_output=True, text=True,
-                           timeout=900)
-        assert r.stdout.strip() == "0", c("logs", "recorder", check=False).stdout[-3000:]
+        s = c.recorder_done()
         restarts = subprocess.run(["docker", "inspect", "-f", "{{.RestartCount}}", router],
                                   capture_output=True, text=True, check=True).stdout.strip()
         assert restarts == "1"
         run_dir = os.path.join(c.runs, c.run_id)
-        with open(os.path.join(run_dir, "summary.json")) as fh:
-            s = json.load(fh)
         assert s["metrics_rows"] == steps // 10 + 1 and s["events"] == []
         cfg = load_config(None, os.path.join(run_dir, "config.toml"), {"transport": "loopback"})
         run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
