@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,6 +47,10 @@ from .learner import (
 )
 
 GOSSIP_WINDOW = 64  # rounds ahead a neighbour's gossip is buffered; further ahead is refused
+# Reports kept to send again to a recorder that comes back. The environment starts no step while
+# the recorder is away, so only those of the steps in flight when it went are missed: a lease's
+# worth at most (a frozen or cut-off recorder), far fewer than this.
+REPORTS_KEPT = 256
 
 
 @dataclass
@@ -58,6 +63,17 @@ class _Mixing:
     row: tuple | None = None  # (ids, weights) after folding; None until the weights arrive
     expected: set = field(default_factory=set)
     started: float = 0.0
+
+
+def _same_step(a: Observation, b: Observation) -> bool:
+    """The same observation of the same step (an environment resumed from its checkpoint sends
+    its step's observations again, bit for bit)."""
+    if (a.round, a.agent, a.members, a.actions, a.state, a.cost) != \
+            (b.round, b.agent, b.members, b.actions, b.state, b.cost):
+        return False
+    if a.constraint_costs is None or b.constraint_costs is None:
+        return a.constraint_costs is None and b.constraint_costs is None
+    return bool(np.array_equal(a.constraint_costs, b.constraint_costs))
 
 
 class AgentRole(Role):
@@ -92,11 +108,14 @@ class AgentRole(Role):
         self.after = None  # (s^{t+1}, c^{t+1}, g^{t+1}), waiting for a^{t+1}
         self.round = None  # index t of the next local update
         self.last_action = None
+        self.acted_on: Observation | None = None  # the observation last_action answered
         self.rounds_done = 0
         # the state after the last completed round: what a checkpoint saves (mid-round, the
         # live state holds an unmixed critic and a multiplier not yet stepped)
         self.committed = (self.state, first_gossip_round)
         self.max_agents = max_agents
+        self.sent_reports: deque = deque(maxlen=REPORTS_KEPT)  # encoded, oldest first
+        self.recorder_gone = False
         self._alts_cache = None
         # A missing environment must not leave us waiting forever: with ``env_timeout`` set
         # (process runs), give up when its token has not been seen for env_timeout seconds
@@ -122,6 +141,7 @@ class AgentRole(Role):
             t.subscribe(self.keys.agent_inbox(self.id), self.on_message),
             t.subscribe(self.keys.stop, self.on_stop),
             t.watch_liveliness(self.keys.alive_agents, self.on_liveliness),
+            t.watch_liveliness(self.keys.alive_role("recorder"), self.on_recorder),
         ]
         if self.env_timeout is not None:
             self._handles.append(t.watch_liveliness(self.keys.alive_role("env"), self.on_env))
@@ -152,6 +172,16 @@ class AgentRole(Role):
     @property
     def env_up(self) -> bool:
         return self.env_since is None
+
+    def on_recorder(self, key: str, alive: bool) -> None:
+        """A recorder that comes back (restarted, resumed from its checkpoint) gets our recent
+        reports again: it keeps those of the rows it has not written."""
+        if not alive:
+            self.recorder_gone = True
+        elif self.recorder_gone:
+            self.recorder_gone = False
+            for payload in self.sent_reports:
+                self.transport.put(self.keys.report(self.id), payload)
 
     def on_env(self, key: str, alive: bool) -> None:
         self.env_since = None if alive else self.clock()
@@ -200,6 +230,13 @@ class AgentRole(Role):
             return self.drop("observation for another agent")
         if obs.round > self.cfg.steps + 1:
             return self.drop("observation beyond the run's last step", f"step {obs.round}")
+        if self.acted_on is not None and _same_step(obs, self.acted_on):
+            # a restarted environment asks for step k again: the same action, not a new draw
+            k, a = self.last_action
+            self.transport.put(self.keys.action(self.id), Action(k, self.id, a).encode())
+            return
+        if any(_same_step(obs, held) for held in self.waiting):
+            return self.drop("duplicate observation", f"step {obs.round}")
         if obs.first and self.last_action is not None:
             if obs.round < self.last_action[0]:  # a step before the last we played: stale
                 return self.drop("first observation of a step already played",
@@ -229,6 +266,7 @@ class AgentRole(Role):
         self._process(obs)
 
     def _process(self, obs: Observation) -> None:
+        self.acted_on = None if obs.final else obs
         if obs.first:
             # Start (or restart) of our pipeline at step k: nothing to update yet.
             self.before, self.after = None, (obs.state, None, None)
@@ -460,10 +498,11 @@ class AgentRole(Role):
     def _report(self, done: int) -> None:
         evaluate = done % self.cfg.eval_every == 0 or done == self.cfg.steps
         table = self.policy() if evaluate else None
-        msg = Report(done, self.id, self.state.multiplier, self.state.critic,
-                     None if table is None else table.ravel(), self.game.n_states,
-                     self.game.n_actions)
-        self.transport.put(self.keys.report(self.id), msg.encode())
+        payload = Report(done, self.id, self.state.multiplier, self.state.critic,
+                         None if table is None else table.ravel(), self.game.n_states,
+                         self.game.n_actions).encode()
+        self.sent_reports.append(payload)
+        self.transport.put(self.keys.report(self.id), payload)
 
     def _finish(self) -> None:
         if self.checkpoint is not None:

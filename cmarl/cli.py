@@ -12,6 +12,7 @@ import os
 import sys
 
 from runtime.config import ConfigError, align_log_every, load_config, parse_override
+from runtime.files import StateFileError
 from runtime.transport import TransportError
 
 EXIT_FAIL, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
@@ -136,6 +137,10 @@ def build_parser(lab: bool = True) -> argparse.ArgumentParser:
         if name in ("env", "topology", "recorder"):
             p.add_argument("--config", required=True, metavar="FILE",
                            help="the run's resolved config (config.toml of the run directory)")
+        if name in ("env", "topology", "recorder"):
+            p.add_argument("--checkpoint-dir", metavar="DIR",
+                           help=f"save where the {name} stands here as it goes, and resume from "
+                                f"it if it is there (a restart)")
         if name == "agent":
             p.add_argument("--config", metavar="FILE",
                            help="the run's config (default: ask the running topology service)")
@@ -181,7 +186,7 @@ def main(argv=None) -> int:
         return int(exc.code or 0)
     try:
         return {**COMMANDS, **LAB_COMMANDS}[args.command](args)
-    except (ConfigError, UsageError) as exc:
+    except (ConfigError, UsageError, StateFileError) as exc:
         print(f"cmarl: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -33,7 +33,7 @@ from .secure import create as create_credentials
 from .secure import identity_dir
 
 STOP_GRACE = 10.0  # seconds children get to exit after Stop before SIGTERM, then SIGKILL
-ROUTER_RESTARTS = 3  # a router that dies is started again on its endpoint, this many times
+RESTARTS = 3  # a router, environment or topology that dies is started again, this many times
 
 
 def _last_line(path: str) -> str:
@@ -86,8 +86,10 @@ class Children:
         self.procs: list[dict] = []
         os.makedirs(os.path.join(out_dir, "logs"), exist_ok=True)
 
-    def start(self, role: str, argv: list[str], agent: int | None = None, info: bool = False):
-        """A child; its Popen, or with ``info`` its entry (role, agent, pid, proc)."""
+    def start(self, role: str, argv: list[str], agent: int | None = None, info: bool = False,
+              env: dict | None = None):
+        """A child; its Popen, or with ``info`` its entry (role, agent, pid, proc). ``env``:
+        variables to set in its environment."""
         name = role if agent is None else f"agent-{agent}"
         log = open(os.path.join(self.out_dir, "logs", f"{name}.log"), "ab")
         proc = subprocess.Popen(
@@ -96,7 +98,7 @@ class Children:
             start_new_session=True,  # a terminal's Ctrl-C reaches the launcher, which stops us
             # whom to outlive never: a child that finds another parent (we were SIGKILLed,
             # even before it started looking) ends itself
-            env=dict(os.environ, CMARL_PARENT_PID=str(os.getpid())),
+            env=dict(os.environ, CMARL_PARENT_PID=str(os.getpid()), **(env or {})),
         )
         log.close()
         self.procs.append({"role": role, "agent": agent, "pid": proc.pid, "proc": proc})
@@ -137,10 +139,12 @@ class Children:
 
 def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
               run_id: str | None = None, endpoint: str | None = None,
-              bound: Bound | None = None, secure: bool = False) -> dict:
+              bound: Bound | None = None, secure: bool = False,
+              role_checkpoints: bool = True) -> dict:
     """With ``secure``, DIR/secure/ gets the run's credentials (cmarl/secure.py), the router
     enforces its access control, and every role, this process included, is a client of it over
-    mutual TLS with its own identity."""
+    mutual TLS with its own identity. ``role_checkpoints=False`` (for lab/supervision_bench.py):
+    the environment and the topology keep no checkpoint, and their loss ends the run."""
     game = game_from_config(cfg)
     bound = run_bound(cfg, game) if bound is None else bound
     run_id = run_id or f"run-{uuid.uuid4().hex[:8]}"
@@ -179,10 +183,16 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
     try:
         # Every child first, our own session after: no process is forked once a session
         # exists here. The environment starts the game only when the recorder's token is up.
-        children.start("router", router_argv)
-        children.start("topology", ["topology", *common, "--config", config_path,
-                                    *identity("topology")])
-        children.start("env", ["env", *common, "--config", config_path, *identity("env")])
+        resume = ["--checkpoint-dir", ckpt_dir] if role_checkpoints else []
+        argvs = {
+            "router": router_argv,
+            "topology": ["topology", *common, "--config", config_path, *resume,
+                         *identity("topology")],
+            "env": ["env", *common, "--config", config_path, *resume, *identity("env")],
+        }
+        children.start("router", argvs["router"])
+        children.start("topology", argvs["topology"])
+        children.start("env", argvs["env"])
         for n in range(cfg.agents):
             children.start("agent", ["agent", *common, "--config", config_path, "--id", str(n),
                                      "--checkpoint-dir", ckpt_dir, *identity(f"agent-{n}")],
@@ -204,13 +214,15 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
 
         transport.watch_liveliness(f"{keys.prefix}/alive/**", on_alive)
         wanted = {"env", "topology", *(f"agent/{n}" for n in range(cfg.agents))}
-        # The router is not among them: the roles are peers that reach each other directly
-        # once introduced, so a run goes on without its router (measured byte-identical). It
-        # is restarted on its endpoint, where the roles reconnect and joiners find the run.
-        core = children.role("env") + children.role("topology")
-        router = children.role("router")[0]
-        restarts: list[dict] = []
-        env_proc = children.role("env")[0]["proc"]
+        # The supervised roles. The router: the roles are peers that reach each other directly
+        # once introduced, so a run goes on without it (measured byte-identical); it is started
+        # again on its endpoint, where the roles reconnect and joiners find the run. The
+        # environment and the topology resume from their checkpoints: the agents wait for them
+        # within the round deadline, and the game goes on as if nothing had happened.
+        supervised = {role: children.role(role)[0]
+                      for role in ("router", "topology", "env")[:3 if role_checkpoints else 1]}
+        restarts = recorder.restarts  # status shows them; summary.json lists them
+        count = {role: 0 for role in supervised}
         mine = children.role("agent")
         stall_limit = max(60.0, 3 * cfg.round_deadline)
         last_row, last_progress = recorder.last_row, time.monotonic()
@@ -234,14 +246,34 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
                 progress(max(recorder.last_row, 0))
             if stop:
                 raise KeyboardInterrupt(stop["why"])
+            if ready:
+                for role, p in supervised.items():
+                    code = p["proc"].poll()
+                    # the environment exits 0 once it has played its last step; the last
+                    # reports may still be on their way (a row waits for its reports)
+                    if code is None or role == "env" and code == 0:
+                        continue
+                    if count[role] >= RESTARTS:
+                        log = os.path.join(out_dir, "logs", f"{role}.log")
+                        raise RuntimeError(f"the {role} process exited with code {code} after "
+                                           f"{RESTARTS} restarts: {_last_line(log)} (see {log})")
+                    count[role] += 1
+                    why = f"exited with code {code}"
+                    if role == "router":  # it cannot say so itself: the others do when resumed
+                        restarts.append({"role": role, "round": max(recorder.last_row, 0),
+                                         "reason": why})
+                    if not quiet:
+                        print(f"cmarl: the {role} process {why} at round {recorder.last_row}; "
+                              f"restarting it", file=sys.stderr, flush=True)
+                    supervised[role] = children.start(role, argvs[role], info=True,
+                                                      env={"CMARL_RESTART_REASON": why})
             # before the game starts every agent is needed (the environment waits for all of
-            # them); after, agents may come and go, but the core roles may not
-            watched = core if ready else children.procs
-            if ready and env_proc.poll() == 0:
-                # the environment played its last step and left; the last reports may still
-                # be on their way: wait for them (a row waits for its reports) up to the stall
-                # limit, but its exit is not a failure
-                watched = [p for p in watched if p["proc"] is not env_proc]
+            # them); after, agents may come and go, and only a role not supervised is missed
+            # (the environment's exit 0 says it played its last step)
+            watched = [p for p in children.procs if p["role"] in ("env", "topology")
+                       and p["role"] not in supervised
+                       and not (p["role"] == "env" and p["proc"].poll() == 0)] \
+                if ready else children.procs
             if ready and mine and all(p["proc"].poll() is not None and p["proc"].returncode > 0
                                       for p in mine):
                 # every agent we started ended by an error of its own (a kill would be a
@@ -251,19 +283,6 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
                 why = _last_line(os.path.join(out_dir, "logs", f"{name}.log"))
                 raise RuntimeError(f"every agent process failed; {name} exited with code "
                                    f"{p['proc'].returncode}: {why}")
-            if ready and router["proc"].poll() is not None:
-                code = router["proc"].returncode
-                if len(restarts) >= ROUTER_RESTARTS:
-                    raise RuntimeError(f"the router exited with code {code} after "
-                                       f"{ROUTER_RESTARTS} restarts (see {out_dir}/logs/)")
-                restarts.append({"role": "router", "round": max(recorder.last_row, 0),
-                                 "reason": f"exited with code {code}"})
-                recorder.restarts.append(restarts[-1])
-                if not quiet:
-                    print(f"cmarl: the router exited with code {code} at round "
-                          f"{recorder.last_row}; restarting it on {endpoint}",
-                          file=sys.stderr, flush=True)
-                router = children.start("router", router_argv, info=True)
             dead = [p for p in watched if p["proc"].poll() is not None]
             if dead:
                 p = dead[0]

@@ -6,6 +6,7 @@ LoopbackTransport on one LoopbackBus; the bus delivers in FIFO order on this thr
 
 from __future__ import annotations
 
+import os
 import time
 
 from agent.role import AgentRole
@@ -28,7 +29,7 @@ class LoopbackRun:
     run ends); tests use it to act on a run between steps (kill, freeze or add an agent)."""
 
     def __init__(self, cfg: Config, out_dir: str, quiet: bool = False, clock=None,
-                 bound: Bound | None = None):
+                 bound: Bound | None = None, checkpoints: str | None = None):
         self.cfg = cfg
         self.out_dir = out_dir
         self.log = (lambda text: None) if quiet else None
@@ -36,20 +37,52 @@ class LoopbackRun:
         self.bound = run_bound(cfg, self.game) if bound is None else bound
         self.bus = LoopbackBus()
         self.keys = Keys("loopback")
-        self.recorder = Recorder.from_config(cfg, self.game, LoopbackTransport(self.bus),
-                                             self.keys, out_dir, log=self.log)
+        self.checkpoints = checkpoints
+        self.recorder = self._recorder()
         self.agents = [AgentRole.from_config(cfg, self.game, LoopbackTransport(self.bus),
                                              self.keys, n, log=self.log)
                        for n in range(cfg.agents)]
-        self.topology = TopologyService.from_config(cfg, LoopbackTransport(self.bus), self.keys,
-                                                    log=self.log)
-        self.env = EnvironmentServer.from_config(cfg, self.game, LoopbackTransport(self.bus),
-                                                 self.keys, log=self.log)
+        # with ``checkpoints`` (a folder), the environment, the topology and the recorder save
+        # where they stand there, and ``restart`` can replace one by one resumed from its file
+        self.topology = self._topology()
+        self.env = self._env()
         if clock is not None:
             self.env.clock = clock
             for a in self.agents:
                 a.clock = clock
         self.wall = 0.0
+
+    def _path(self, name: str) -> str | None:
+        return None if self.checkpoints is None else os.path.join(self.checkpoints, name)
+
+    def _topology(self) -> TopologyService:
+        return TopologyService.from_config(self.cfg, LoopbackTransport(self.bus), self.keys,
+                                           log=self.log, checkpoint=self._path("topology.jsonl"))
+
+    def _env(self) -> EnvironmentServer:
+        return EnvironmentServer.from_config(self.cfg, self.game, LoopbackTransport(self.bus),
+                                             self.keys, log=self.log,
+                                             checkpoint=self._path("environment.jsonl"))
+
+    def _recorder(self) -> Recorder:
+        return Recorder.from_config(self.cfg, self.game, LoopbackTransport(self.bus), self.keys,
+                                    self.out_dir, log=self.log,
+                                    checkpoint=self._path("recorder.jsonl"))
+
+    def restart(self, role: str, away: int = 0) -> None:
+        """The ``env``, ``topology`` or ``recorder`` dies (its transport closes, its messages in
+        flight are lost); the others go on for ``away`` deliveries; then a new one resumes from
+        its checkpoint, as a supervisor restarts one."""
+        old = getattr(self, role)
+        old.close()
+        old.transport.close()
+        if away:
+            self.bus.run(max_deliveries=away)
+        new = {"env": self._env, "topology": self._topology, "recorder": self._recorder}[role]()
+        if role == "env":
+            new.clock, new.events = old.clock, old.events
+        setattr(self, role, new)
+        new.start()
 
     def start(self) -> None:
         self.recorder.start()

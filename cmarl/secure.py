@@ -157,12 +157,13 @@ def acl(keys: Keys, max_agents: int) -> dict:
     stop = subscribe("stop", [keys.stop])
     grants = {
         "env": [*subscribe("env", [keys.env_inbox]),
-                *publish("env", [f"{p}/agent/*/obs", keys.tick, keys.event]),
+                *publish("env", [f"{p}/agent/*/obs", keys.tick, keys.event, keys.restart]),
                 *watch("env", [keys.alive_agents, keys.alive_role("recorder"),
                                keys.alive_role("topology")]),
                 *token("env", keys.alive_role("env"))],
         "topology": [*subscribe("topology", [keys.tick]),
-                     *publish("topology", [f"{p}/agent/*/weights", keys.event]),
+                     *publish("topology", [f"{p}/agent/*/weights", keys.event,
+                                           keys.restart]),
                      *watch("topology", [keys.alive_agents]),
                      *answer("topology", [keys.join, keys.config]),
                      *token("topology", keys.alive_role("topology"))],
@@ -174,13 +175,14 @@ def acl(keys: Keys, max_agents: int) -> dict:
                      *token("recorder", keys.alive_role("recorder"))],
         # an operator's view: the status and config queries, the rounds and membership events
         "observer": [*ask("observer", [keys.status, keys.config]),
-                     *subscribe("observer", [keys.tick, keys.event])],
+                     *subscribe("observer", [keys.tick, keys.event, keys.restart])],
     }
     for n in range(max_agents):
         grants[f"agent-{n}"] = [
             *subscribe(f"agent-{n}", [keys.agent_inbox(n)]),
             *publish(f"agent-{n}", [keys.action(n), f"{p}/agent/*/gossip/{n}", keys.report(n)]),
-            *watch(f"agent-{n}", [keys.alive_agents, keys.alive_role("env")]),
+            *watch(f"agent-{n}", [keys.alive_agents, keys.alive_role("env"),
+                                  keys.alive_role("recorder")]),
             *token(f"agent-{n}", keys.alive_agent(n)),
             *ask(f"agent-{n}", [keys.join, keys.config]),
         ]

@@ -38,18 +38,26 @@ services:
   topology:
     <<: *cmarl
     command: ["topology"]
+    # it resumes from its checkpoint in the container's own /var/lib/cmarl, which a restart
+    # keeps and `compose down` removes; the agents have weights ahead meanwhile
+    restart: on-failure:3
     depends_on:
       router:
         condition: service_healthy
   env:
     <<: *cmarl
     command: ["env"]
+    # resumes the game where it stood (as the topology); the agents wait a round deadline
+    restart: on-failure:3
     depends_on:
       topology:
         condition: service_healthy
   recorder:
     <<: *cmarl
     command: ["recorder"]
+    # continues metrics.csv from its checkpoint in /var/lib/cmarl; the environment holds its
+    # step while the recorder is away, and the agents send their reports again
+    restart: on-failure:3
     depends_on:
       router:
         condition: service_healthy

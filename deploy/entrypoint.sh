@@ -44,10 +44,13 @@ case "$role" in
       --exit-on-stop "$@" ;;
   topology|env)
     config
-    exec cmarl "$role" $common --config /tmp/cmarl-config.toml "$@" ;;
+    # the checkpoint lives in the container: a restart resumes from it, a new container starts
+    exec cmarl "$role" $common --config /tmp/cmarl-config.toml \
+      --checkpoint-dir /var/lib/cmarl "$@" ;;
   recorder)
     config
-    exec cmarl recorder $common --config /tmp/cmarl-config.toml --out "/runs/$RUN" "$@" ;;
+    exec cmarl recorder $common --config /tmp/cmarl-config.toml --out "/runs/$RUN" \
+      --checkpoint-dir /var/lib/cmarl "$@" ;;
   agent)
     mkdir -p "/runs/$RUN/checkpoints"
     exec cmarl agent $common --checkpoint-dir "/runs/$RUN/checkpoints" \

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 from runtime.config import load_config
 from runtime.shell import serve, session_for, setup
 
@@ -13,10 +15,15 @@ def main(args) -> int:
     flag, keys = setup(args)
     cfg = load_config(None, args.config)
     game = game_from_config(cfg)
+    path = os.path.join(args.checkpoint_dir, "environment.jsonl") if args.checkpoint_dir else None
     with session_for(args, lease_ms=cfg.lease_ms) as t:
         t.use_inbox(keys.env_inbox)
-        role = EnvironmentServer.from_config(cfg, game, t, keys)
+        role = EnvironmentServer.from_config(cfg, game, t, keys, checkpoint=path)
+        role.restart_reason = os.environ.get("CMARL_RESTART_REASON", "")[:200]
         why = serve(role, t, flag)
         role.log(f"exits: {why}; dropped {dict(role.dropped) or 'nothing'}")
+    done = why == "finished" and not role.stopped
+    if done and role.state_log is not None:
+        role.state_log.remove()  # a game played to its end is not resumed (a run id is reused)
     # 0 only when the game was played to its end: the launcher takes that exit for finished
-    return 0 if why == "finished" and not role.stopped else 1
+    return 0 if done else 1

@@ -4,6 +4,12 @@ Each step k it sends agent n only agent n's observation (a^{k-1}, s^k, c_n^k, g_
 the actions a^k of the agents in the market, and moves the game on. The market is who acts: an
 agent enters it when its liveliness token appears (at the start, or when it joins) and leaves it
 when its token goes or when it misses the round deadline. N in the price is the market's size.
+
+With a checkpoint path, the server saves where the game stands (step, state, generator, market,
+the observations of the step) before it sends anything of a new step, and a server started on
+that file resumes there: it sends the step's observations again, and an agent that had already
+acted on them sends its action again (agent/role.py). With no change of membership the game
+goes on exactly as if nothing had happened.
 """
 
 from __future__ import annotations
@@ -13,8 +19,9 @@ import time
 import numpy as np
 
 from runtime.config import Config
+from runtime.files import StateFileError, StateLog
 from runtime.keys import Keys
-from runtime.messages import TICK_EVERY, Action, Event, Observation, Tick
+from runtime.messages import TICK_EVERY, Action, Event, Observation, Restart, Tick
 from runtime.role import Role
 from runtime.seeds import ROLE_ENV, role_rng
 from runtime.transport import Transport
@@ -23,15 +30,23 @@ from runtime.transport import Transport
 class EnvironmentServer(Role):
     name = "environment"
 
+    KIND = "cmarl-environment"
+
     @classmethod
     def from_config(cls, cfg: Config, game, transport: Transport, keys: Keys,
-                    log=None) -> "EnvironmentServer":
-        """The run's environment over its initial market 0..agents-1."""
-        return cls(cfg, game, transport, keys, role_rng(cfg.seed, ROLE_ENV), range(cfg.agents),
-                   log=log)
+                    log=None, checkpoint: str | None = None) -> "EnvironmentServer":
+        """The run's environment over its initial market 0..agents-1, or, when ``checkpoint``
+        names a saved one of this run, resumed from it (StateFileError if it is unusable)."""
+        env = cls(cfg, game, transport, keys, role_rng(cfg.seed, ROLE_ENV), range(cfg.agents),
+                  log=log, checkpoint=checkpoint)
+        saved = env.state_log.load(keys.run_id) if env.state_log else None
+        if saved is not None:
+            env._restore(saved, checkpoint)
+        return env
 
     def __init__(self, cfg: Config, game, transport: Transport, keys: Keys,
-                 rng: np.random.Generator, initial_agents, log=None, clock=time.monotonic):
+                 rng: np.random.Generator, initial_agents, log=None, clock=time.monotonic,
+                 checkpoint: str | None = None):
         super().__init__(transport, keys, log)
         self.cfg = cfg
         self.game = game
@@ -48,6 +63,56 @@ class EnvironmentServer(Role):
         self.actions: dict[int, int] = {}
         self.step_started = 0.0
         self.events: list[tuple[int, int, str, str]] = []
+        self.state_log = StateLog(checkpoint, self.KIND) if checkpoint else None
+        self.last = None  # (members, actions, costs, g) of the step that led to s^k
+        self.resumed: int | None = None  # the step a resumed server starts at
+        self.restart_reason = ""  # why we were restarted, as our supervisor tells it
+        self.held = False  # a step complete, held until the recorder is back
+        self.resume_since = 0.0
+
+    # -- checkpoint -------------------------------------------------------------------------------
+
+    def _save(self) -> None:
+        if self.state_log is None:
+            return
+        last = None
+        if self.last is not None:
+            members, actions, costs, g = self.last
+            last = {"members": list(members), "actions": list(actions),
+                    "costs": [float(c) for c in costs], "g": np.asarray(g, float).tolist()}
+        self.state_log.save({
+            "run": self.keys.run_id, "seed": self.cfg.seed, "steps": self.cfg.steps,
+            "k": self.k, "s": self.s, "rng": self.rng.bit_generator.state,
+            "market": self.market, "last": last, "finished": self.finished})
+
+    def _restore(self, doc: dict, path: str) -> None:
+        try:
+            if doc["seed"] != self.cfg.seed or doc["steps"] != self.cfg.steps:
+                raise StateFileError(f"{path} was saved by a run of seed {doc['seed']} and "
+                                     f"{doc['steps']} steps, not this config's")
+            k, s, market = int(doc["k"]), int(doc["s"]), [int(n) for n in doc["market"]]
+            if not (0 <= k <= self.cfg.steps and 0 <= s < self.game.n_states
+                    and market == sorted(set(market))):
+                raise StateFileError(f"{path} holds an impossible step, state or market")
+            last = doc["last"]
+            if last is not None:
+                members = tuple(int(n) for n in last["members"])
+                actions = tuple(int(a) for a in last["actions"])
+                costs = [float(c) for c in last["costs"]]
+                g = np.asarray(last["g"], dtype=float).reshape(len(members), -1)
+                if not len(members) == len(actions) == len(costs):
+                    raise StateFileError(f"{path}: the last step's fields differ in length")
+                self.last = (members, actions, costs, g)
+            rng = np.random.Generator(np.random.PCG64())
+            rng.bit_generator.state = doc["rng"]
+        except StateFileError:
+            raise
+        except (KeyError, TypeError, ValueError) as exc:
+            raise StateFileError(f"{path} is missing or has bad fields: {exc}") from None
+        self.rng, self.k, self.s, self.market = rng, k, s, market
+        self.finished = bool(doc["finished"])
+        self.resumed = k
+        self.log(f"resumes at step {k} from {path}, market {market}")
 
     def start(self) -> None:
         t = self.transport
@@ -57,8 +122,16 @@ class EnvironmentServer(Role):
             t.watch_liveliness(self.keys.alive_agents, self.on_liveliness),
             t.watch_liveliness(self.keys.alive_role("recorder"), self.on_role),
             t.watch_liveliness(self.keys.alive_role("topology"), self.on_role),
-            t.declare_token(self.keys.alive_role("env")),
         ]
+        if self.resumed is not None and not self.finished:
+            # a put nobody is known to hear is lost: know the market's inboxes first (an agent
+            # gone meanwhile is left out at the round deadline)
+            self.resume_since = self.clock()
+            missing = t.await_subscribers([self.keys.obs(n) for n in self.market],
+                                          self.cfg.round_deadline / 2)
+            if missing:
+                self.log(f"no subscriber yet for {', '.join(missing)}; going on")
+        self._handles.append(t.declare_token(self.keys.alive_role("env")))
 
     def on_role(self, key: str, alive: bool) -> None:
         """No round runs before the recorder listens (its metrics would be lost) and the
@@ -67,8 +140,15 @@ class EnvironmentServer(Role):
         (self.roles_live.add if alive else self.roles_live.discard)(role)
         if alive and not self.started and self._ready():
             self._begin()
+        elif alive and role == "topology" and self.started and not self.finished:
+            self._tick()  # a restarted topology service learns where we are at once
+        elif alive and role == "recorder" and self.held:
+            self.held = False
+            self._advance()
 
     def _ready(self) -> bool:
+        if self.resumed is not None:
+            return set(self.market) <= self.live and {"recorder", "topology"} <= self.roles_live
         return self.initial <= self.live and {"recorder", "topology"} <= self.roles_live
 
     # -- membership -------------------------------------------------------------------------------
@@ -101,6 +181,8 @@ class EnvironmentServer(Role):
         for n in agents:
             self.market.remove(n)
             self.actions.pop(n, None)  # a departed agent produces nothing
+        self._save()
+        for n in agents:
             self._event(n, "leave", reason)
         self._tick()
         if self.market and len(self.actions) == len(self.market):
@@ -108,28 +190,55 @@ class EnvironmentServer(Role):
 
     def _admit_joiners(self) -> None:
         """Joiners enter at step k with a first observation of s^k (their pipeline start)."""
-        for n in sorted(self.joining):
-            self.market.append(n)
+        joiners = sorted(self.joining)
+        self.market = sorted(self.market + joiners)
+        self.joining.clear()
+        self._save()
+        for n in joiners:
             self._event(n, "join", "liveliness token")
             self.transport.put(self.keys.obs(n),
                                Observation(self.k, n, None, None, self.s, None, None).encode())
-        self.market.sort()
-        self.joining.clear()
         self.step_started = self.clock()
         self._tick()
 
     # -- the game loop ----------------------------------------------------------------------------
 
     def _begin(self) -> None:
+        if self.resumed is not None:
+            return self._resume()
         self.started = True
         self.market = sorted(self.initial)
         self.s = self.game.initial_state(self.rng)
         self.step_started = self.clock()
+        self._save()
         for n in self.market:
             self.transport.put(self.keys.obs(n),
                                Observation(0, n, None, None, self.s, None, None).encode())
         self._tick()
         self.joining = self.live - self.initial
+
+    def _resume(self) -> None:
+        """Step k once more: every agent of the market gets the observation it got (or was
+        about to get) before the restart; the others' tokens make them joiners as usual."""
+        self.started = True
+        self.step_started = self.clock()
+        self.actions = {}
+        self._save()
+        self.transport.put(self.keys.restart,
+                           Restart("env", self.k, self.restart_reason or "resumed").encode())
+        for n in self.market:
+            self.transport.put(self.keys.obs(n), self._observation(n).encode())
+        self._tick()
+        self.joining = self.live - set(self.market)
+        if self.joining and len(self.market) == 0:
+            self._admit_joiners()
+
+    def _observation(self, n: int) -> Observation:
+        if self.last is not None and n in self.last[0]:
+            members, actions, costs, g = self.last
+            i = members.index(n)
+            return Observation(self.k, n, members, actions, self.s, float(costs[i]), g[i])
+        return Observation(self.k, n, None, None, self.s, None, None)
 
     def on_action(self, key: str, payload: bytes) -> None:
         msg = self.decode(payload, Action)
@@ -150,7 +259,13 @@ class EnvironmentServer(Role):
             self._advance()
 
     def _advance(self) -> None:
-        """All of a^k is in: publish it with the next observations and move the game on."""
+        """All of a^k is in: publish it with the next observations and move the game on; not
+        while the recorder is away (the agents' reports of the step would be lost)."""
+        if "recorder" not in self.roles_live:
+            if not self.held:
+                self.held = True
+                self.log(f"step {self.k}: the recorder is away; waiting for it")
+            return
         members = tuple(self.market)
         actions = tuple(self.actions[n] for n in members)
         self.actions = {}
@@ -161,11 +276,14 @@ class EnvironmentServer(Role):
                                                None).encode())
             self._tick()  # the last: leaves after it are not announced (see the recorder)
             self.finished = True
+            self._save()
             self.log(f"all {self.cfg.steps} rounds done")
             return
         s_next, costs, g = self.game.step(self.s, members, actions, self.rng)
         self.k += 1
         self.s = s_next
+        self.last = (members, actions, costs, g)
+        self._save()
         for i, n in enumerate(members):
             self.transport.put(
                 self.keys.obs(n),
@@ -180,9 +298,27 @@ class EnvironmentServer(Role):
         self.transport.put(self.keys.tick, Tick(self.k, tuple(self.market)).encode())
 
     def poll(self, now: float) -> None:
-        """Round deadline: a live agent that does not act in time leaves the market."""
+        """Round deadline: a live agent that does not act in time leaves the market. A resumed
+        server waits as long for the market's tokens, then goes on with those it has."""
+        if not self.started and self.resumed is not None and not self.finished \
+                and {"recorder", "topology"} <= self.roles_live \
+                and now - self.resume_since > self.cfg.round_deadline:
+            gone = [n for n in self.market if n not in self.live]
+            self.market = [n for n in self.market if n in self.live]
+            for n in gone:
+                self._event(n, "leave", "not back after the environment's restart")
+            self._resume()
+            return
         if not self.started or self.finished or not self.market:
+            return
+        if self.held:
+            self.step_started = now  # the agents have acted: nobody is late
             return
         if now - self.step_started > self.cfg.round_deadline:
             late = [n for n in self.market if n not in self.actions]
             self._leave(late, f"no action within the round deadline {self.cfg.round_deadline} s")
+
+    def close(self) -> None:
+        super().close()
+        if self.state_log is not None:
+            self.state_log.close()

@@ -47,7 +47,7 @@ def share(before: dict | None, after: dict | None, kind: str) -> float | None:
 
 
 def measure_zenoh(n_agents: int = 5, steps: int = 4000, preset: str = "paper",
-                  secure: bool = False, **overrides) -> dict:
+                  secure: bool = False, role_checkpoints: bool = True, **overrides) -> dict:
     """One multi-process run on this machine; CPU and memory from the reaped children.
     ``secure``: as `cmarl run --secure` (clients over mutual TLS, through the ACL router)."""
     from cmarl.launcher import run_zenoh
@@ -58,7 +58,7 @@ def measure_zenoh(n_agents: int = 5, steps: int = 4000, preset: str = "paper",
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     machine_before = cpu_times()
     with tempfile.TemporaryDirectory(prefix="cmarl-bench-") as out:
-        s = run_zenoh(cfg, out, quiet=True, secure=secure)
+        s = run_zenoh(cfg, out, quiet=True, secure=secure, role_checkpoints=role_checkpoints)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     machine_after = cpu_times()
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)

@@ -30,9 +30,12 @@ def main(args) -> int:
         print(f"cmarl recorder: cannot write the run directory {args.out}: {exc.strerror}",
               file=sys.stderr)
         return 2
+    path = os.path.join(args.checkpoint_dir, "recorder.jsonl") if args.checkpoint_dir else None
     with session_for(args, lease_ms=cfg.lease_ms) as t:
         t.use_inbox(keys.metrics_inbox)
-        role = Recorder.from_config(cfg, game, t, keys, args.out)
+        role = Recorder.from_config(cfg, game, t, keys, args.out, checkpoint=path)
+        role.restart_reason = os.environ.get("CMARL_RESTART_REASON", "")[:200]
+        first_row = role.last_row  # a resumed recorder times the rounds it saw
         clock = {}
 
         def complete():
@@ -50,8 +53,14 @@ def main(args) -> int:
             return 1
         wall = time.perf_counter() - clock["start"]
         t.put(keys.stop, Stop("run complete").encode())
-        summary = finish_recorded_run(cfg, args.out, game, bound, role, wall,
-                                      extra={"run_id": args.run})
+        extra = {"run_id": args.run}
+        if role.restarts:
+            extra["restarts"] = role.restarts
+        if role.resumed:
+            extra["steps_per_s"] = (cfg.steps - max(first_row, 0)) / wall if wall > 0 else None
+        summary = finish_recorded_run(cfg, args.out, game, bound, role, wall, extra=extra)
+        if role.state_log is not None:
+            role.state_log.remove()  # the run is complete: a new run may reuse its id
         role.log(f"run complete: J = {summary['J']:.6g}, G - b = {summary['G_minus_b']}, "
                  f"live {summary['live_agents']}, {summary['steps_per_s']:.0f} rounds/s")
     return 0

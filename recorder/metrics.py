@@ -31,10 +31,11 @@ def fmt(x) -> str:
 
 
 class MetricsFile:
-    """``out_dir``/metrics.csv, opened afresh; ``final`` holds the last row's values (and the
-    policies, at an evaluation row) for the run's summary."""
+    """``out_dir``/metrics.csv, opened afresh (or with ``resume`` continued where a recorder
+    that died left it); ``final`` holds the last row's values (and the policies, at an
+    evaluation row written by this process) for the run's summary."""
 
-    def __init__(self, out_dir: str, max_agents: int, n_constraints: int):
+    def __init__(self, out_dir: str, max_agents: int, n_constraints: int, resume: bool = False):
         self.max_agents, self.K = max_agents, n_constraints
         if self.K == 1:
             lam_cols = [f"lambda_{n}" for n in range(max_agents)]
@@ -45,12 +46,48 @@ class MetricsFile:
         self.header = ["round", "live", *lam_cols, "lambda_mean", "lambda_spread",
                        "critic_disagreement", "J", *g]
         os.makedirs(out_dir, exist_ok=True)
-        self._fd = os.open(os.path.join(out_dir, "metrics.csv"),
-                           os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        os.write(self._fd, (",".join(self.header) + "\n").encode())
+        path = os.path.join(out_dir, "metrics.csv")
         self.last_row = -1
         self.rows_written = 0
         self.final: dict | None = None
+        self._fd = None
+        if resume:
+            self._resume(path)
+            return
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.write(self._fd, (",".join(self.header) + "\n").encode())
+
+    def _resume(self, path: str) -> None:
+        """Continue ``path``: its whole rows stay, a torn last line goes. ValueError if it is
+        not this run's file."""
+        try:
+            with open(path, "rb") as fh:
+                data = fh.read()
+        except OSError as exc:
+            raise ValueError(f"cannot resume {path}: {exc.strerror}") from None
+        whole = data[:data.rfind(b"\n") + 1]
+        lines = whole.decode().splitlines()
+        if not lines or lines[0] != ",".join(self.header):
+            raise ValueError(f"cannot resume {path}: it is not this run's metrics file")
+        rows = lines[1:]
+        self._fd = os.open(path, os.O_WRONLY | os.O_APPEND)
+        if len(whole) < len(data):
+            os.ftruncate(self._fd, len(whole))
+        self.rows_written = len(rows)
+        if rows:
+            self._final_from(rows[-1].split(","))
+
+    def _final_from(self, cells: list[str]) -> None:
+        lam = cells[2:2 + self.max_agents * self.K]
+        ids = [n for n in range(self.max_agents) if lam[n * self.K] != ""]
+        multipliers = np.array([[float(lam[n * self.K + k]) for k in range(self.K)]
+                                for n in ids])
+        tail = cells[2 + self.max_agents * self.K + 3:]  # past mean, spread, disagreement
+        J = float(tail[0]) if tail[0] else None
+        G = np.array([float(x) for x in tail[1:]]) if J is not None else None
+        self.last_row = int(cells[0])
+        self.final = {"round": self.last_row, "live": len(ids), "ids": ids,
+                      "multipliers": multipliers, "J": J, "G": G, "policy": None}
 
     def write(self, r: int, ids, multipliers: np.ndarray, critics: np.ndarray | None,
               tables: np.ndarray | None, evaluate):

@@ -6,6 +6,11 @@ joint policy the agents reported. It holds no wall-clock value, so two runs with
 write the same bytes. Each row is written with a single write and flushed: a crash leaves whole
 rows only.
 
+With a checkpoint path (a recorder in its own process), it saves what it knows of the run besides
+metrics.csv (the market, the events, the restarts) at every tick, and a recorder started on that
+file continues metrics.csv where it ends. The agents send their recent reports again when they
+see it come back, and the environment starts no step while it is away: no row is lost.
+
 The recorder is an observer, not a learner: it sees what agents publish for measurement
 (multipliers and critics, which they gossip anyway, and their policy tables at evaluation
 rounds), never their costs or their generators.
@@ -16,8 +21,9 @@ from __future__ import annotations
 import numpy as np
 
 from runtime.config import Config, max_agents
+from runtime.files import StateFileError, StateLog
 from runtime.keys import Keys
-from runtime.messages import TICK_SLACK, Document, Event, Report, Tick
+from runtime.messages import TICK_SLACK, Document, Event, Report, Restart, Tick
 from runtime.role import Role
 from runtime.transport import Transport
 
@@ -31,17 +37,25 @@ STATUS_EVENTS = 100  # the last events a status document carries
 class Recorder(Role):
     name = "recorder"
 
+    KIND = "cmarl-recorder"
+
     @classmethod
     def from_config(cls, cfg: Config, game, transport: Transport, keys: Keys, out_dir: str,
-                    log=None) -> "Recorder":
-        """The run's recorder, writing ``out_dir``/metrics.csv."""
-        return cls(transport, keys, out_dir, max_agents(cfg), game.n_constraints, game.b,
-                   cfg.steps, cfg.log_every, game.exact, range(cfg.agents),
-                   (game.n_states, game.n_actions, game.critic_dim), log=log)
+                    log=None, checkpoint: str | None = None) -> "Recorder":
+        """The run's recorder, writing ``out_dir``/metrics.csv; when ``checkpoint`` names a
+        saved one of this run, continuing it."""
+        rec = cls(transport, keys, out_dir, max_agents(cfg), game.n_constraints, game.b,
+                  cfg.steps, cfg.log_every, game.exact, range(cfg.agents),
+                  (game.n_states, game.n_actions, game.critic_dim), log=log,
+                  checkpoint=checkpoint)
+        saved = rec.state_log.load(keys.run_id) if rec.state_log else None
+        if saved is not None:
+            rec._restore(saved, checkpoint)
+        return rec
 
     def __init__(self, transport: Transport, keys: Keys, out_dir: str, max_agents: int,
                  n_constraints: int, b, steps: int, log_every: int, evaluate, initial_agents,
-                 shapes: tuple[int, int, int], log=None):
+                 shapes: tuple[int, int, int], log=None, checkpoint: str | None = None):
         super().__init__(transport, keys, log)
         self.out_dir = out_dir
         self.max_agents = max_agents
@@ -56,11 +70,42 @@ class Recorder(Role):
         self.n_states, self.n_actions, self.critic_dim = shapes
         self.dead: set[int] = set()
         self.events: list[dict] = []
-        self.restarts: list[dict] = []  # of other roles, told by their supervisor (the launcher)
+        # of other roles: told by the role that resumed, or by the launcher (the router)
+        self.restarts: list[dict] = []
         self.last_eval = None  # (round, J, G)
         self.latest_report = 0
         self.tick_round = 0
         self.metrics: MetricsFile | None = None  # opened by start()
+        self.state_log = StateLog(checkpoint, self.KIND) if checkpoint else None
+        self.resumed = False
+        self.restart_reason = ""  # why we were restarted, as our supervisor tells it
+
+    # -- checkpoint -------------------------------------------------------------------------------
+
+    def _save(self) -> None:
+        if self.state_log is None:
+            return
+        self.state_log.save({
+            "run": self.keys.run_id, "steps": self.steps, "market": sorted(self.market),
+            "joined_at": {str(n): r for n, r in self.joined_at.items()},
+            "tick_round": self.tick_round, "latest_report": self.latest_report,
+            "events": self.events, "restarts": self.restarts, "last_eval": self.last_eval})
+
+    def _restore(self, doc: dict, path: str) -> None:
+        try:
+            if doc["steps"] != self.steps:
+                raise StateFileError(f"{path} was saved by a run of {doc['steps']} steps")
+            self.market = {int(n) for n in doc["market"]}
+            self.joined_at = {int(n): int(r) for n, r in doc["joined_at"].items()}
+            self.tick_round, self.latest_report = int(doc["tick_round"]), int(doc["latest_report"])
+            self.events = [dict(e) for e in doc["events"]]
+            self.restarts = [dict(r) for r in doc["restarts"]]
+            self.last_eval = None if doc["last_eval"] is None else tuple(doc["last_eval"])
+        except StateFileError:
+            raise
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise StateFileError(f"{path} is missing or has bad fields: {exc}") from None
+        self.resumed = True
 
     @property
     def progress(self) -> int:
@@ -82,11 +127,20 @@ class Recorder(Role):
         return None if self.metrics is None else self.metrics.final
 
     def start(self) -> None:
-        self.metrics = MetricsFile(self.out_dir, self.max_agents, self.K)
+        try:
+            self.metrics = MetricsFile(self.out_dir, self.max_agents, self.K, resume=self.resumed)
+        except ValueError as exc:
+            raise StateFileError(str(exc)) from None
+        if self.resumed:
+            self.restarts.append({"role": "recorder", "round": self.last_row,
+                                  "reason": self.restart_reason or "resumed"})
+            self.log(f"resumes after row {self.last_row} of {self.out_dir}/metrics.csv")
+        self._save()
         t = self.transport
         self._handles = [
             t.subscribe(self.keys.reports, self.on_report),
             t.subscribe(self.keys.event, self.on_event),
+            t.subscribe(self.keys.restart, self.on_restart),
             t.subscribe(self.keys.tick, self.on_tick),
             t.subscribe(self.keys.stop, self.on_stop),
             t.watch_liveliness(self.keys.alive_agents, self.on_liveliness),
@@ -98,6 +152,8 @@ class Recorder(Role):
         super().close()
         if self.metrics is not None:
             self.metrics.close()
+        if self.state_log is not None:
+            self.state_log.close()
 
     def on_stop(self, key: str, payload: bytes) -> None:
         super().on_stop(key, payload)
@@ -116,6 +172,21 @@ class Recorder(Role):
             return self.drop(f"event beyond the {MAX_EVENTS} a run keeps")
         self.events.append({"round": msg.round, "agent": msg.agent, "event": msg.what,
                             "reason": msg.reason[:MAX_REASON]})
+        self._save()
+
+    def on_restart(self, key: str, payload: bytes) -> None:
+        msg = self.decode(payload, Restart)
+        if msg is None:
+            return
+        if msg.role not in ("env", "topology"):
+            return self.drop("restart of a role that does not resume", msg.role[:40])
+        if msg.round > self.steps + 1:
+            return self.drop("restart at a step past the run's end", f"step {msg.round}")
+        if len(self.restarts) >= MAX_EVENTS:
+            return self.drop(f"restart beyond the {MAX_EVENTS} a run keeps")
+        self.restarts.append({"role": msg.role, "round": msg.round,
+                              "reason": msg.reason[:MAX_REASON]})
+        self._save()
 
     def on_tick(self, key: str, payload: bytes) -> None:
         msg = self.decode(payload, Tick)
@@ -134,6 +205,7 @@ class Recorder(Role):
         for n in list(self.joined_at):
             if n not in self.market:
                 del self.joined_at[n]  # a later return is a new join
+        self._save()
         self._flush_ready()
 
     def status(self) -> dict:
@@ -186,9 +258,12 @@ class Recorder(Role):
         if msg.policy is not None and (msg.n_states, msg.n_actions) != (self.n_states,
                                                                          self.n_actions):
             return self.drop("report policy of the wrong shape")
-        if msg.round <= self.last_row or msg.round > self.steps or (
+        if msg.round <= self.last_row:
+            return self.drop("report of a row already written", f"round {msg.round}")
+        if msg.round > self.steps or (
                 msg.round % self.log_every and msg.round != self.steps):
-            return self.drop("report of a round that is not pending", f"round {msg.round}, last row {self.last_row}")
+            return self.drop("report of a round that is not pending",
+                             f"round {msg.round}, last row {self.last_row}")
         box = self.pending.setdefault(msg.round, {})
         if msg.agent in box:
             return self.drop("duplicate report")

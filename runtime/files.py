@@ -1,5 +1,9 @@
 """Run-directory files, written so that a crash leaves a consistent file: write a temporary file
-in the same folder, fsync it, rename it over the target (atomic on POSIX), fsync the folder."""
+in the same folder, fsync it, rename it over the target (atomic on POSIX), fsync the folder.
+
+``durable=False`` skips both fsyncs: the rename alone is atomic against a process kill; a power
+loss may leave the previous file, never half of one. ``StateLog`` is the checkpoint of a role
+that saves every step: appends, not renames."""
 
 from __future__ import annotations
 
@@ -21,9 +25,9 @@ def _file_mode() -> int:
 _FILE_MODE = _file_mode()
 
 
-def atomic_write(path: str, data: bytes, mode: int | None = None) -> None:
+def atomic_write(path: str, data: bytes, mode: int | None = None, durable: bool = True) -> None:
     """``mode``: the new file's permission bits (default: what open() would give); a secret
-    passes 0o600, set before a byte is written."""
+    passes 0o600, set before a byte is written. ``durable=False``: no fsync (see above)."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
@@ -31,13 +35,16 @@ def atomic_write(path: str, data: bytes, mode: int | None = None) -> None:
         os.fchmod(fd, _FILE_MODE if mode is None else mode)
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
+            if durable:
+                fh.flush()
+                os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    if not durable:
+        return
     dfd = os.open(folder, os.O_RDONLY)
     try:
         os.fsync(dfd)
@@ -61,3 +68,73 @@ def _jsonable(x):
     if isinstance(x, np.generic):
         return x.item()
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+
+class StateFileError(ValueError):
+    """A role's checkpoint that cannot be used (the message says which file and why)."""
+
+
+class StateLog:
+    """A role's checkpoint taken as often as every step: one JSON line per save, appended to
+    ``path``; the last complete line is the state (a kill mid-write, or a power loss, can leave a
+    torn last line: it is skipped, and the line before it holds the previous state).
+    Every ``compact_every`` saves the file is rewritten as its last line and renamed over itself
+    (a rename over a file costs ~0.3 ms on ext4, which flushes the data first: measured, too much
+    for every step; an append costs a few microseconds)."""
+
+    def __init__(self, path: str, kind: str, compact_every: int = 1000):
+        self.path, self.kind, self.compact_every = path, kind, compact_every
+        self.fd: int | None = None
+        self.lines = 0
+
+    def save(self, state: dict) -> None:
+        line = (json.dumps({"kind": self.kind, "version": 1, **state}, separators=(",", ":"),
+                           default=_jsonable) + "\n").encode()
+        if self.fd is None or self.lines >= self.compact_every:
+            self.close()
+            atomic_write(self.path, line, durable=False)
+            self.fd = os.open(self.path, os.O_WRONLY | os.O_APPEND)
+            self.lines = 1
+            return
+        os.write(self.fd, line)
+        self.lines += 1
+
+    def close(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+    def load(self, run: str) -> dict | None:
+        """The last state saved at ``path`` (None if there is none), checked to be this log's
+        kind, of ``run``."""
+        try:
+            with open(self.path, "rb") as fh:
+                lines = fh.read().splitlines()
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            raise StateFileError(f"{self.path} is not a readable checkpoint: {exc}") from None
+        doc = None
+        for line in reversed(lines):
+            try:
+                doc = json.loads(line)
+                break
+            except ValueError:
+                continue  # a torn last line
+        if doc is None:
+            raise StateFileError(f"{self.path} is not a readable checkpoint: no complete record")
+        if not isinstance(doc, dict) or doc.get("kind") != self.kind:
+            raise StateFileError(f"{self.path} is not a {self.kind} checkpoint")
+        if doc.get("version") != 1:
+            raise StateFileError(f"{self.path} has version {doc.get('version')!r}; this cmarl "
+                                 f"reads 1")
+        if doc.get("run") != run:
+            raise StateFileError(f"{self.path} belongs to run {doc.get('run')!r}, not {run!r}: "
+                                 f"remove it or choose another run id")
+        return doc
+
+    def remove(self) -> None:
+        self.close()
+        if os.path.exists(self.path):
+            os.unlink(self.path)

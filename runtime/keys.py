@@ -13,6 +13,7 @@ cmarl/<run>/env/action/<n>              agent n -> environment       Action
 cmarl/<run>/tick                        environment -> all roles     Tick (every few rounds)
 cmarl/<run>/metrics/report/<n>          agent n -> recorder          Report
 cmarl/<run>/metrics/event               topology, env -> recorder    Event (join / leave)
+cmarl/<run>/metrics/restart             a resumed role -> recorder   Restart
 cmarl/<run>/stop                        launcher -> all roles        Stop
 cmarl/<run>/join                        agent -> topology (query)    JoinRequest / JoinReply
 cmarl/<run>/config                      anyone -> topology (query)   Document (the run's TOML)
@@ -86,6 +87,10 @@ class Keys:
     @property
     def event(self) -> str:
         return f"{self.prefix}/metrics/event"
+
+    @property
+    def restart(self) -> str:
+        return f"{self.prefix}/metrics/restart"
 
     @property
     def stop(self) -> str:

@@ -322,6 +322,16 @@ class Event(Message):
     reason: str
 
 
+@message("restart", role=_TEXT, round=_int, reason=_TEXT)
+class Restart(Message):
+    """A role resumed from its checkpoint -> recorder: which role, at which step, and why it
+    had to (its supervisor's word, when it has one)."""
+
+    role: str
+    round: int
+    reason: str
+
+
 @message("stop", reason=_TEXT)
 class Stop(Message):
     """Ends every role's loop."""

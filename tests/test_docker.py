@@ -6,8 +6,10 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import shutil
 import subprocess
+import time
 import uuid
 
 import pytest
@@ -239,7 +241,11 @@ def test_a_secure_compose_run_completes_and_refuses_strangers(images, tmp_path):
         c.down()
 
 
-def test_a_killed_router_container_process_is_restarted_and_the_run_unchanged(images, tmp_path):
+def test_killed_router_env_topology_and_recorder_restart_and_the_run_is_unchanged(
+        images, tmp_path):
+    """The router, the environment, the topology, then the recorder: each process killed in
+    its own container, each restarted by compose's restart policy; the others resume from their
+    checkpoints, and metrics.csv is byte for byte the loopback run's, no row lost."""
     from cmarl.loopback_run import run_loopback
     from runtime.config import load_config
 
@@ -248,21 +254,34 @@ def test_a_killed_router_container_process_is_restarted_and_the_run_unchanged(im
     try:
         c("up", "-d", "--scale", "agent=3", timeout=600)
         keys = Keys(c.run_id)
-        w = _client(f"tcp/127.0.0.1:{c.port}")
-        _until_round(w, keys, 800)
-        w.close()
-        (router,) = c.ids("router")
-        top = subprocess.run(["docker", "top", router, "-eo", "pid,args"], capture_output=True,
-                             text=True, check=True).stdout.splitlines()[1:]
-        (pid,) = [int(line.split()[0]) for line in top if " router " in f"{line} "
-                  and "cmarl" in line and "entrypoint" not in line]
-        os.kill(pid, 9)  # the router process of our own container, by its pid
+        kills = (("router", 800), ("env", 1600), ("topology", 2400), ("recorder", 3200))
+        for service, at in kills:
+            w = _client(f"tcp/127.0.0.1:{c.port}")
+            _until_round(w, keys, at)
+            w.close()
+            (container,) = c.ids(service)
+            top = subprocess.run(["docker", "top", container, "-eo", "pid,args"],
+                                 capture_output=True, text=True, check=True).stdout.splitlines()
+            (pid,) = [int(line.split()[0]) for line in top[1:] if f" {service} " in f"{line} "
+                      and "cmarl" in line and "entrypoint" not in line]
+            # compose's restart policy starts it again: its start events from before the kill
+            events = subprocess.Popen(["docker", "events", "--since", f"{time.time():.3f}",
+                                       "--filter", f"container={container}",
+                                       "--filter", "event=start", "--format", "{{.Status}}"],
+                                      stdout=subprocess.PIPE, text=True)
+            try:
+                os.kill(pid, 9)  # the role's process in our own container, by its pid
+                ready, _, _ = select.select([events.stdout], [], [], 120)
+                assert ready and events.stdout.readline().strip() == "start", \
+                    f"{service} was not restarted"
+            finally:
+                events.kill()
+                events.wait()
+                events.stdout.close()
         s = c.recorder_done()
-        restarts = subprocess.run(["docker", "inspect", "-f", "{{.RestartCount}}", router],
-                                  capture_output=True, text=True, check=True).stdout.strip()
-        assert restarts == "1"
         run_dir = os.path.join(c.runs, c.run_id)
         assert s["metrics_rows"] == steps // 10 + 1 and s["events"] == []
+        assert [r["role"] for r in s["restarts"]] == ["env", "topology", "recorder"]
         cfg = load_config(None, os.path.join(run_dir, "config.toml"), {"transport": "loopback"})
         run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
         with open(os.path.join(run_dir, "metrics.csv"), "rb") as a, \

@@ -140,3 +140,62 @@ def test_topologies_shape_the_consensus(topology_runs):
     # the three generators give three different trajectories
     finals = {topo: tuple(lambdas(v[3][-1])) for topo, v in topology_runs.items()}
     assert len(set(finals.values())) == 3
+
+
+def test_a_restarted_environment_topology_or_recorder_resumes_where_it_stood(tmp_path):
+    """Each is replaced mid-run by one resumed from its checkpoint, messages in flight lost
+    (the environment twice in a row, the recorder once away for 500 deliveries):
+    metrics.csv is the undisturbed run's."""
+    from cmarl.loopback_run import LoopbackRun
+
+    cfg = load_config("paper", None, {"steps": 1500, "seed": 9})
+    plain = run_loopback(cfg, str(tmp_path / "plain"), quiet=True, figures=False)
+    run = LoopbackRun(cfg, str(tmp_path / "restarted"), quiet=True,
+                      checkpoints=str(tmp_path / "checkpoints"))
+    run.start()
+    for at, role, away in ((300, "env", 0), (301, "env", 0), (500, "recorder", 500),
+                           (700, "topology", 0), (900, "recorder", 0), (1100, "topology", 0),
+                           (1101, "env", 0)):
+        run.advance(at)
+        run.restart(role, away)
+    run.advance()
+    summary = run.finish(figures=False)
+    assert (tmp_path / "restarted" / "metrics.csv").read_bytes() == \
+        (tmp_path / "plain" / "metrics.csv").read_bytes()
+    assert summary["events"] == plain["events"] == []
+    assert [(r["role"], r["round"]) for r in run.recorder.restarts] == \
+        [("env", 300), ("env", 301), ("recorder", 490), ("topology", 696), ("recorder", 890),
+         ("topology", 1096), ("env", 1101)]
+    # while the recorder was away the environment held its step; the agents sent their
+    # reports again to the one that came back, which kept those of rows it had not written
+    assert run.recorder.dropped["report of a row already written"] > 0
+    # the agents answered the steps sent again, and their first answers were lost or late
+    assert run.env.dropped["action of another step"] > 0
+    assert {"duplicate action", "invalid message"}.isdisjoint(run.env.dropped)
+
+
+def test_a_checkpoint_of_another_run_is_refused_with_a_reason(tmp_path):
+    from environment.server import EnvironmentServer
+    from environment import game_from_config
+    from runtime.files import StateFileError, StateLog
+    from runtime.keys import Keys
+    from runtime.loopback import LoopbackBus, LoopbackTransport
+    from topology.service import TopologyService
+
+    cfg = load_config("paper", None, {"steps": 100})
+    game, t = game_from_config(cfg), LoopbackTransport(LoopbackBus())
+    path = str(tmp_path / "environment.jsonl")
+    StateLog(path, EnvironmentServer.KIND).save({"run": "other"})
+    with pytest.raises(StateFileError, match="belongs to run 'other'"):
+        EnvironmentServer.from_config(cfg, game, t, Keys("mine"), checkpoint=path)
+    with open(path, "a") as fh:  # a later record, and a torn one after it: the later one counts
+        fh.write('{"kind": "cmarl-environment", "version": 1, "run": "mine", "seed": %d, '
+                 '"steps": 100, "k": 7, "s": 99, "rng": {}, "market": [0], "last": null, '
+                 '"finished": false}\n{"kind": "cmarl-env' % cfg.seed)
+    with pytest.raises(StateFileError, match="impossible step"):
+        EnvironmentServer.from_config(cfg, game, t, Keys("mine"), checkpoint=path)
+    (tmp_path / "topology.jsonl").write_text("{not json")
+    with pytest.raises(StateFileError, match="not a readable checkpoint"):
+        TopologyService.from_config(cfg, t, Keys("mine"), checkpoint=str(tmp_path / "topology.jsonl"))
+    with pytest.raises(StateFileError, match="is not a cmarl-topology checkpoint"):
+        TopologyService.from_config(cfg, t, Keys("mine"), checkpoint=path)

@@ -12,7 +12,7 @@ import pytest
 
 from runtime import messages as M
 from runtime.messages import (ALL_MESSAGES, MAX_INT, VERSION, Action, Event, Gossip, JoinReply,
-    JoinRequest, Message, MessageError, Observation, Report, Stop, Tick, Weights, decode)
+    JoinRequest, Message, MessageError, Observation, Report, Restart, Stop, Tick, Weights, decode)
 
 TRICKY = np.array([-0.0, 1e-300, 1 / 3, -2.5e300, 5e-324, 0.1, -1.0, 2.0 ** 52 + 1])
 
@@ -45,6 +45,7 @@ SAMPLES: dict[str, list[Message]] = {
     ],
     "event": [Event(3, 1, "join", "free id ünïcode ✓"), Event(0, 0, "leave", "")],
     "stop": [Stop("done"), Stop(""), Stop("x" * 4096)],
+    "restart": [Restart("env", 1500, "exited with code -9"), Restart("topology", 0, "")],
     "join_request": [JoinRequest(None), JoinRequest(3), JoinRequest(0)],
     "join_reply": [JoinReply(2, True, "ok", 17), JoinReply(0, False, "full", 0)],
 }

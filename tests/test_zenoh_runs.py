@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -552,8 +553,12 @@ def test_a_killed_router_is_restarted_and_the_run_does_not_notice(tmp_path):
     assert restart["role"] == "router" and 700 <= restart["round"] < 1500  # rows lag ticks
     assert restart["reason"] == "exited with code -9"
     assert [(e["event"], e["agent"]) for e in s["events"]] == [("join", 5)]
-    join_round = s["events"][0]["round"]
-    # until the join, every row is the loopback run's: the router's loss changed nothing
+    # the joiner changes the rows from its admission by the environment, or from the first
+    # round of weights that list it (sent ahead, at its grant), whichever comes first: until
+    # then, every row is the loopback run's: the router's loss changed nothing
+    log = (tmp_path / "run" / "logs" / "topology.log").read_text()
+    join_round = min(s["events"][0]["round"], int(
+        re.search(r"agent 5 joins: in the weights from round (\d+)", log)[1]))
     cfg = load_config(None, os.path.join(out, "config.toml"), {"transport": "loopback"})
     run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
     ours = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
@@ -562,3 +567,36 @@ def test_a_killed_router_is_restarted_and_the_run_does_not_notice(tmp_path):
               if int(line.split(",", 1)[0]) < join_round]
     assert len(before) > 100 and [ours[i] for i in before] == [theirs[i] for i in before]
     assert len(ours) == len(theirs) == steps // 10 + 2
+
+
+def test_a_killed_environment_and_topology_resume_and_the_run_is_unchanged(tmp_path):
+    """Each resumes from its checkpoint: the environment sends its step again, the agents
+    answer with the actions they had drawn, the topology draws the same matrices; with no
+    change of membership metrics.csv is byte for byte the loopback run's."""
+    steps, seed = 3000, 4
+    out = str(tmp_path / "run")
+    run = Launched(out, "--steps", str(steps), "--seed", str(seed))
+    w = Watcher(run)
+    try:
+        for role, at in (("env", 700), ("topology", 1600)):
+            w.until_round(at)
+            pid = next(p["pid"] for p in run.processes() if p["role"] == role)
+            os.kill(pid, signal.SIGKILL)
+            deadline = time.monotonic() + 60
+            while len([p for p in run.processes() if p["role"] == role]) < 2:
+                assert time.monotonic() < deadline, f"the {role} was not restarted"
+                w.t.pump(0.05)
+    finally:
+        w.close()
+    assert run.wait() == 0, run.stderr_text
+    s = run.summary()
+    assert [(r["role"], r["reason"]) for r in s["restarts"]] == \
+        [("env", "exited with code -9"), ("topology", "exited with code -9")]
+    assert s["events"] == []  # nobody left: the agents waited for the environment
+    logs = tmp_path / "run" / "logs"
+    assert "resumes at step" in (logs / "env.log").read_text()
+    assert "resumes from" in (logs / "topology.log").read_text()
+    cfg = load_config(None, os.path.join(out, "config.toml"), {"transport": "loopback"})
+    run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
+    assert (tmp_path / "run" / "metrics.csv").read_bytes() == \
+        (tmp_path / "loop" / "metrics.csv").read_bytes()

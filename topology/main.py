@@ -3,6 +3,8 @@ config query (agents that join by hand fetch the config from it)."""
 
 from __future__ import annotations
 
+import os
+
 from runtime.config import load_config
 from runtime.messages import Document
 from runtime.shell import serve, session_for, setup
@@ -13,11 +15,15 @@ from .service import TopologyService
 def main(args) -> int:
     flag, keys = setup(args)
     cfg = load_config(None, args.config)
+    path = os.path.join(args.checkpoint_dir, "topology.jsonl") if args.checkpoint_dir else None
     with session_for(args, lease_ms=cfg.lease_ms) as t:
-        role = TopologyService.from_config(cfg, t, keys)
+        role = TopologyService.from_config(cfg, t, keys, checkpoint=path)
+        role.restart_reason = os.environ.get("CMARL_RESTART_REASON", "")[:200]
         text = cfg.as_toml()
         t.serve(keys.config, lambda _req: Document("config", text).encode())
         why = serve(role, t, flag)
         role.log(f"exits: {why}; {role.matrices_checked} matrices checked doubly stochastic; "
                  f"dropped {dict(role.dropped) or 'nothing'}")
+    if role.stopped and role.state_log is not None:
+        role.state_log.remove()  # the run is over: a new run may reuse its id
     return 0

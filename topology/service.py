@@ -7,6 +7,10 @@ the rounds not sent yet, and the agents fold the weight of a neighbour that is n
 
 Joining is a query on ``cmarl/<run>/join``: the service grants the asked id (a restart) or the
 smallest free one, and answers with the first round whose rows list the joiner.
+
+With a checkpoint path, the service saves its membership, its generator and the rows it has out
+before it sends a batch or changes the members, and a service started on that file resumes
+there: it sends each live agent its rows again and goes on drawing the same matrices.
 """
 
 from __future__ import annotations
@@ -16,8 +20,10 @@ import time
 import numpy as np
 
 from runtime.config import Config, max_agents
+from runtime.files import StateFileError, StateLog
 from runtime.keys import Keys
-from runtime.messages import JoinReply, JoinRequest, MessageError, Tick, Weights, decode
+from runtime.messages import (JoinReply, JoinRequest, MessageError, Restart, Tick, Weights,
+                              decode)
 from runtime.role import Role
 from runtime.seeds import ROLE_TOPOLOGY, role_rng
 from runtime.transport import Transport
@@ -28,17 +34,24 @@ from .weights import WeightGenerator, check_doubly_stochastic_batch, generator_f
 class TopologyService(Role):
     name = "topology"
 
+    KIND = "cmarl-topology"
+
     @classmethod
     def from_config(cls, cfg: Config, transport: Transport, keys: Keys,
-                    log=None) -> "TopologyService":
-        """The run's topology service: its configured generator over the initial agents."""
-        return cls(cfg, generator_from_config(cfg), transport, keys,
-                   role_rng(cfg.seed, ROLE_TOPOLOGY), range(cfg.agents), max_agents(cfg),
-                   log=log)
+                    log=None, checkpoint: str | None = None) -> "TopologyService":
+        """The run's topology service: its configured generator over the initial agents, or,
+        when ``checkpoint`` names a saved one of this run, resumed from it."""
+        service = cls(cfg, generator_from_config(cfg), transport, keys,
+                      role_rng(cfg.seed, ROLE_TOPOLOGY), range(cfg.agents), max_agents(cfg),
+                      log=log, checkpoint=checkpoint)
+        saved = service.state_log.load(keys.run_id) if service.state_log else None
+        if saved is not None:
+            service._restore(saved, checkpoint)
+        return service
 
     def __init__(self, cfg: Config, generator: WeightGenerator, transport: Transport, keys: Keys,
                  rng: np.random.Generator, initial_agents, max_agents: int, log=None,
-                 clock=time.monotonic):
+                 clock=time.monotonic, checkpoint: str | None = None):
         super().__init__(transport, keys, log)
         self.cfg = cfg
         self.generator = generator
@@ -54,6 +67,44 @@ class TopologyService(Role):
         self.batch = max(1, cfg.weights_ahead // 2)
         self.sent: dict[int, dict[int, tuple]] = {}  # agent -> round -> (ids, weights) not stale
         self.matrices_checked = 0
+        self.state_log = StateLog(checkpoint, self.KIND) if checkpoint else None
+        self.resumed_at: float | None = None  # when a resumed service started
+        self.restart_reason = ""  # why we were restarted, as our supervisor tells it
+
+    # -- checkpoint -------------------------------------------------------------------------------
+
+    def _save(self) -> None:
+        if self.state_log is None:
+            return
+        self.state_log.save({
+            "run": self.keys.run_id, "seed": self.cfg.seed, "members": self.members,
+            "sent_until": self.sent_until, "env_round": self.env_round,
+            "rng": self.rng.bit_generator.state,
+            "sent": {str(n): {str(r): [ids, np.asarray(w, float).tolist()]
+                              for r, (ids, w) in rows.items()} for n, rows in self.sent.items()}})
+
+    def _restore(self, doc: dict, path: str) -> None:
+        try:
+            if doc["seed"] != self.cfg.seed:
+                raise StateFileError(f"{path} was saved by a run of seed {doc['seed']}, not "
+                                     f"{self.cfg.seed}")
+            members = [int(n) for n in doc["members"]]
+            sent_until, env_round = int(doc["sent_until"]), int(doc["env_round"])
+            if members != sorted(set(members)) or any(n >= self.max_agents for n in members) \
+                    or not 0 <= env_round <= sent_until:
+                raise StateFileError(f"{path} holds impossible members or rounds")
+            sent = {int(n): {int(r): ([int(j) for j in ids], np.asarray(w, dtype=float))
+                             for r, (ids, w) in rows.items()} for n, rows in doc["sent"].items()}
+            rng = np.random.Generator(np.random.PCG64())
+            rng.bit_generator.state = doc["rng"]
+        except StateFileError:
+            raise
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise StateFileError(f"{path} is missing or has bad fields: {exc}") from None
+        self.members, self.sent_until, self.env_round = members, sent_until, env_round
+        self.sent, self.rng = sent, rng
+        self.resumed_at = self.clock()
+        self.log(f"resumes from {path}: rows out to round {sent_until}, members {members}")
 
     def start(self) -> None:
         t = self.transport
@@ -64,6 +115,11 @@ class TopologyService(Role):
             t.serve(self.keys.join, self.on_join),
             t.declare_token(self.keys.alive_role("topology")),
         ]
+        if self.resumed_at is not None:
+            # the recorder keeps the restarts; a put nobody is known to hear is lost
+            t.await_subscribers([self.keys.restart], self.cfg.round_deadline / 2)
+            t.put(self.keys.restart, Restart("topology", self.env_round,
+                                             self.restart_reason or "resumed").encode())
         self._send_ahead()
 
     def on_tick(self, key: str, payload: bytes) -> None:
@@ -91,6 +147,7 @@ class TopologyService(Role):
             self.live.discard(n)
             if n in self.members:
                 self.members.remove(n)
+                self._save()
                 self.log(f"agent {n} left: out of the weights from round {self.sent_until}")
 
     def on_join(self, payload: bytes) -> bytes:
@@ -121,35 +178,54 @@ class TopologyService(Role):
         else:
             self.members = sorted(self.members + [n])
             first = self.sent_until
+            self._save()
             self.log(f"agent {n} joins: in the weights from round {first}")
         return JoinReply(n, True, "", first).encode()
 
     def poll(self, now: float) -> None:
         """A granted id whose agent never declared its token is freed again, and leaves the
-        weights not sent yet (it would be a neighbour that never gossips)."""
+        weights not sent yet (it would be a neighbour that never gossips). A resumed service
+        drops, after the same wait, the members that left while it was down."""
+        if self.resumed_at is not None and now - self.resumed_at > self.cfg.round_deadline:
+            self.resumed_at = None
+            gone = [n for n in self.members if n not in self.live and n not in self.granted]
+            if gone:
+                self.members = [n for n in self.members if n not in gone]
+                self._save()
+                self.log(f"agents {gone} left while the service was down: out of the weights "
+                         f"from round {self.sent_until}")
         for n, since in list(self.granted.items()):
             if n not in self.live and now - since > self.cfg.round_deadline:
                 del self.granted[n]
                 if n in self.members and n not in self.initial:  # start-up slots stay
                     self.members.remove(n)
+                    self._save()
                     self.log(f"agent {n} was granted its id but never came: out of the weights "
                              f"from round {self.sent_until}")
 
     def _send_ahead(self) -> None:
         """Keep rows out for every round below env_round + weights_ahead."""
         target = self.env_round + self.cfg.weights_ahead
+        batches = []
         while self.sent_until < target and not self.finished:
-            self._send_batch(self.sent_until, self.batch)
+            batches.append(self._draw_batch(self.sent_until, self.batch))
             self.sent_until += self.batch
+        if batches:
+            self._save()  # before any of them goes out: what was sent is always on file
+        for messages in batches:
+            for n, msg in messages:
+                self.transport.put(self.keys.weights(n), msg.encode())
 
-    def _send_batch(self, first: int, count: int) -> None:
+    def _draw_batch(self, first: int, count: int) -> list:
+        """The rows of rounds first..first+count-1, kept in ``sent``; the messages to send."""
         members = self.members
         if not members:
-            return
+            return []
         xis = self.generator.batch(len(members), count, self.rng)
         check_doubly_stochastic_batch(xis, tol=1e-9)
         self.matrices_checked += count
         positive = xis > 0
+        messages = []
         for i, n in enumerate(members):
             ids, ws = [], []
             flat = xis[:, i][positive[:, i]]  # the positive weights of every round, in order
@@ -162,7 +238,8 @@ class TopologyService(Role):
             cache = self.sent.setdefault(n, {})
             for k in range(count):
                 cache[first + k] = (ids[k], ws[k])
-            self.transport.put(self.keys.weights(n), Weights(n, first, ids, ws).encode())
+            messages.append((n, Weights(n, first, ids, ws)))
+        return messages
 
     def _resend(self, n: int) -> None:
         rows = self.sent.get(n)
@@ -177,3 +254,8 @@ class TopologyService(Role):
             self.transport.put(self.keys.weights(n),
                                Weights(n, start, [rows[r][0] for r in part],
                                        [rows[r][1] for r in part]).encode())
+
+    def close(self) -> None:
+        super().close()
+        if self.state_log is not None:
+            self.state_log.close()
