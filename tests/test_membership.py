@@ -267,3 +267,30 @@ def test_the_pid_trackers_restart_on_a_market_change_and_track_the_survivors(tmp
     assert y.max() - y.min() < 0.05  # each tracks the network average, not its own G_n
     assert G.max() - G.min() > 0.3  # whose spread is wide: m_n differs from agent to agent
     assert all(np.isfinite(a.state.multiplier).all() for a in live)
+
+
+def test_an_agent_restarted_within_the_rows_sent_ahead_gossips_where_they_list_it(tmp_path):
+    """Killed at step 600 and back at 605, from its checkpoint: the rows sent before it left
+    still list it, and its neighbours expect its gossip there once it is in the market again;
+    the topology tells it the first of those rounds, so it gossips in them (it used to mix
+    alone there, and its neighbours waited for it a round deadline each round)."""
+    run, now = make(tmp_path, "q", steps=1200)
+    run.advance(until=600)
+    victim = next(a for a in run.agents if a.id == 2)
+    state, done = victim.committed
+    ckpt.save(str(tmp_path), 2, state, victim.rng, done)
+    kill(run, 2)
+    run.advance(until=605)
+    assert run.topology.sent_until > 610  # its old rows reach past the step it comes back at
+    dims = (run.game.actor_dim, run.game.critic_dim, run.game.n_constraints)
+    saved_state, rng, _round = ckpt.load(str(tmp_path), 2, dims)
+    run.agents = [a for a in run.agents if a.id != 2]
+    back = run.add_agent(2, resume=(saved_state, rng))
+    assert back.first_gossip_round <= 606
+    run.advance()
+    assert run.env.k == 1200, "no round may wait on a gossip that never comes"
+    s = run.finish()
+    assert s["live_agents"] == [0, 1, 2, 3, 4]
+    assert [(e["event"], e["agent"]) for e in s["events"]] == [("leave", 2), ("join", 2)]
+    final = lambdas(rows(tmp_path / "q")[-1])
+    assert max(final.values()) - min(final.values()) < 5e-3

@@ -177,10 +177,26 @@ class TopologyService(Role):
             first = 0  # listed in every row sent so far: a member from the start
         else:
             self.members = sorted(self.members + [n])
-            first = self.sent_until
+            first = self._rows_since_left(n)
             self._save()
             self.log(f"agent {n} joins: in the weights from round {first}")
         return JoinReply(n, True, "", first).encode()
+
+    def _rows_since_left(self, n: int) -> int:
+        """The first round of a (re)joiner's rows. An agent back soon after it left is still in
+        the rows sent before it left for the rounds not played yet (rows once sent are final),
+        and its neighbours count on its gossip there once the environment admits it again: it
+        takes those rows too, rather than mixing alone until ``sent_until``. The rounds sent
+        while it was out do not list it: there its row is itself alone. The rows go out when
+        its token appears (``_resend``)."""
+        rows = self.sent.get(n)
+        if not rows:
+            return self.sent_until
+        first = min(rows)
+        for r in range(first, self.sent_until):
+            if r not in rows:
+                rows[r] = ([n], np.ones(1))
+        return first
 
     def poll(self, now: float) -> None:
         """A granted id whose agent never declared its token is freed again, and leaves the
