@@ -278,8 +278,8 @@ class NetRun:
 
 class Soak:
     """Mixed faults on a NetRun about every ``every`` seconds, from a seeded generator: kill and
-    restart an agent, add one, freeze one (SIGSTOP) past its lease and resume and restart it,
-    and random loss on one agent's link for a while. Each fault is recorded with the time, the
+    restart an agent, add one, freeze one (SIGSTOP) or cut it off (iptables DROP) past its
+    lease and then restart it, and random loss on one agent's link for a while. Each fault is recorded with the time, the
     round and the agent; ``effects`` matches them to the run's join and leave events."""
 
     def __init__(self, run: NetRun, seed: int = 0, every: float = 10.0, max_live: int = 8):
@@ -321,12 +321,19 @@ class Soak:
                 self.run.lab.heal(f"agent-{n}")
                 self.lossy.discard(n)
                 self._note(now, "heal loss", n)
+            elif action == "reconnect":  # healed: it was dropped, so it restarts
+                self.run.lab.heal(f"agent-{n}")
+                run.kill_agent(n)
+                run.start_agent(n)
+                self.frozen.discard(n)
+                self._note(now, "heal cut, restart", n)
         if now < self.next_at:
             return
         self.next_at = now + self.every * self.rng.uniform(0.7, 1.3)
         live = self._live()
         busy = {n for _, _, n in self.pending}
-        choices = ["kill", "freeze", "loss"] + (["add"] if len(live) < self.max_live else [])
+        choices = ["kill", "freeze", "cut", "loss"] + (["add"] if len(live) < self.max_live
+                                                       else [])
         fault = self.rng.choice(choices)
         idle = [n for n in live if n not in busy and n not in self.lossy]
         if fault == "add":
@@ -349,6 +356,11 @@ class Soak:
             self.frozen.add(n)
             self._note(now, "SIGSTOP", n, seconds=4.0)
             self.pending.append((now + 4.0, "restart", n))  # past the lease: it was dropped
+        elif fault == "cut":
+            run.lab.cut(f"agent-{n}")
+            self.frozen.add(n)  # not live for the choice of the next faults
+            self._note(now, "cut", n, seconds=5.0)
+            self.pending.append((now + 5.0, "reconnect", n))  # past the lease: it was dropped
         else:
             p = round(self.rng.uniform(0.01, 0.05), 3)
             run.lab.loss(f"agent-{n}", p)
@@ -387,7 +399,8 @@ def main(argv=None) -> int:
     p.add_argument("--cut", action="append", default=[], metavar="AGENT:ROUND:SECONDS")
     p.add_argument("--time-limit", type=float, default=600.0, metavar="S")
     p.add_argument("--soak", action="store_true",
-                   help="mixed faults (kill, add, freeze, loss) about every --every seconds")
+                   help="mixed faults (kill, add, freeze, cut, loss) about every --every "
+                        "seconds")
     p.add_argument("--every", type=float, default=10.0, metavar="S")
     p.add_argument("--fault-seed", type=int, default=0)
     args = p.parse_args(argv)

@@ -11,7 +11,7 @@ import zenoh
 from runtime.keys import Keys
 from runtime.messages import MessageError, Stop, decode
 from runtime.shell import Health, install_signals, parent_to_watch
-from runtime.zenoh_transport import make_config
+from runtime.zenoh_transport import make_config, unlinger_zenoh_sockets
 
 
 def main(args) -> int:
@@ -26,6 +26,7 @@ def main(args) -> int:
     conf = make_config("router", None, listen, args.lease_ms, args.zenoh_config)
     try:
         session = zenoh.open(conf)
+        unlinger_zenoh_sockets()
     except Exception as exc:
         print(f"cmarl router: cannot listen on {', '.join(listen) if listen else args.zenoh_config}: {exc}", file=sys.stderr)
         return 1

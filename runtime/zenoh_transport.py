@@ -14,6 +14,7 @@ import json
 import os
 import queue
 import socket
+import struct
 import threading
 import time
 
@@ -31,6 +32,79 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 SMALL_RUNTIME = ("(app: (worker_threads: 1), acc: (worker_threads: 1), net: (worker_threads: 1), "
                  "tx: (max_blocking_threads: 1, worker_threads: 1), rx: (worker_threads: 1))")
 os.environ.setdefault("ZENOH_RUNTIME", SMALL_RUNTIME)
+
+
+# Zenoh sets SO_LINGER to 10 s on every TCP (and TLS) socket of its links, hard-coded in
+# zenoh-link-tcp (eclipse-zenoh/zenoh#1101, #2350). When a link to a host that no longer answers
+# is closed (its lease expired: a cut, a host gone), close(2) then blocks the Zenoh runtime
+# thread that runs it for 10 s, waiting for an acknowledgement of the FIN that never comes; with
+# one rx worker that thread serves every link of the process, so the whole process receives
+# nothing for 10 s (measured with strace: close() = 0 <10.18>, then <8.15> for the second link
+# to the same peer), as long as the round deadline, and its peers' tokens only go after it. We
+# switch lingering off on our process's TCP sockets: close() returns at once and the kernel
+# still sends what is queued, and the FIN, on its own.
+UNLINGER_EVERY = 0.25  # seconds between scans of the process's sockets for new links
+_unlinger_started = False
+_unlinger_lock = threading.Lock()
+
+
+def clear_tcp_linger(seen: set) -> int:
+    """Turn SO_LINGER off on this process's TCP sockets not in ``seen`` (socket inodes already
+    done; updated). Returns how many sockets had it on. Linux only (/proc); elsewhere nothing."""
+    try:
+        fds = os.listdir("/proc/self/fd")
+    except OSError:
+        return 0
+    cleared = 0
+    live = set()
+    for name in fds:
+        try:
+            target = os.readlink(f"/proc/self/fd/{name}")
+        except OSError:
+            continue  # closed meanwhile
+        if not target.startswith("socket:"):
+            continue
+        live.add(target)
+        if target in seen:
+            continue
+        seen.add(target)
+        try:
+            # a duplicate of Zenoh's descriptor: socket options belong to the socket, not to the
+            # descriptor; linger is off before our duplicate closes, so that close never waits
+            sock = socket.socket(fileno=os.dup(int(name)))
+        except OSError:
+            continue
+        try:
+            if sock.type == socket.SOCK_STREAM and sock.family in (socket.AF_INET,
+                                                                    socket.AF_INET6):
+                on, _ = struct.unpack("ii", sock.getsockopt(socket.SOL_SOCKET,
+                                                            socket.SO_LINGER, 8))
+                if on:
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 0, 0))
+                    cleared += 1
+        except OSError:
+            pass
+        finally:
+            sock.close()
+    seen &= live
+    return cleared
+
+
+def unlinger_zenoh_sockets(every: float = UNLINGER_EVERY) -> None:
+    """Start (once per process) the thread that keeps SO_LINGER off on Zenoh's TCP sockets."""
+    global _unlinger_started
+    with _unlinger_lock:
+        if _unlinger_started:
+            return
+        _unlinger_started = True
+
+    def run():
+        seen: set = set()
+        while True:
+            clear_tcp_linger(seen)
+            time.sleep(every)  # new links appear at any time: look again
+
+    threading.Thread(target=run, daemon=True, name="cmarl-unlinger").start()
 
 
 def make_config(mode: str = "peer", connect: list[str] | None = None,
@@ -77,7 +151,9 @@ def open_session(conf: zenoh.Config, retry_for: float = 30.0, stopped=None,
     refused = 0
     while True:
         try:
-            return zenoh.open(conf)
+            session = zenoh.open(conf)
+            unlinger_zenoh_sockets()
+            return session
         except Exception as exc:  # zenoh.ZError: cannot connect yet
             if endpoint is not None and _accepts_tcp(endpoint):
                 refused += 1

@@ -1,8 +1,8 @@
 """Network faults between simulated hosts (cmarl/netlab.py): every role in its own network
-namespace on a bridge: a run between them writes the bytes of the loopback run, and a lossy
-link slows it but loses nothing. (A cut-off agent is not survived yet: docs/netfaults.md.) The tests wait on the recorder's
-metrics rows (the run's own progress, read from its file: no session of ours can sit in the
-lab's namespaces), bounded in time; every namespace and process is removed on every path.
+namespace on a bridge: a run between them writes the bytes of the loopback run, a lossy link
+slows it but loses nothing, a cut-off agent is dropped and rejoins. The tests wait on the
+recorder's metrics rows (the run's own progress, read from its file: no session of ours can
+sit in the lab's namespaces), bounded in time; every namespace and process is removed on every path.
 They skip, with the reason, only where namespaces cannot be made."""
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ def test_a_run_across_namespaces_writes_the_bytes_of_the_loopback_run(tmp_path):
 
 
 def test_a_short_soak_of_mixed_faults_loses_no_row(tmp_path):
-    """Kill, add, freeze and loss, every 3 s or so, from a seed: the run completes, every row
+    """Kill, add, freeze, cut and loss, every 3 s or so, from a seed: the run completes, every row
     holds every agent it lists, and summary.json lists each fault with what it did."""
     from cmarl.netlab import main
 
@@ -89,8 +89,26 @@ def test_a_short_soak_of_mixed_faults_loses_no_row(tmp_path):
     assert s["soak"]["rows"] == s["soak"]["rows_expected"] == 5000 // 10 + 1
     assert s["soak"]["rows_missing_an_agent"] == []
     assert len(s["faults"]) >= 3 and all("round" in f and "fault" in f for f in s["faults"])
-    killed = [f for f in s["faults"] if f["fault"] in ("kill -9", "SIGSTOP")]
-    # every agent killed or frozen past its lease left, and came back
+    killed = [f for f in s["faults"] if f["fault"] in ("kill -9", "SIGSTOP", "cut")]
+    # every agent killed, frozen or cut off past its lease left, and came back
     assert all(f["left_at"] is not None and f["joined_at"] is not None for f in killed
                if f["round"] < 4500), killed
     assert s["lambda_spread"] < 5e-2
+
+
+def test_a_cut_off_agent_is_dropped_the_others_go_on_and_it_rejoins(tmp_path):
+    """Agent 2 loses every packet from round 600 for 5 s: it is dropped within the lease (its
+    token goes), nobody else is, and after the heal it is back from its checkpoint with its id
+    and agrees with the others again."""
+    from cmarl.netlab import main
+
+    out = str(tmp_path / "cut")
+    assert main(["--steps", "3000", "--out", out, "--cut", "2:600:5",
+                 "--time-limit", "240"]) == 0
+    s = summary(out)
+    assert [(e["event"], e["agent"]) for e in s["events"]] == [("leave", 2), ("join", 2)]
+    leave, join = s["events"]
+    assert leave["round"] >= 600 and leave["reason"] == "liveliness lost"
+    assert join["round"] > leave["round"]
+    assert s["live_agents"] == [0, 1, 2, 3, 4] and s["metrics_rows"] == 3000 // 10 + 1
+    assert s["lambda_spread"] < 5e-3
