@@ -67,7 +67,7 @@ class EnvironmentServer(Role):
         self.last = None  # (members, actions, costs, g) of the step that led to s^k
         self.resumed: int | None = None  # the step a resumed server starts at
         self.restart_reason = ""  # why we were restarted, as our supervisor tells it
-        self.held = False  # a step complete, held until the recorder is back
+        self.held = False  # a step was complete while the recorder was away
         self.resume_since = 0.0
 
     # -- checkpoint -------------------------------------------------------------------------------
@@ -144,7 +144,8 @@ class EnvironmentServer(Role):
             self._tick()  # a restarted topology service learns where we are at once
         elif alive and role == "recorder" and self.held:
             self.held = False
-            self._advance()
+            if not self.finished and self._complete():  # the market may have changed since
+                self._advance()
 
     def _ready(self) -> bool:
         if self.resumed is not None:
@@ -258,6 +259,9 @@ class EnvironmentServer(Role):
         if len(self.actions) == len(self.market):
             self._advance()
 
+    def _complete(self) -> bool:
+        return bool(self.market) and len(self.actions) == len(self.market)
+
     def _advance(self) -> None:
         """All of a^k is in: publish it with the next observations and move the game on; not
         while the recorder is away (the agents' reports of the step would be lost)."""
@@ -311,7 +315,7 @@ class EnvironmentServer(Role):
             return
         if not self.started or self.finished or not self.market:
             return
-        if self.held:
+        if self.held and self._complete():
             self.step_started = now  # the agents have acted: nobody is late
             return
         if now - self.step_started > self.cfg.round_deadline:

@@ -432,3 +432,42 @@ def test_bad_exact_inputs():
         g.exact(good, agent_ids=(0, 1))
     with pytest.raises(ValueError):
         g.exact(good, agent_ids=(2, 1, 0))
+
+
+def test_a_step_held_for_the_recorder_survives_a_change_of_market():
+    """The environment holds a complete step while the recorder is away; if the market
+    changes meanwhile (all leave, one comes back), the recorder's return advances nothing
+    until the new market has acted."""
+    from environment import game_from_config
+    from environment.server import EnvironmentServer
+    from runtime.config import load_config
+    from runtime.keys import Keys
+    from runtime.loopback import LoopbackBus, LoopbackTransport
+    from runtime.messages import Action
+
+    cfg = load_config("paper", None, {"agents": 2, "steps": 10})
+    keys = Keys("u")
+    env = EnvironmentServer.from_config(cfg, game_from_config(cfg),
+                                        LoopbackTransport(LoopbackBus()), keys)
+    recorder, topology = keys.alive_role("recorder"), keys.alive_role("topology")
+
+    def act(n):
+        env.on_action(keys.action(n), Action(env.k, n, 1).encode())
+
+    env.on_role(topology, True)
+    env.on_liveliness(keys.alive_agent(0), True)
+    env.on_liveliness(keys.alive_agent(1), True)
+    env.on_role(recorder, True)
+    act(0), act(1)
+    assert env.k == 1
+    env.on_role(recorder, False)
+    act(0), act(1)
+    assert env.k == 1 and env.held  # complete, but not played while the recorder is away
+    env.on_liveliness(keys.alive_agent(0), False)
+    env.on_liveliness(keys.alive_agent(1), False)
+    env.on_liveliness(keys.alive_agent(1), True)  # back: admitted anew at step 1
+    assert env.market == [1] and env.actions == {}
+    env.on_role(recorder, True)
+    assert env.k == 1 and not env.held
+    act(1)
+    assert env.k == 2
