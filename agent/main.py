@@ -121,7 +121,7 @@ def main(args) -> int:
     t = None
     try:
         remembered = None
-        if args.id_file and os.path.exists(args.id_file):
+        if args.id is None and args.id_file and os.path.exists(args.id_file):
             with open(args.id_file, "rb") as fh:  # a restarted container asks for its id again
                 text = fh.read(64).decode("ascii", errors="replace").strip()
             if not (text.isascii() and text.isdigit() and len(text) <= 9):

@@ -300,7 +300,9 @@ def validate(cfg: Config) -> Config:
     need(cfg.consensus in CONSENSUS,
          f"consensus must be one of {', '.join(CONSENSUS)}, got {cfg.consensus!r}")
     need(1 <= cfg.trim_f <= 64, f"trim_f must lie in [1, 64], got {cfg.trim_f}")
-    need(cfg.faulty_agent >= -1, f"faulty_agent must be an agent id or -1, got {cfg.faulty_agent}")
+    need(-1 <= cfg.faulty_agent < max_agents(cfg),
+         f"faulty_agent must be -1 or an id below max_agents={max_agents(cfg)}, got "
+         f"{cfg.faulty_agent}")
     need(cfg.faulty_gossip in FAULTY_GOSSIP,
          f"faulty_gossip must be one of {', '.join(FAULTY_GOSSIP)}, got {cfg.faulty_gossip!r}")
     need(math.isfinite(cfg.faulty_bias), f"faulty_bias must be finite, got {cfg.faulty_bias}")

@@ -241,3 +241,16 @@ def test_run_writes_figures_and_plot_redraws_them(run_dir):
         data = (run_dir / name).read_bytes()
         assert data[:8] == PNG and len(data) > 1000
         assert any(p.endswith(name) for p in printed)
+
+
+def test_an_id_file_is_read_only_when_no_id_is_given(tmp_path):
+    bad = tmp_path / "id"
+    bad.write_text("not an id\n")
+    p = cmarl("agent", "--id-file", bad, "--connect", "tcp/127.0.0.1:1", "--run", "r",
+              "--connect-timeout", "1", cwd=tmp_path)
+    assert p.returncode == 2 and "must hold an agent id" in p.stderr, p.stderr
+    # an explicit --id wins: the file is not read, and the agent goes on (here to find no router)
+    p = cmarl("agent", "--id", "3", "--id-file", bad, "--connect", "tcp/127.0.0.1:1",
+              "--run", "r", "--connect-timeout", "1", cwd=tmp_path)
+    assert p.returncode == 1 and "must hold an agent id" not in p.stderr, p.stderr
+    assert "Traceback" not in p.stderr

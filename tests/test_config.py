@@ -155,7 +155,8 @@ def test_step_size_parameters_validated(key, value):
     ("eval_every", 0), ("eval_every", -10), ("weights_ahead", 1), ("lease_ms", 0),
     ("checkpoint_every", -1), ("seed", -1), ("round_deadline", 0.0), ("theta_max", 0.0),
     ("lambda_max", 0.0), ("lambda_max", -5.0), ("lambda_max", math.inf), ("edge_prob", 0.0),
-    ("edge_prob", 1.5), ("noise", -0.1), ("agents", 1001),
+    ("edge_prob", 1.5), ("noise", -0.1), ("agents", 1001), ("faulty_agent", -2),
+    ("faulty_agent", 10),  # max_agents of 5 agents: ids 0..9
 ])
 def test_nonpositive_and_out_of_range_sizes_refused(key, value):
     refused(key, **{key: value})
