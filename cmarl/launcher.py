@@ -197,7 +197,10 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
             children.start("agent", ["agent", *common, "--config", config_path, "--id", str(n),
                                      "--checkpoint-dir", ckpt_dir, *identity(f"agent-{n}")],
                            agent=n)
-        conf = make_config("peer", [endpoint], ["tcp/127.0.0.1:0"], cfg.lease_ms)
+        # this process is a role too (the recorder): the same mode as the others
+        mode = "client" if os.environ.get("CMARL_ZENOH_MODE") == "client" else "peer"
+        conf = make_config(mode, [endpoint], ["tcp/127.0.0.1:0"] if mode == "peer" else [],
+                           cfg.lease_ms)
         if secure:  # this process is the recorder, and the one identity that may stop the run
             load_identity(os.path.join(secure_dir, "recorder")).apply(conf)
         transport = ZenohTransport.open(conf, retry_for=30.0, inbox=keys.metrics_inbox,
