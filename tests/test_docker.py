@@ -104,9 +104,12 @@ def _until_round(t, keys: Keys, r: int) -> dict:
     return state
 
 
-def test_compose_run_survives_a_kill_and_an_add(images, tmp_path):
-    steps = 12000
+def test_compose_run_survives_a_kill_an_add_and_a_restart(images, tmp_path):
+    """A killed agent container leaves, a new one joins in its free id, and a restarted one
+    (SIGTERM: it checkpoints) asks for its id again and resumes from its checkpoint."""
+    steps = 8000
     c = Compose(tmp_path, steps=steps, agents=5)
+    c.env["CMARL_SET"] = "checkpoint_every=200"
     watcher = None
     try:
         c("up", "-d", "--scale", "agent=5", timeout=600)
@@ -126,34 +129,47 @@ def test_compose_run_survives_a_kill_and_an_add(images, tmp_path):
             except MessageError:
                 pass
 
+        def events(what):
+            return [e for e in state["events"] if e.what == what]
+
+        def agent_id(container):
+            return int(subprocess.run(["docker", "exec", container, "cat", "/var/lib/cmarl/id"],
+                                      capture_output=True, text=True, check=True).stdout)
+
         watcher.subscribe(keys.tick, on_tick)
         watcher.subscribe(keys.event, on_event)
         pump_until(watcher, lambda: state["round"] >= 1000, 300, "round 1000")
 
         victim = c.ids("agent")[0]
-        victim_id = int(subprocess.run(["docker", "exec", victim, "cat", "/var/lib/cmarl/id"],
-                                       capture_output=True, text=True, check=True).stdout)
+        victim_id = agent_id(victim)
         subprocess.run(["docker", "kill", victim], check=True, capture_output=True)
         try:
-            pump_until(watcher, lambda: any(e.what == "leave" for e in state["events"]), 30,
-                       "the leave event")
+            pump_until(watcher, lambda: len(events("leave")) == 1, 30, "the leave event")
         except AssertionError as exc:
             logs = c("logs", "--no-color", "--tail", "40", "env", "topology", check=False)
             raise AssertionError(f"{exc} (killed {victim_id}, watcher at round "
                                  f"{state['round']})\n{logs.stdout[-6000:]}") from None
         subprocess.run(["docker", "rm", victim], check=True, capture_output=True)
         c("up", "-d", "--no-deps", "--no-recreate", "--scale", "agent=5", "agent")
-        pump_until(watcher, lambda: any(e.what == "join" for e in state["events"]), 120,
-                   "the join event")
+        pump_until(watcher, lambda: len(events("join")) == 1, 120, "the join event")
+
+        pump_until(watcher, lambda: state["round"] >= 3000, 300, "round 3000")
+        target = c.ids("agent")[-1]
+        target_id = agent_id(target)
+        subprocess.run(["docker", "restart", "-t", "10", target], check=True,
+                       capture_output=True, timeout=120)
+        pump_until(watcher, lambda: len(events("join")) == 2, 120, "the rejoin")
         watcher.close()
         watcher = None
+        logs = subprocess.run(["docker", "logs", target], capture_output=True, text=True).stderr
+        assert f"[agent {target_id}] resumes from its checkpoint of round" in logs
 
         s = c.recorder_done()
         assert s["steps"] == steps and s["metrics_rows"] == steps // 10 + 1
         assert len(s["live_agents"]) == 5
-        events = [(e["event"], e["agent"]) for e in s["events"]]
-        assert events == [("leave", victim_id), ("join", victim_id)]
-        assert s["events"][0]["round"] < s["events"][1]["round"]
+        assert [(e["event"], e["agent"]) for e in s["events"]] == \
+            [("leave", victim_id), ("join", victim_id), ("leave", target_id),
+             ("join", target_id)]
         assert s["lambda_spread"] < 5e-3
         logs = c("logs", "--no-color", check=False).stdout
         assert "Traceback" not in logs
@@ -164,40 +180,6 @@ def test_compose_run_survives_a_kill_and_an_add(images, tmp_path):
     left = subprocess.run(["docker", "ps", "-a", "-q", "--filter", f"name={c.project}"],
                           capture_output=True, text=True).stdout.split()
     assert left == [], "compose down left containers behind"
-
-
-def test_restarted_agent_container_resumes_from_its_checkpoint(images, tmp_path):
-    steps = 10000
-    c = Compose(tmp_path, steps=steps, agents=4)
-    c.env["CMARL_SET"] = "checkpoint_every=200"
-    try:
-        c("up", "-d", "--scale", "agent=4", timeout=600)
-        keys = Keys(c.run_id)
-        w = _client(f"tcp/127.0.0.1:{c.port}")
-        state = {"round": 0, "events": []}
-        w.subscribe(keys.tick, lambda k, p: state.__setitem__(
-            "round", max(state["round"], decode(p, Tick).round)))
-        w.subscribe(keys.event, lambda k, p: state["events"].append(decode(p, Event)))
-        pump_until(w, lambda: state["round"] >= 800, 300, "round 800")
-        target = c.ids("agent")[-1]
-        agent_id = subprocess.run(["docker", "exec", target, "cat", "/var/lib/cmarl/id"],
-                                  capture_output=True, text=True, check=True).stdout.strip()
-        subprocess.run(["docker", "restart", "-t", "10", target], check=True,
-                       capture_output=True, timeout=120)
-        pump_until(w, lambda: any(e.what == "join" for e in state["events"]), 120,
-                   "the rejoin")
-        w.close()
-        logs = subprocess.run(["docker", "logs", target], capture_output=True, text=True).stderr
-        assert f"[agent {agent_id}] resumes from its checkpoint of round" in logs
-        (recorder,) = c.ids("recorder")
-        subprocess.run(["docker", "wait", recorder], capture_output=True, timeout=900)
-        with open(os.path.join(c.runs, c.run_id, "summary.json")) as fh:
-            s = json.load(fh)
-        assert s["steps"] == steps and len(s["live_agents"]) == 4
-        assert [(e["event"], e["agent"]) for e in s["events"]] == \
-            [("leave", int(agent_id)), ("join", int(agent_id))]
-    finally:
-        c.down()
 
 
 def test_a_secure_compose_run_completes_and_refuses_strangers(images, tmp_path):
