@@ -295,3 +295,42 @@ def cmd_bench(args) -> int:
         atomic_write(args.json, (json.dumps(result, indent=2, default=float) + "\n").encode())
         print(f"wrote {args.json}")
     return 0
+
+
+def comparison_args(prog: str, doc: str, argv=None):
+    """The options of a comparison script (--agents, --steps, --repeats); None, said on
+    stderr, when they are out of range."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog=f"python3 -m {prog}", description=doc)
+    p.add_argument("--agents", type=int, default=5)
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--repeats", type=int, default=3)
+    args = p.parse_args(argv)
+    if args.agents < 1 or args.steps < 10 or args.repeats < 1:
+        print(f"{prog}: --agents >= 1, --steps >= 10, --repeats >= 1", file=sys.stderr)
+        return None
+    return args
+
+
+def interleaved(modes: tuple, measure, agents: int, steps: int, repeats: int) -> None:
+    """Runs ``measure(mode, agents, steps)`` for every mode in turn, ``repeats`` times
+    (A B A B ...: a drift of the machine's speed falls on every mode alike), printing each
+    result and then the medians, with each mode's rounds/s against the first's."""
+    import statistics
+
+    got = {m: [] for m in modes}
+    for r in range(repeats):
+        for mode in modes:
+            res = measure(mode, agents, steps)
+            got[mode].append(res)
+            print(f"repeat {r + 1} {mode:8s} {res['rounds_per_s']:7.1f} rounds/s  "
+                  f"{res['cpu_ms_per_round_all_processes']:6.2f} ms CPU/round", flush=True)
+    base = statistics.median(x["rounds_per_s"] for x in got[modes[0]])
+    print(f"\n{agents} agents, {steps} rounds, paper preset, median of {repeats}, load "
+          f"average {os.getloadavg()[0]:.2f}")
+    print(f"{'mode':8s} {'rounds/s':>9s} {'vs ' + modes[0]:>11s} {'CPU ms/round':>13s}")
+    for mode in modes:
+        rps = statistics.median(x["rounds_per_s"] for x in got[mode])
+        cpu = statistics.median(x["cpu_ms_per_round_all_processes"] for x in got[mode])
+        print(f"{mode:8s} {rps:9.1f} {rps / base:11.2f} {cpu:13.2f}")

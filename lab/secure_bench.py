@@ -15,12 +15,10 @@ Each figure is the median over the repeats; CPU is that of all the run's process
 
 from __future__ import annotations
 
-import argparse
 import os
-import statistics
 import sys
 
-from .bench import measure_zenoh
+from .bench import comparison_args, interleaved, measure_zenoh
 
 MODES = ("peers", "clients", "secure")
 
@@ -39,29 +37,10 @@ def measure(mode: str, agents: int, steps: int) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python3 -m lab.secure_bench", description=__doc__)
-    p.add_argument("--agents", type=int, default=5)
-    p.add_argument("--steps", type=int, default=3000)
-    p.add_argument("--repeats", type=int, default=3)
-    args = p.parse_args(argv)
-    if args.agents < 1 or args.steps < 10 or args.repeats < 1:
-        print("secure_bench: --agents >= 1, --steps >= 10, --repeats >= 1", file=sys.stderr)
+    args = comparison_args("lab.secure_bench", __doc__, argv)
+    if args is None:
         return 2
-    got = {m: [] for m in MODES}
-    for r in range(args.repeats):
-        for mode in MODES:
-            res = measure(mode, args.agents, args.steps)
-            got[mode].append(res)
-            print(f"repeat {r + 1} {mode:8s} {res['rounds_per_s']:7.1f} rounds/s  "
-                  f"{res['cpu_ms_per_round_all_processes']:6.2f} ms CPU/round", flush=True)
-    base = statistics.median(x["rounds_per_s"] for x in got["peers"])
-    print(f"\n{args.agents} agents, {args.steps} rounds, paper preset, median of "
-          f"{args.repeats}, load average {os.getloadavg()[0]:.2f}")
-    print(f"{'mode':8s} {'rounds/s':>9s} {'vs peers':>9s} {'CPU ms/round':>13s}")
-    for mode in MODES:
-        rps = statistics.median(x["rounds_per_s"] for x in got[mode])
-        cpu = statistics.median(x["cpu_ms_per_round_all_processes"] for x in got[mode])
-        print(f"{mode:8s} {rps:9.1f} {rps / base:9.2f} {cpu:13.2f}")
+    interleaved(MODES, measure, args.agents, args.steps, args.repeats)
     return 0
 
 
