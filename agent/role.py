@@ -49,8 +49,10 @@ from .learner import (
 GOSSIP_WINDOW = 64  # rounds ahead a neighbour's gossip is buffered; further ahead is refused
 # Reports kept to send again to a recorder that comes back. The environment starts no step while
 # the recorder is away, so only those of the steps in flight when it went are missed: a lease's
-# worth at most (a frozen or cut-off recorder), far fewer than this.
-REPORTS_KEPT = 256
+# worth at most (a frozen or cut-off recorder). Kept: two leases at 1000 rounds/s, at least 256,
+# at most 20,000 (some 30 MB).
+def reports_kept(cfg) -> int:
+    return min(20_000, max(256, 2 * cfg.lease_ms // cfg.log_every))
 
 
 @dataclass
@@ -114,7 +116,7 @@ class AgentRole(Role):
         # live state holds an unmixed critic and a multiplier not yet stepped)
         self.committed = (self.state, first_gossip_round)
         self.max_agents = max_agents
-        self.sent_reports: deque = deque(maxlen=REPORTS_KEPT)  # encoded, oldest first
+        self.sent_reports: deque = deque(maxlen=reports_kept(cfg))  # encoded, oldest first
         self.recorder_gone = False
         self._alts_cache = None
         # A missing environment must not leave us waiting forever: with ``env_timeout`` set

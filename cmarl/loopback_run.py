@@ -79,8 +79,8 @@ class LoopbackRun:
         if away:
             self.bus.run(max_deliveries=away)
         new = {"env": self._env, "topology": self._topology, "recorder": self._recorder}[role]()
-        if role == "env":
-            new.clock, new.events = old.clock, old.events
+        if role == "env":  # the loopback summary reads the environment's events (over Zenoh
+            new.clock, new.events = old.clock, old.events  # the recorder keeps them)
         setattr(self, role, new)
         new.start()
 

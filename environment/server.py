@@ -65,6 +65,8 @@ class EnvironmentServer(Role):
         self.events: list[tuple[int, int, str, str]] = []
         self.state_log = StateLog(checkpoint, self.KIND) if checkpoint else None
         self.last = None  # (members, actions, costs, g) of the step that led to s^k
+        self.fresh: set[int] = set()  # admitted at step k with a first observation
+        self.final_pending = False  # resumed after the last step: its observations to resend
         self.resumed: int | None = None  # the step a resumed server starts at
         self.restart_reason = ""  # why we were restarted, as our supervisor tells it
         self.held = False  # a step was complete while the recorder was away
@@ -79,11 +81,13 @@ class EnvironmentServer(Role):
         if self.last is not None:
             members, actions, costs, g = self.last
             last = {"members": list(members), "actions": list(actions),
-                    "costs": [float(c) for c in costs], "g": np.asarray(g, float).tolist()}
+                    "costs": None if costs is None else [float(c) for c in costs],
+                    "g": None if g is None else np.asarray(g, float).tolist()}
         self.state_log.save({
             "run": self.keys.run_id, "seed": self.cfg.seed, "steps": self.cfg.steps,
             "k": self.k, "s": self.s, "rng": self.rng.bit_generator.state,
-            "market": self.market, "last": last, "finished": self.finished})
+            "market": self.market, "last": last, "fresh": sorted(self.fresh),
+            "finished": self.finished})
 
     def _restore(self, doc: dict, path: str) -> None:
         try:
@@ -94,23 +98,37 @@ class EnvironmentServer(Role):
             if not (0 <= k <= self.cfg.steps and 0 <= s < self.game.n_states
                     and market == sorted(set(market))):
                 raise StateFileError(f"{path} holds an impossible step, state or market")
+            finished = doc["finished"]
             last = doc["last"]
+            if finished is True and last is None:
+                raise StateFileError(f"{path}: a finished game without its last step")
             if last is not None:
                 members = tuple(int(n) for n in last["members"])
                 actions = tuple(int(a) for a in last["actions"])
-                costs = [float(c) for c in last["costs"]]
-                g = np.asarray(last["g"], dtype=float).reshape(len(members), -1)
-                if not len(members) == len(actions) == len(costs):
+                if len(members) != len(actions):
                     raise StateFileError(f"{path}: the last step's fields differ in length")
+                costs = g = None
+                if not finished:
+                    costs = [float(c) for c in last["costs"]]
+                    g = np.asarray(last["g"], dtype=float).reshape(len(members), -1)
+                    if len(costs) != len(members) or g.shape[1] != self.game.n_constraints:
+                        raise StateFileError(f"{path}: the last step's costs do not fit its "
+                                             f"members")
                 self.last = (members, actions, costs, g)
+            fresh = {int(n) for n in doc["fresh"]}
+            if not fresh <= set(market):
+                raise StateFileError(f"{path}: admitted agents outside the market")
             rng = np.random.Generator(np.random.PCG64())
             rng.bit_generator.state = doc["rng"]
         except StateFileError:
             raise
-        except (KeyError, TypeError, ValueError) as exc:
-            raise StateFileError(f"{path} is missing or has bad fields: {exc}") from None
-        self.rng, self.k, self.s, self.market = rng, k, s, market
-        self.finished = bool(doc["finished"])
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError,
+                OverflowError) as exc:
+            raise StateFileError(f"{path} is missing or has bad fields: {exc!r}") from None
+        if not isinstance(finished, bool):
+            raise StateFileError(f"{path} is missing or has bad fields: finished")
+        self.rng, self.k, self.s, self.market, self.fresh = rng, k, s, market, fresh
+        self.final_pending = finished
         self.resumed = k
         self.log(f"resumes at step {k} from {path}, market {market}")
 
@@ -123,15 +141,17 @@ class EnvironmentServer(Role):
             t.watch_liveliness(self.keys.alive_role("recorder"), self.on_role),
             t.watch_liveliness(self.keys.alive_role("topology"), self.on_role),
         ]
-        if self.resumed is not None and not self.finished:
+        # our token first: the agents give up on an environment gone for a round deadline
+        self._handles.append(t.declare_token(self.keys.alive_role("env")))
+        if self.resumed is not None:
             # a put nobody is known to hear is lost: know the market's inboxes first (an agent
             # gone meanwhile is left out at the round deadline)
             self.resume_since = self.clock()
-            missing = t.await_subscribers([self.keys.obs(n) for n in self.market],
+            members = self.last[0] if self.final_pending else self.market
+            missing = t.await_subscribers([self.keys.obs(n) for n in members],
                                           self.cfg.round_deadline / 2)
             if missing:
                 self.log(f"no subscriber yet for {', '.join(missing)}; going on")
-        self._handles.append(t.declare_token(self.keys.alive_role("env")))
 
     def on_role(self, key: str, alive: bool) -> None:
         """No round runs before the recorder listens (its metrics would be lost) and the
@@ -182,6 +202,7 @@ class EnvironmentServer(Role):
         for n in agents:
             self.market.remove(n)
             self.actions.pop(n, None)  # a departed agent produces nothing
+            self.fresh.discard(n)
         self._save()
         for n in agents:
             self._event(n, "leave", reason)
@@ -193,6 +214,7 @@ class EnvironmentServer(Role):
         """Joiners enter at step k with a first observation of s^k (their pipeline start)."""
         joiners = sorted(self.joining)
         self.market = sorted(self.market + joiners)
+        self.fresh |= set(joiners)
         self.joining.clear()
         self._save()
         for n in joiners:
@@ -227,6 +249,14 @@ class EnvironmentServer(Role):
         self._save()
         self.transport.put(self.keys.restart,
                            Restart("env", self.k, self.restart_reason or "resumed").encode())
+        if self.final_pending:  # the last step was played: its observations, once more
+            members, actions = self.last[0], self.last[1]
+            for n in members:
+                self.transport.put(self.keys.obs(n), Observation(
+                    self.k + 1, n, members, actions, None, None, None).encode())
+            self._tick()
+            self.finished = True
+            return
         for n in self.market:
             self.transport.put(self.keys.obs(n), self._observation(n).encode())
         self._tick()
@@ -235,7 +265,7 @@ class EnvironmentServer(Role):
             self._admit_joiners()
 
     def _observation(self, n: int) -> Observation:
-        if self.last is not None and n in self.last[0]:
+        if self.last is not None and n in self.last[0] and n not in self.fresh:
             members, actions, costs, g = self.last
             i = members.index(n)
             return Observation(self.k, n, members, actions, self.s, float(costs[i]), g[i])
@@ -274,19 +304,20 @@ class EnvironmentServer(Role):
         actions = tuple(self.actions[n] for n in members)
         self.actions = {}
         if self.k == self.cfg.steps:
+            self.last, self.finished = (members, actions, None, None), True
+            self._save()  # before they go: a restart sends them again
             for n in members:
                 self.transport.put(self.keys.obs(n),
                                    Observation(self.k + 1, n, members, actions, None, None,
                                                None).encode())
             self._tick()  # the last: leaves after it are not announced (see the recorder)
-            self.finished = True
-            self._save()
             self.log(f"all {self.cfg.steps} rounds done")
             return
         s_next, costs, g = self.game.step(self.s, members, actions, self.rng)
         self.k += 1
         self.s = s_next
         self.last = (members, actions, costs, g)
+        self.fresh = set()
         self._save()
         for i, n in enumerate(members):
             self.transport.put(
@@ -309,6 +340,8 @@ class EnvironmentServer(Role):
                 and now - self.resume_since > self.cfg.round_deadline:
             gone = [n for n in self.market if n not in self.live]
             self.market = [n for n in self.market if n in self.live]
+            self.fresh -= set(gone)
+            self._save()  # before the events go: a restart now would not announce them twice
             for n in gone:
                 self._event(n, "leave", "not back after the environment's restart")
             self._resume()

@@ -35,7 +35,6 @@ def main(args) -> int:
         t.use_inbox(keys.metrics_inbox)
         role = Recorder.from_config(cfg, game, t, keys, args.out, checkpoint=path)
         role.restart_reason = os.environ.get("CMARL_RESTART_REASON", "")[:200]
-        first_row = role.last_row  # a resumed recorder times the rounds it saw
         clock = {}
 
         def complete():
@@ -57,7 +56,8 @@ def main(args) -> int:
         if role.restarts:
             extra["restarts"] = role.restarts
         if role.resumed:
-            extra["steps_per_s"] = (cfg.steps - max(first_row, 0)) / wall if wall > 0 else None
+            extra["steps_per_s"] = (cfg.steps - max(role.first_row, 0)) / wall \
+                if wall > 0 else None
         summary = finish_recorded_run(cfg, args.out, game, bound, role, wall, extra=extra)
         if role.state_log is not None:
             role.state_log.remove()  # the run is complete: a new run may reuse its id

@@ -66,16 +66,20 @@ class MetricsFile:
         except OSError as exc:
             raise ValueError(f"cannot resume {path}: {exc.strerror}") from None
         whole = data[:data.rfind(b"\n") + 1]
-        lines = whole.decode().splitlines()
+        lines = whole.decode(errors="replace").splitlines()
         if not lines or lines[0] != ",".join(self.header):
             raise ValueError(f"cannot resume {path}: it is not this run's metrics file")
         rows = lines[1:]
+        if rows:
+            try:
+                self._final_from(rows[-1].split(","))
+            except (ValueError, IndexError) as exc:
+                raise ValueError(f"cannot resume {path}: its last row is not whole "
+                                 f"({exc})") from None
         self._fd = os.open(path, os.O_WRONLY | os.O_APPEND)
         if len(whole) < len(data):
             os.ftruncate(self._fd, len(whole))
         self.rows_written = len(rows)
-        if rows:
-            self._final_from(rows[-1].split(","))
 
     def _final_from(self, cells: list[str]) -> None:
         lam = cells[2:2 + self.max_agents * self.K]

@@ -78,6 +78,7 @@ class Recorder(Role):
         self.metrics: MetricsFile | None = None  # opened by start()
         self.state_log = StateLog(checkpoint, self.KIND) if checkpoint else None
         self.resumed = False
+        self.first_row = -1
         self.restart_reason = ""  # why we were restarted, as our supervisor tells it
 
     # -- checkpoint -------------------------------------------------------------------------------
@@ -98,13 +99,19 @@ class Recorder(Role):
             self.market = {int(n) for n in doc["market"]}
             self.joined_at = {int(n): int(r) for n, r in doc["joined_at"].items()}
             self.tick_round, self.latest_report = int(doc["tick_round"]), int(doc["latest_report"])
-            self.events = [dict(e) for e in doc["events"]]
-            self.restarts = [dict(r) for r in doc["restarts"]]
-            self.last_eval = None if doc["last_eval"] is None else tuple(doc["last_eval"])
+            self.events = [{"round": int(e["round"]), "agent": int(e["agent"]),
+                            "event": str(e["event"]), "reason": str(e["reason"])}
+                           for e in doc["events"]]
+            self.restarts = [{"role": str(r["role"]), "round": int(r["round"]),
+                              "reason": str(r["reason"])} for r in doc["restarts"]]
+            last = doc["last_eval"]
+            self.last_eval = None if last is None else (
+                int(last[0]), float(last[1]), [float(g) for g in last[2]])
         except StateFileError:
             raise
-        except (KeyError, TypeError, ValueError, AttributeError) as exc:
-            raise StateFileError(f"{path} is missing or has bad fields: {exc}") from None
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError,
+                OverflowError) as exc:
+            raise StateFileError(f"{path} is missing or has bad fields: {exc!r}") from None
         self.resumed = True
 
     @property
@@ -131,6 +138,7 @@ class Recorder(Role):
             self.metrics = MetricsFile(self.out_dir, self.max_agents, self.K, resume=self.resumed)
         except ValueError as exc:
             raise StateFileError(str(exc)) from None
+        self.first_row = self.last_row  # a resumed recorder times the rounds it saw
         if self.resumed:
             self.restarts.append({"role": "recorder", "round": self.last_row,
                                   "reason": self.restart_reason or "resumed"})

@@ -1,8 +1,8 @@
 """Run-directory files, written so that a crash leaves a consistent file: write a temporary file
 in the same folder, fsync it, rename it over the target (atomic on POSIX), fsync the folder.
 
-``durable=False`` skips both fsyncs: the rename alone is atomic against a process kill; a power
-loss may leave the previous file, never half of one. ``StateLog`` is the checkpoint of a role
+``durable=False`` skips both fsyncs: the rename alone is atomic against a process kill, though
+not against a power loss (the file may then be empty on some filesystems). ``StateLog`` is the checkpoint of a role
 that saves every step: appends, not renames."""
 
 from __future__ import annotations
@@ -120,7 +120,7 @@ class StateLog:
             try:
                 doc = json.loads(line)
                 break
-            except ValueError:
+            except (ValueError, RecursionError):
                 continue  # a torn last line
         if doc is None:
             raise StateFileError(f"{self.path} is not a readable checkpoint: no complete record")

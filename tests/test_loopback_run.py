@@ -194,6 +194,12 @@ def test_a_checkpoint_of_another_run_is_refused_with_a_reason(tmp_path):
                  '"finished": false}\n{"kind": "cmarl-env' % cfg.seed)
     with pytest.raises(StateFileError, match="impossible step"):
         EnvironmentServer.from_config(cfg, game, t, Keys("mine"), checkpoint=path)
+    with open(path, "a") as fh:  # hostile numbers: a reason, not a traceback
+        fh.write('\n{"kind": "cmarl-environment", "version": 1, "run": "mine", "seed": %d, '
+                 '"steps": 100, "k": 1e999, "s": 1, "rng": {}, "market": [0], "last": null, '
+                 '"fresh": [], "finished": false}\n' % cfg.seed)
+    with pytest.raises(StateFileError, match="bad fields"):
+        EnvironmentServer.from_config(cfg, game, t, Keys("mine"), checkpoint=path)
     (tmp_path / "topology.jsonl").write_text("{not json")
     with pytest.raises(StateFileError, match="not a readable checkpoint"):
         TopologyService.from_config(cfg, t, Keys("mine"), checkpoint=str(tmp_path / "topology.jsonl"))

@@ -272,8 +272,7 @@ def test_the_pid_trackers_restart_on_a_market_change_and_track_the_survivors(tmp
 def test_an_agent_restarted_within_the_rows_sent_ahead_gossips_where_they_list_it(tmp_path):
     """Killed at step 600 and back at 605, from its checkpoint: the rows sent before it left
     still list it, and its neighbours expect its gossip there once it is in the market again;
-    the topology tells it the first of those rounds, so it gossips in them (it used to mix
-    alone there, and its neighbours waited for it a round deadline each round)."""
+    the topology tells it the first of those rounds, so it gossips in them and nobody waits."""
     run, now = make(tmp_path, "q", steps=1200)
     run.advance(until=600)
     victim = next(a for a in run.agents if a.id == 2)
@@ -294,3 +293,58 @@ def test_an_agent_restarted_within_the_rows_sent_ahead_gossips_where_they_list_i
     assert [(e["event"], e["agent"]) for e in s["events"]] == [("leave", 2), ("join", 2)]
     final = lambdas(rows(tmp_path / "q")[-1])
     assert max(final.values()) - min(final.values()) < 5e-3
+
+
+def test_an_environment_restarted_just_after_readmitting_an_agent_sends_it_its_first_step(
+        tmp_path):
+    """Both agents leave at step 600 and agent 1 comes back: the market was empty, so the
+    environment admits it at that same step with a first observation, and is killed at once.
+    Resumed, it sends agent 1 that first observation again (not the full one of step 600,
+    which agent 1 played before it left), and the run goes on."""
+    cfg = load_config("paper", None, {"transport": "loopback", "steps": 1000, "agents": 2})
+    now = [0.0]
+    run = LoopbackRun(cfg, str(tmp_path / "e"), quiet=True, clock=lambda: now[0],
+                      checkpoints=str(tmp_path / "ckpt"))
+    run.start()
+    run.advance(until=600)
+    victim = next(a for a in run.agents if a.id == 1)
+    state, done = victim.committed
+    ckpt.save(str(tmp_path), 1, state, victim.rng, done)
+    kill(run, 0)
+    kill(run, 1)
+    run.advance()
+    assert run.env.market == [] and run.env.k == 600
+    dims = (run.game.actor_dim, run.game.critic_dim, run.game.n_constraints)
+    saved_state, rng, _round = ckpt.load(str(tmp_path), 1, dims)
+    run.agents = [a for a in run.agents if a.id not in (0, 1)]
+    back = run.add_agent(1, resume=(saved_state, rng))
+    while 1 not in run.env.market:
+        run.bus.run(max_deliveries=1)
+    assert run.env.fresh == {1} and 1 in run.env.last[0]
+    run.restart("env")
+    run.advance()
+    assert run.env.k == 1000
+    # the observation sent again is the one it acted on (a full one would be out of sequence;
+    # on the loopback bus the first one, already queued, still arrives, but over Zenoh it can
+    # die with the environment)
+    assert not back.dropped, back.dropped
+    s = run.finish()
+    assert s["live_agents"] == [1]
+
+
+def test_an_environment_restarted_after_its_last_step_sends_it_again_and_ends(tmp_path):
+    from cmarl.loopback_run import run_loopback
+
+    cfg = load_config("paper", None, {"transport": "loopback", "steps": 300, "seed": 5})
+    run_loopback(cfg, str(tmp_path / "plain"), quiet=True, figures=False)
+    run = LoopbackRun(cfg, str(tmp_path / "r"), quiet=True, checkpoints=str(tmp_path / "c"))
+    run.start()
+    while not run.env.finished:
+        run.bus.run(max_deliveries=1)
+    run.restart("env")
+    assert run.env.final_pending and not run.env.finished
+    run.advance()
+    assert run.env.finished  # it sent the last step again, and ended
+    run.finish(figures=False)
+    assert (tmp_path / "r" / "metrics.csv").read_bytes() == \
+        (tmp_path / "plain" / "metrics.csv").read_bytes()
