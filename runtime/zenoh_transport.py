@@ -49,8 +49,11 @@ _unlinger_lock = threading.Lock()
 
 
 def clear_tcp_linger(seen: set) -> int:
-    """Turn SO_LINGER off on this process's TCP sockets not in ``seen`` (socket inodes already
-    done; updated). Returns how many sockets had it on. Linux only (/proc); elsewhere nothing."""
+    """Turn SO_LINGER off on this process's TCP sockets not in ``seen`` (socket inodes done;
+    updated). Returns how many sockets had it on. A socket counts as done once its linger was
+    found on and turned off (Zenoh sets it once, when the link is made, which may be after we
+    first see the socket: a connect still pending), or when it is not a TCP socket. Linux only
+    (/proc); elsewhere nothing."""
     try:
         fds = os.listdir("/proc/self/fd")
     except OSError:
@@ -67,21 +70,27 @@ def clear_tcp_linger(seen: set) -> int:
         live.add(target)
         if target in seen:
             continue
-        seen.add(target)
+        try:
+            fd = os.dup(int(name))
+        except OSError:
+            continue  # closed meanwhile
         try:
             # a duplicate of Zenoh's descriptor: socket options belong to the socket, not to the
             # descriptor; linger is off before our duplicate closes, so that close never waits
-            sock = socket.socket(fileno=os.dup(int(name)))
+            sock = socket.socket(fileno=fd)
         except OSError:
+            os.close(fd)  # the number was reused by something that is not a socket
             continue
         try:
-            if sock.type == socket.SOCK_STREAM and sock.family in (socket.AF_INET,
-                                                                    socket.AF_INET6):
-                on, _ = struct.unpack("ii", sock.getsockopt(socket.SOL_SOCKET,
-                                                            socket.SO_LINGER, 8))
-                if on:
-                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 0, 0))
-                    cleared += 1
+            if sock.type != socket.SOCK_STREAM or sock.family not in (socket.AF_INET,
+                                                                       socket.AF_INET6):
+                seen.add(target)
+                continue
+            on, _ = struct.unpack("ii", sock.getsockopt(socket.SOL_SOCKET, socket.SO_LINGER, 8))
+            if on:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 0, 0))
+                seen.add(target)
+                cleared += 1
         except OSError:
             pass
         finally:
