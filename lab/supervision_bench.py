@@ -7,8 +7,8 @@ falls on both alike:
   without  the environment and the topology keep no checkpoint (their loss ends the run);
   with     the default: the environment saves where the game stands every step, the topology
            before every batch of weights, and the launcher restarts either from its file.
-The launcher's supervision (a poll of each child's exit status per loop) is in both. It also
-times the environment's save alone: one JSON document replaced by rename, no fsync.
+The launcher polls each child's exit status in both; only "with" restarts the environment and
+the topology. It also times the environment's save alone: one JSON line appended, no fsync.
 """
 
 from __future__ import annotations

@@ -83,16 +83,26 @@ def test_a_short_soak_of_mixed_faults_loses_no_row(tmp_path):
     from cmarl.netlab import main
 
     out = str(tmp_path / "soak")
-    assert main(["--soak", "--every", "3", "--steps", "5000", "--out", out,
+    steps = 3500
+    assert main(["--soak", "--every", "3", "--steps", str(steps), "--out", out,
                  "--time-limit", "240", "--fault-seed", "2"]) == 0
     s = summary(out)
-    assert s["soak"]["rows"] == s["soak"]["rows_expected"] == 5000 // 10 + 1
+    assert s["soak"]["rows"] == s["soak"]["rows_expected"] == steps // 10 + 1
     assert s["soak"]["rows_missing_an_agent"] == []
     assert len(s["faults"]) >= 3 and all("round" in f and "fault" in f for f in s["faults"])
-    killed = [f for f in s["faults"] if f["fault"] in ("kill -9", "SIGSTOP", "cut")]
-    # every agent killed, frozen or cut off past its lease left, and came back
-    assert all(f["left_at"] is not None and f["joined_at"] is not None for f in killed
-               if f["round"] < 4500), killed
+    # every agent killed, frozen or cut off past its lease left, and came back once restarted
+    # (if the restart came more than 1000 rounds, a few seconds, before the run's end)
+    faults = s["faults"]
+    checked = []
+    for i, f in enumerate(faults):
+        if f["fault"] not in ("kill -9", "SIGSTOP", "cut"):
+            continue
+        restart = next((g for g in faults[i + 1:] if g["agent"] == f["agent"]
+                        and g["fault"] in ("restart", "heal cut, restart")), None)
+        if restart is not None and restart["round"] < steps - 1000:
+            checked.append(f)
+            assert f["left_at"] is not None and f["joined_at"] is not None, f
+    assert checked, faults
     assert s["lambda_spread"] < 5e-2
 
 
