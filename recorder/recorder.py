@@ -7,7 +7,7 @@ write the same bytes. Each row is written with a single write and flushed: a cra
 rows only.
 
 With a checkpoint path (a recorder in its own process), it saves what it knows of the run besides
-metrics.csv (the market, the events, the restarts) at every tick, and a recorder started on that
+metrics.csv (the market, the events, the restarts) whenever that changes, and a recorder started on that
 file continues metrics.csv where it ends. The agents send their recent reports again when they
 see it come back, and the environment starts no step while it is away: no row is lost.
 
@@ -207,13 +207,15 @@ class Recorder(Role):
         if msg.members and msg.members[-1] >= self.max_agents:
             return self.drop("tick lists an id beyond max_agents")
         self.tick_round = msg.round
+        before = dict(self.joined_at)
         self.market = set(msg.members)
         for n in self.market:
             self.joined_at.setdefault(n, msg.round)
         for n in list(self.joined_at):
             if n not in self.market:
                 del self.joined_at[n]  # a later return is a new join
-        self._save()
+        if self.joined_at != before:  # a resumed recorder learns the round from reports
+            self._save()
         self._flush_ready()
 
     def status(self) -> dict:
