@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import os
-
 from runtime.config import load_config
-from runtime.shell import serve, session_for, setup
+from runtime.shell import checkpoint_of, restart_reason, serve, session_for, setup
 
 from . import game_from_config
 from .server import EnvironmentServer
@@ -15,11 +13,11 @@ def main(args) -> int:
     flag, keys = setup(args)
     cfg = load_config(None, args.config)
     game = game_from_config(cfg)
-    path = os.path.join(args.checkpoint_dir, "environment.jsonl") if args.checkpoint_dir else None
+    path = checkpoint_of(args, "environment")
     with session_for(args, lease_ms=cfg.lease_ms) as t:
         t.use_inbox(keys.env_inbox)
         role = EnvironmentServer.from_config(cfg, game, t, keys, checkpoint=path)
-        role.restart_reason = os.environ.get("CMARL_RESTART_REASON", "")[:200]
+        role.restart_reason = restart_reason()
         why = serve(role, t, flag)
         role.log(f"exits: {why}; dropped {dict(role.dropped) or 'nothing'}")
     done = why == "finished" and not role.stopped

@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from runtime.config import Config
-from runtime.files import StateFileError, StateLog
+from runtime.files import BAD_FIELDS, StateFileError, StateLog
 from runtime.keys import Keys
 from runtime.messages import TICK_EVERY, Action, Event, Observation, Restart, Tick
 from runtime.role import Role
@@ -122,8 +122,7 @@ class EnvironmentServer(Role):
             rng.bit_generator.state = doc["rng"]
         except StateFileError:
             raise
-        except (KeyError, TypeError, ValueError, AttributeError, IndexError,
-                OverflowError) as exc:
+        except BAD_FIELDS as exc:
             raise StateFileError(f"{path} is missing or has bad fields: {exc!r}") from None
         if not isinstance(finished, bool):
             raise StateFileError(f"{path} is missing or has bad fields: finished")

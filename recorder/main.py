@@ -12,7 +12,7 @@ from environment.evaluation import lp_bound
 from runtime.config import load_config
 from runtime.files import atomic_write
 from runtime.messages import Stop
-from runtime.shell import serve, session_for, setup
+from runtime.shell import checkpoint_of, restart_reason, serve, session_for, setup
 
 from .recorder import Recorder
 from .summary import finish_recorded_run
@@ -30,11 +30,11 @@ def main(args) -> int:
         print(f"cmarl recorder: cannot write the run directory {args.out}: {exc.strerror}",
               file=sys.stderr)
         return 2
-    path = os.path.join(args.checkpoint_dir, "recorder.jsonl") if args.checkpoint_dir else None
+    path = checkpoint_of(args, "recorder")
     with session_for(args, lease_ms=cfg.lease_ms) as t:
         t.use_inbox(keys.metrics_inbox)
         role = Recorder.from_config(cfg, game, t, keys, args.out, checkpoint=path)
-        role.restart_reason = os.environ.get("CMARL_RESTART_REASON", "")[:200]
+        role.restart_reason = restart_reason()
         clock = {}
 
         def complete():

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from runtime.config import Config, max_agents
-from runtime.files import StateFileError, StateLog
+from runtime.files import BAD_FIELDS, StateFileError, StateLog
 from runtime.keys import Keys
 from runtime.messages import TICK_SLACK, Document, Event, Report, Restart, Tick
 from runtime.role import Role
@@ -109,8 +109,7 @@ class Recorder(Role):
                 int(last[0]), float(last[1]), [float(g) for g in last[2]])
         except StateFileError:
             raise
-        except (KeyError, TypeError, ValueError, AttributeError, IndexError,
-                OverflowError) as exc:
+        except BAD_FIELDS as exc:
             raise StateFileError(f"{path} is missing or has bad fields: {exc!r}") from None
         self.resumed = True
 

@@ -75,6 +75,10 @@ class StateFileError(ValueError):
     """A role's checkpoint that cannot be used (the message says which file and why)."""
 
 
+# what reading the fields of a hostile or damaged checkpoint can raise
+BAD_FIELDS = (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError)
+
+
 class StateLog:
     """A role's checkpoint taken as often as every step: one JSON line per save, appended to
     ``path``; the last complete line is the state (a kill mid-write, or a power loss, can leave a

@@ -118,6 +118,18 @@ def session_for(args, mode: str | None = None, lease_ms: int = 2000, listen=None
                                endpoint=args.connect if identity is not None else None)
 
 
+def checkpoint_of(args, name: str) -> str | None:
+    """DIR/<name>.jsonl of ``--checkpoint-dir DIR`` (None without it): where a role that
+    resumes after a restart keeps its state."""
+    folder = getattr(args, "checkpoint_dir", None)
+    return os.path.join(folder, f"{name}.jsonl") if folder else None
+
+
+def restart_reason() -> str:
+    """Why this process was started again, as its supervisor tells it ("" if it is not)."""
+    return os.environ.get("CMARL_RESTART_REASON", "")[:200]
+
+
 def identity_of(args) -> Identity | None:
     """The identity a role process was given (--identity or $CMARL_IDENTITY), checked against
     its run; None in an open run."""

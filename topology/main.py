@@ -3,11 +3,9 @@ config query (agents that join by hand fetch the config from it)."""
 
 from __future__ import annotations
 
-import os
-
 from runtime.config import load_config
 from runtime.messages import Document
-from runtime.shell import serve, session_for, setup
+from runtime.shell import checkpoint_of, restart_reason, serve, session_for, setup
 
 from .service import TopologyService
 
@@ -15,10 +13,10 @@ from .service import TopologyService
 def main(args) -> int:
     flag, keys = setup(args)
     cfg = load_config(None, args.config)
-    path = os.path.join(args.checkpoint_dir, "topology.jsonl") if args.checkpoint_dir else None
+    path = checkpoint_of(args, "topology")
     with session_for(args, lease_ms=cfg.lease_ms) as t:
         role = TopologyService.from_config(cfg, t, keys, checkpoint=path)
-        role.restart_reason = os.environ.get("CMARL_RESTART_REASON", "")[:200]
+        role.restart_reason = restart_reason()
         text = cfg.as_toml()
         t.serve(keys.config, lambda _req: Document("config", text).encode())
         why = serve(role, t, flag)

@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from runtime.config import Config, max_agents
-from runtime.files import StateFileError, StateLog
+from runtime.files import BAD_FIELDS, StateFileError, StateLog
 from runtime.keys import Keys
 from runtime.messages import (JoinReply, JoinRequest, MessageError, Restart, Tick, Weights,
                               decode)
@@ -99,8 +99,8 @@ class TopologyService(Role):
             rng.bit_generator.state = doc["rng"]
         except StateFileError:
             raise
-        except (KeyError, TypeError, ValueError, AttributeError) as exc:
-            raise StateFileError(f"{path} is missing or has bad fields: {exc}") from None
+        except BAD_FIELDS as exc:
+            raise StateFileError(f"{path} is missing or has bad fields: {exc!r}") from None
         self.members, self.sent_until, self.env_round = members, sent_until, env_round
         self.sent, self.rng = sent, rng
         self.resumed_at = self.clock()
