@@ -1,7 +1,8 @@
 """Golden runs: today's code must write the bytes recorded in tests/golden/ (see its README).
 
-The loopback and Zenoh runs must match metrics.csv and policy.npy byte for byte and the summary
-field for field; the fast path, which sums in another order, to 1e-9 on every logged number.
+The loopback and Zenoh runs must match what the learning carries byte for byte, and what
+CPU-specific kernels compute for the record to 1e-12 (see KERNEL_COLUMNS); the fast path, which
+sums in another order, to 1e-9 on every logged number.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import json
 import math
 import os
 
+import numpy as np
 import pytest
 
 from runtime.config import load_config
@@ -39,11 +41,43 @@ def summary_of(path):
     return {k: v for k, v in s.items() if k not in UNTIMED}
 
 
+# What is computed for the record with kernels chosen for the CPU at hand (OpenBLAS's, and
+# numpy's own SIMD loops): the exact evaluation (J, G: a least-squares solve), the critic
+# disagreement (a sum of squares) and the policy tables (a matrix product). Their last bits
+# differ from one CPU to another (measured: 2.2e-15 relative at most, an AMD EPYC with AVX2
+# against the machine that recorded the files), so they are compared to 1e-12. Everything the
+# learning carries (the rounds, the market, every multiplier and the spread) is compared byte
+# for byte.
+KERNEL_COLUMNS = ("J", "G", "critic_disagreement")
+KERNEL_TOL = 1e-12
+
+
+def close(a, b) -> bool:
+    """Equal, floats to KERNEL_TOL (relative, and absolute near zero), containers throughout."""
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or math.isclose(a, b, rel_tol=KERNEL_TOL, abs_tol=KERNEL_TOL)
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(close(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(close(x, y) for x, y in zip(a, b))
+    return type(a) is type(b) and a == b
+
+
 def assert_same_run(out, name):
     gold = os.path.join(GOLDEN, name)
-    for f in ("metrics.csv", "policy.npy"):
-        assert read(os.path.join(out, f)) == read(os.path.join(gold, f)), f
-    assert summary_of(out) == summary_of(gold)
+    got, want = rows(out), rows(gold)
+    assert got[0] == want[0] and len(got) == len(want)
+    kernel = {i for i, col in enumerate(want[0]) if col in KERNEL_COLUMNS}
+    for g, w in zip(got[1:], want[1:]):
+        for i, (a, b) in enumerate(zip(g, w)):
+            if i in kernel and a and b:
+                assert close(float(a), float(b)), (g[0], want[0][i], a, b)
+            else:
+                assert a == b, (g[0], want[0][i], a, b)
+    p, q = np.load(os.path.join(out, "policy.npy")), np.load(os.path.join(gold, "policy.npy"))
+    assert p.shape == q.shape and p.dtype == q.dtype
+    assert np.allclose(p, q, rtol=0, atol=KERNEL_TOL)
+    assert close(summary_of(out), summary_of(gold))
 
 
 @pytest.mark.parametrize("name", ["paper-seed7-3000", "oracle-seed7-1000"])
