@@ -28,7 +28,7 @@ import numpy as np
 from runtime.config import Config, max_agents
 from runtime.keys import Keys
 from runtime.messages import Action, Gossip, Observation, Report, Weights
-from runtime.role import Role
+from runtime.role import Role, TokenGrace
 from runtime.seeds import ROLE_AGENT, role_rng
 from runtime.transport import Transport
 
@@ -124,6 +124,10 @@ class AgentRole(Role):
         # before our first observation, or has been gone for a round deadline mid-run.
         self.env_timeout = env_timeout
         self.env_since = clock()  # since when the environment's token has not been up; None: up
+        self.grace = TokenGrace.of(cfg, transport)
+        # With a grace: our gossip of the last two rounds, per neighbour, to send again to one
+        # whose token comes back (a neighbour is at most one mixing behind us).
+        self.sent_gossip: dict[int, deque] | None = {} if self.grace.seconds > 0 else None
 
     @classmethod
     def from_config(cls, cfg: Config, game, transport: Transport, keys: Keys, agent_id: int,
@@ -218,12 +222,26 @@ class AgentRole(Role):
         if n is None or n == self.id:
             return
         if alive:
+            if self.grace.back(n):  # it never left; our gossip to it meanwhile may be lost
+                self._gossip_again(n)
             self.dead.discard(n)
-        else:
-            self.dead.add(n)
-            if self.mixing is not None and n in self.mixing.expected:
-                self.mixing.expected.discard(n)
-                self._try_finish_mixing()
+        elif not self.grace.hold(n, self.clock()):
+            self._gone(n)
+
+    def _gone(self, n: int) -> None:
+        self.dead.add(n)
+        if self.mixing is not None and n in self.mixing.expected:
+            self.mixing.expected.discard(n)
+            self._try_finish_mixing()
+
+    def _gossip_again(self, n: int) -> None:
+        sent = self.sent_gossip.get(n) if self.sent_gossip is not None else None
+        if not sent:
+            return
+        key = self.keys.gossip(n, self.id)
+        self.transport.await_subscribers([key], self.grace.seconds)
+        for payload in sent:
+            self.transport.put(key, payload)
 
     # -- observations: the environment's step -----------------------------------------------------
 
@@ -404,8 +422,10 @@ class AgentRole(Role):
         if self.id == self.cfg.faulty_agent:
             lam = self._faulty(lam)
         for j in keep_ids:
-            self.transport.put(self.keys.gossip(j, self.id),
-                               Gossip(m.round, self.id, j, critic, lam, y).encode())
+            payload = Gossip(m.round, self.id, j, critic, lam, y).encode()
+            self.transport.put(self.keys.gossip(j, self.id), payload)
+            if self.sent_gossip is not None:
+                self.sent_gossip.setdefault(j, deque(maxlen=2)).append(payload)
         pos = sum(1 for j in keep_ids if j < self.id)
         keep_ids.insert(pos, self.id)
         keep_w.insert(pos, own)
@@ -472,7 +492,10 @@ class AgentRole(Role):
     def poll(self, now: float) -> None:
         """A live neighbour that does not gossip within the round deadline is left out of
         this round, like a departed one; the run must not stall on a hung peer. Nor on a
-        missing environment (``env_timeout``)."""
+        missing environment (``env_timeout``). A neighbour's token lost for longer than the
+        grace counts as its leave."""
+        for n in self.grace.expired(now):
+            self._gone(n)
         if self.env_timeout is not None and not self.finished and self.env_since is not None:
             started = self.round is not None
             limit = self.cfg.round_deadline if started else self.env_timeout

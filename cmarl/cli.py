@@ -43,6 +43,13 @@ def _number_in(lo, hi, kind=float, low_open: bool = False):
     return parse
 
 
+def _endpoints(text: str) -> str:
+    """An argparse type: one endpoint, or several comma-separated (meshed routers)."""
+    if not any(e.strip() for e in text.split(",")):
+        raise argparse.ArgumentTypeError(f"must name an endpoint, got {text!r}")
+    return text
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line and exit 2, like every other usage error here
         raise UsageError(f"{self.prog}: {message}")
@@ -85,6 +92,9 @@ def build_parser(lab: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--secure", action="store_true",
                    help="credentials, mutual TLS and an access-controlled router for this run "
                         "(DIR/secure/); every role a client of the router (docs/security.md)")
+    p.add_argument("--routers", type=_number_in(1, 8, int), default=1, metavar="R",
+                   help="R Zenoh routers meshed with each other, every role connected to all "
+                        "(default 1; docs/restarts.md)")
 
     p = sub.add_parser("secure", help="write the credentials of a secure run started by hand "
                                       "or by compose")
@@ -118,6 +128,9 @@ def build_parser(lab: bool = True) -> argparse.ArgumentParser:
     p = sub.add_parser("router", help="a Zenoh router: the rendezvous point of a run")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="tcp endpoint to listen on (default tcp/127.0.0.1:7447; repeatable)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="another router to mesh with (repeatable; it may be down: the router "
+                        "keeps trying)")
     p.add_argument("--lease-ms", type=_number_in(100, 600_000, int), default=2000,
                    help="transport lease (ms, 100-600000)")
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh config file (TLS, ACL, ...)")
@@ -157,7 +170,8 @@ def build_parser(lab: bool = True) -> argparse.ArgumentParser:
 
 def _zenoh_args(p) -> None:
     p.add_argument("--connect", default=os.environ.get("CMARL_CONNECT", "tcp/127.0.0.1:7447"),
-                   metavar="ENDPOINT", help="the router's endpoint (env CMARL_CONNECT)")
+                   type=_endpoints, metavar="ENDPOINT", help="the router's endpoint, or meshed routers' "
+                   "endpoints comma-separated (env CMARL_CONNECT)")
     p.add_argument("--run", default=os.environ.get("CMARL_RUN", "default"), metavar="RUN_ID",
                    help="run id: the key prefix cmarl/<run>/ (env CMARL_RUN)")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
@@ -241,6 +255,9 @@ def cmd_run(args) -> int:
     from .progress import Progress
 
     cfg = _load(args)
+    if args.routers > 1 and (args.secure or cfg.transport != "zenoh"):
+        raise UsageError("--routers meshes the routers of an open Zenoh run; a secure run has "
+                         "one router (restarted, and the roles reconnect: docs/restarts.md)")
     out = args.out or default_out_dir()
     bound = run_bound(cfg, game_from_config(cfg))  # solved once for the whole run
     try:  # only now: a refused config leaves no empty run directory behind
@@ -267,7 +284,7 @@ def cmd_run(args) -> int:
             from .launcher import run_zenoh
 
             summary = run_zenoh(cfg, out, progress=bar, quiet=args.quiet, bound=bound,
-                                secure=args.secure)
+                                secure=args.secure, routers=args.routers)
     finally:
         bar.close()
     summary["rho"] = rho

@@ -117,7 +117,7 @@ class Children:
         which serves until told) gets SIGTERM, then SIGKILL."""
         deadline = time.monotonic() + grace
         for p in self.procs:
-            if p["role"] == "router":
+            if p["role"].startswith("router"):
                 continue
             try:
                 p["proc"].wait(timeout=max(0.0, deadline - time.monotonic()))
@@ -140,11 +140,16 @@ class Children:
 def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
               run_id: str | None = None, endpoint: str | None = None,
               bound: Bound | None = None, secure: bool = False,
-              role_checkpoints: bool = True) -> dict:
+              role_checkpoints: bool = True, routers: int = 1) -> dict:
     """With ``secure``, DIR/secure/ gets the run's credentials (cmarl/secure.py), the router
     enforces its access control, and every role, this process included, is a client of it over
     mutual TLS with its own identity. ``role_checkpoints=False`` (for lab/supervision_bench.py):
-    the environment and the topology keep no checkpoint, and their loss ends the run."""
+    the environment and the topology keep no checkpoint, and their loss ends the run.
+    ``routers`` > 1: that many routers meshed with each other (open runs), each role connected
+    to all of them, each child listing them from a different one first (a client attaches to
+    the first it reaches)."""
+    if routers > 1 and secure:
+        raise ConfigError("meshed routers are for open runs; a secure run has one router")
     game = game_from_config(cfg)
     bound = run_bound(cfg, game) if bound is None else bound
     run_id = run_id or f"run-{uuid.uuid4().hex[:8]}"
@@ -158,14 +163,27 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
     os.makedirs(out_dir, exist_ok=True)
     config_path = os.path.join(out_dir, "config.toml")
     atomic_write(config_path, cfg.as_toml().encode())
-    common = ["--connect", endpoint, "--run", run_id]
+    endpoints = [endpoint] + [f"tcp/127.0.0.1:{free_port()}" for _ in range(routers - 1)]
+
+    def common(i: int) -> list[str]:
+        """--connect and --run of the i-th child: every router, from router i % R on."""
+        at = i % len(endpoints)
+        return ["--connect", ",".join(endpoints[at:] + endpoints[:at]), "--run", run_id]
+
     secure_dir = os.path.join(out_dir, "secure")
-    router_argv = ["router", "--listen", endpoint, "--lease-ms", str(cfg.lease_ms)]
+    router_names = ["router"] if routers == 1 else [f"router-{i}" for i in range(routers)]
+    router_argvs = {}
+    for i, name in enumerate(router_names):
+        argv = ["router", "--listen", endpoints[i], "--lease-ms", str(cfg.lease_ms)]
+        for other in endpoints[:i] + endpoints[i + 1:]:
+            argv += ["--connect", other]
+        router_argvs[name] = argv
     if secure:
-        router_argv += ["--zenoh-config", create_credentials(secure_dir, run_id, max_agents(cfg),
-                                                             listen=[endpoint])]
+        router_argvs["router"] += ["--zenoh-config", create_credentials(
+            secure_dir, run_id, max_agents(cfg), listen=[endpoint])]
     write_json(os.path.join(out_dir, "endpoint.json"),
                {"endpoint": endpoint, "run": run_id,
+                **({"endpoints": endpoints} if routers > 1 else {}),
                 **({"identities": os.path.abspath(secure_dir)} if secure else {})})
 
     def identity(name: str) -> list[str]:
@@ -185,26 +203,28 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         # exists here. The environment starts the game only when the recorder's token is up.
         resume = ["--checkpoint-dir", ckpt_dir] if role_checkpoints else []
         argvs = {
-            "router": router_argv,
-            "topology": ["topology", *common, "--config", config_path, *resume,
+            **router_argvs,
+            "topology": ["topology", *common(1), "--config", config_path, *resume,
                          *identity("topology")],
-            "env": ["env", *common, "--config", config_path, *resume, *identity("env")],
+            "env": ["env", *common(0), "--config", config_path, *resume, *identity("env")],
         }
-        children.start("router", argvs["router"])
+        for name in router_names:
+            children.start(name, argvs[name])
         children.start("topology", argvs["topology"])
         children.start("env", argvs["env"])
         for n in range(cfg.agents):
-            children.start("agent", ["agent", *common, "--config", config_path, "--id", str(n),
-                                     "--checkpoint-dir", ckpt_dir, *identity(f"agent-{n}")],
-                           agent=n)
+            children.start("agent", ["agent", *common(n), "--config", config_path, "--id",
+                                     str(n), "--checkpoint-dir", ckpt_dir,
+                                     *identity(f"agent-{n}")], agent=n)
         # this process is a role too (the recorder): the same mode as the others
         mode = "client" if os.environ.get("CMARL_ZENOH_MODE") == "client" else "peer"
-        conf = make_config(mode, [endpoint], ["tcp/127.0.0.1:0"] if mode == "peer" else [],
+        conf = make_config(mode, endpoints, ["tcp/127.0.0.1:0"] if mode == "peer" else [],
                            cfg.lease_ms)
         if secure:  # this process is the recorder, and the one identity that may stop the run
             load_identity(os.path.join(secure_dir, "recorder")).apply(conf)
         transport = ZenohTransport.open(conf, retry_for=30.0, inbox=keys.metrics_inbox,
                                         endpoint=endpoint if secure else None)
+        transport.tokens_follow_links = mode == "client" or secure
         log = (lambda text: None) if quiet else None
         recorder = Recorder.from_config(cfg, game, transport, keys, out_dir, log=log)
         recorder.start()
@@ -223,7 +243,8 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         # environment and the topology resume from their checkpoints: the agents wait for them
         # within the round deadline, and the game goes on as if nothing had happened.
         supervised = {role: children.role(role)[0]
-                      for role in ("router", "topology", "env")[:3 if role_checkpoints else 1]}
+                      for role in (*router_names, "topology", "env")[
+                          :len(router_names) + (2 if role_checkpoints else 0)]}
         restarts = recorder.restarts  # status shows them; summary.json lists them
         count = {role: 0 for role in supervised}
         mine = children.role("agent")
@@ -231,6 +252,7 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         last_row, last_progress = recorder.last_row, time.monotonic()
         while not recorder.complete:
             transport.pump(POLL)
+            recorder.poll(time.monotonic())
             if recorder.complete:
                 break  # the last row is in: whoever exits now has finished, not failed
             if recorder.last_row != last_row:
@@ -262,7 +284,7 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
                                            f"{RESTARTS} restarts: {_last_line(log)} (see {log})")
                     count[role] += 1
                     why = f"exited with code {code}"
-                    if role == "router":  # it cannot say so itself: the others do when resumed
+                    if role.startswith("router"):  # it cannot say so; the others do, resumed
                         restarts.append({"role": role, "round": max(recorder.last_row, 0),
                                          "reason": why})
                     if not quiet:

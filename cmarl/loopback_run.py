@@ -29,7 +29,8 @@ class LoopbackRun:
     run ends); tests use it to act on a run between steps (kill, freeze or add an agent)."""
 
     def __init__(self, cfg: Config, out_dir: str, quiet: bool = False, clock=None,
-                 bound: Bound | None = None, checkpoints: str | None = None):
+                 bound: Bound | None = None, checkpoints: str | None = None,
+                 tokens_follow_links: bool = False):
         self.cfg = cfg
         self.out_dir = out_dir
         self.log = (lambda text: None) if quiet else None
@@ -38,34 +39,41 @@ class LoopbackRun:
         self.bus = LoopbackBus()
         self.keys = Keys("loopback")
         self.checkpoints = checkpoints
+        # with ``tokens_follow_links``, every role's transport behaves as a Zenoh client's
+        # (``LoopbackTransport.link``), and the roles give a lost token the config's grace
+        self.tokens_follow_links = tokens_follow_links
         self.recorder = self._recorder()
-        self.agents = [AgentRole.from_config(cfg, self.game, LoopbackTransport(self.bus),
-                                             self.keys, n, log=self.log)
+        self.agents = [AgentRole.from_config(cfg, self.game, self._transport(), self.keys, n,
+                                             log=self.log)
                        for n in range(cfg.agents)]
         # with ``checkpoints`` (a folder), the environment, the topology and the recorder save
         # where they stand there, and ``restart`` can replace one by one resumed from its file
         self.topology = self._topology()
         self.env = self._env()
         if clock is not None:
-            self.env.clock = clock
-            for a in self.agents:
-                a.clock = clock
+            for role in (self.env, self.topology, self.recorder, *self.agents):
+                role.clock = clock
         self.wall = 0.0
+
+    def _transport(self) -> LoopbackTransport:
+        t = LoopbackTransport(self.bus)
+        t.tokens_follow_links = self.tokens_follow_links
+        return t
 
     def _path(self, name: str) -> str | None:
         return None if self.checkpoints is None else os.path.join(self.checkpoints, name)
 
     def _topology(self) -> TopologyService:
-        return TopologyService.from_config(self.cfg, LoopbackTransport(self.bus), self.keys,
+        return TopologyService.from_config(self.cfg, self._transport(), self.keys,
                                            log=self.log, checkpoint=self._path("topology.jsonl"))
 
     def _env(self) -> EnvironmentServer:
-        return EnvironmentServer.from_config(self.cfg, self.game, LoopbackTransport(self.bus),
+        return EnvironmentServer.from_config(self.cfg, self.game, self._transport(),
                                              self.keys, log=self.log,
                                              checkpoint=self._path("environment.jsonl"))
 
     def _recorder(self) -> Recorder:
-        return Recorder.from_config(self.cfg, self.game, LoopbackTransport(self.bus), self.keys,
+        return Recorder.from_config(self.cfg, self.game, self._transport(), self.keys,
                                     self.out_dir, log=self.log,
                                     checkpoint=self._path("recorder.jsonl"))
 
@@ -96,7 +104,7 @@ class LoopbackRun:
         ``resume`` = (state, rng) from its checkpoint (agent/checkpoint.load), as a restarted
         agent does."""
         state, rng = resume if resume is not None else (None, None)
-        t = LoopbackTransport(self.bus)
+        t = self._transport()
         reply = decode(t.query(self.keys.join, JoinRequest(agent_id).encode(), 1.0),
                        JoinReply)
         if not reply.accepted:

@@ -23,7 +23,7 @@ def main(args) -> int:
     # a config file's own listen endpoints stand unless --listen names others
     listen = args.listen or (None if args.zenoh_config else ["tcp/127.0.0.1:7447"])
     zenoh.try_init_log_from_env()  # RUST_LOG, e.g. zenoh::net::routing::interceptor=trace
-    conf = make_config("router", None, listen, args.lease_ms, args.zenoh_config)
+    conf = make_config("router", args.connect, listen, args.lease_ms, args.zenoh_config)
     try:
         session = zenoh.open(conf)
         unlinger_zenoh_sockets()

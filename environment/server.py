@@ -22,7 +22,7 @@ from runtime.config import Config
 from runtime.files import BAD_FIELDS, StateFileError, StateLog
 from runtime.keys import Keys
 from runtime.messages import TICK_EVERY, Action, Event, Observation, Restart, Tick
-from runtime.role import Role
+from runtime.role import Role, TokenGrace
 from runtime.seeds import ROLE_ENV, role_rng
 from runtime.transport import Transport
 
@@ -71,6 +71,7 @@ class EnvironmentServer(Role):
         self.restart_reason = ""  # why we were restarted, as our supervisor tells it
         self.held = False  # a step was complete while the recorder was away
         self.resume_since = 0.0
+        self.grace = TokenGrace.of(cfg, transport)
 
     # -- checkpoint -------------------------------------------------------------------------------
 
@@ -178,6 +179,8 @@ class EnvironmentServer(Role):
         if n is None or self.finished:
             return
         if alive:
+            if self.grace.back(n):  # it never left: what we sent it meanwhile may be lost
+                return self._send_again(n)
             self.live.add(n)
             if not self.started:
                 if self._ready():
@@ -186,11 +189,23 @@ class EnvironmentServer(Role):
                 self.joining.add(n)
                 if not self.market:  # everyone had left: the new agent restarts the game
                     self._admit_joiners()
-        else:
-            self.live.discard(n)
-            self.joining.discard(n)
-            if self.started and n in self.market:
-                self._leave([n], "liveliness lost")
+        elif not self.grace.hold(n, self.clock()):
+            self._gone(n)
+
+    def _gone(self, n: int) -> None:
+        self.live.discard(n)
+        self.joining.discard(n)
+        if self.started and n in self.market and not self.finished:
+            self._leave([n], "liveliness lost")
+
+    def _send_again(self, n: int) -> None:
+        """Agent n's token went and came back within the grace (a router restarted or failed
+        over): the observation of step k may not have reached it, nor its action us. It gets
+        the observation again; an agent that had acted on it sends its action again."""
+        if not self.started or n not in self.market or n in self.actions:
+            return
+        self.transport.await_subscribers([self.keys.obs(n)], self.grace.seconds)
+        self.transport.put(self.keys.obs(n), self._observation(n).encode())
 
     def _event(self, agent: int, what: str, reason: str) -> None:
         self.events.append((self.k, agent, what, reason))
@@ -333,7 +348,10 @@ class EnvironmentServer(Role):
 
     def poll(self, now: float) -> None:
         """Round deadline: a live agent that does not act in time leaves the market. A resumed
-        server waits as long for the market's tokens, then goes on with those it has."""
+        server waits as long for the market's tokens, then goes on with those it has. A token
+        lost for longer than the grace counts as its agent's leave."""
+        for n in self.grace.expired(now):
+            self._gone(n)
         if not self.started and self.resumed is not None and not self.finished \
                 and {"recorder", "topology"} <= self.roles_live \
                 and now - self.resume_since > self.cfg.round_deadline:

@@ -47,9 +47,11 @@ def share(before: dict | None, after: dict | None, kind: str) -> float | None:
 
 
 def measure_zenoh(n_agents: int = 5, steps: int = 4000, preset: str = "paper",
-                  secure: bool = False, role_checkpoints: bool = True, **overrides) -> dict:
+                  secure: bool = False, role_checkpoints: bool = True, routers: int = 1,
+                  **overrides) -> dict:
     """One multi-process run on this machine; CPU and memory from the reaped children.
-    ``secure``: as `cmarl run --secure` (clients over mutual TLS, through the ACL router)."""
+    ``secure``: as `cmarl run --secure` (clients over mutual TLS, through the ACL router).
+    ``routers``: as `cmarl run --routers R`."""
     from cmarl.launcher import run_zenoh
 
     over = {"agents": n_agents, "steps": steps, "transport": "zenoh",
@@ -58,7 +60,8 @@ def measure_zenoh(n_agents: int = 5, steps: int = 4000, preset: str = "paper",
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     machine_before = cpu_times()
     with tempfile.TemporaryDirectory(prefix="cmarl-bench-") as out:
-        s = run_zenoh(cfg, out, quiet=True, secure=secure, role_checkpoints=role_checkpoints)
+        s = run_zenoh(cfg, out, quiet=True, secure=secure, role_checkpoints=role_checkpoints,
+                      routers=routers)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     machine_after = cpu_times()
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -70,7 +73,7 @@ def measure_zenoh(n_agents: int = 5, steps: int = 4000, preset: str = "paper",
         # start-up (imports, sessions) included: an upper bound on the per-round cost
         "cpu_ms_per_round_all_processes": 1e3 * cpu / steps,
         "peak_rss_mb_per_process": after.ru_maxrss / 1024.0,
-        "processes": n_agents + 3,
+        "processes": n_agents + 2 + routers,
         # of the machine's CPU time during the run: stolen by the hypervisor (a VM's noisy
         # neighbours) and left idle; None where /proc/stat does not exist
         "steal_share": share(machine_before, machine_after, "steal"),

@@ -18,13 +18,15 @@ rounds), never their costs or their generators.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from runtime.config import Config, max_agents
 from runtime.files import BAD_FIELDS, StateFileError, StateLog
 from runtime.keys import Keys
 from runtime.messages import TICK_SLACK, Document, Event, Report, Restart, Tick
-from runtime.role import Role
+from runtime.role import Role, TokenGrace
 from runtime.transport import Transport
 
 from .metrics import MetricsFile, multiplier_spread
@@ -48,6 +50,7 @@ class Recorder(Role):
                   cfg.steps, cfg.log_every, game.exact, range(cfg.agents),
                   (game.n_states, game.n_actions, game.critic_dim), log=log,
                   checkpoint=checkpoint)
+        rec.grace = TokenGrace.of(cfg, transport)
         saved = rec.state_log.load(keys.run_id) if rec.state_log else None
         if saved is not None:
             rec._restore(saved, checkpoint)
@@ -80,6 +83,8 @@ class Recorder(Role):
         self.resumed = False
         self.first_row = -1
         self.restart_reason = ""  # why we were restarted, as our supervisor tells it
+        self.clock = time.monotonic
+        self.grace = TokenGrace(0.0)  # from_config sets the run's
 
     # -- checkpoint -------------------------------------------------------------------------------
 
@@ -247,10 +252,19 @@ class Recorder(Role):
         if n is None:
             return
         if alive:
+            self.grace.back(n)
             self.dead.discard(n)
-        else:
-            self.dead.add(n)
-            self._flush_ready()
+        elif not self.grace.hold(n, self.clock()):
+            self._gone(n)
+
+    def _gone(self, n: int) -> None:
+        self.dead.add(n)
+        self._flush_ready()
+
+    def poll(self, now: float) -> None:
+        """A token lost for longer than the grace counts as its agent's end."""
+        for n in self.grace.expired(now):
+            self._gone(n)
 
     def on_report(self, key: str, payload: bytes) -> None:
         msg = self.decode(payload, Report)

@@ -87,6 +87,8 @@ class Config:
     # -- distributed runtime
     round_deadline: float = _f(10.0, "seconds a role waits for a live agent before dropping it")
     lease_ms: int = _f(2000, "Zenoh transport lease on every process (failure detection)")
+    token_grace: float = _f(3.0, "client mode: seconds a lost liveliness token has to come back "
+                            "(a router restarted or failed over) before its role counts as gone")
     checkpoint_every: int = _f(1000, "rounds between agent checkpoints (0: only on clean exit)")
 
     def as_toml(self) -> str:
@@ -319,6 +321,9 @@ def validate(cfg: Config) -> Config:
         math.isfinite(cfg.round_deadline) and cfg.round_deadline > 0,
         f"round_deadline must be a positive number of seconds, got {cfg.round_deadline}",
     )
+    need(math.isfinite(cfg.token_grace) and 0 <= cfg.token_grace < cfg.round_deadline,
+         f"token_grace must lie in [0, round_deadline={cfg.round_deadline}) seconds, got "
+         f"{cfg.token_grace}")
     need(100 <= cfg.lease_ms <= 600_000,
          f"lease_ms must lie in [100, 600000] milliseconds, got {cfg.lease_ms}")
     need(cfg.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {cfg.checkpoint_every}")

@@ -75,6 +75,7 @@ class LoopbackTransport(Transport):
         self.bus = bus
         self._owned: list[Closeable] = []
         self._closed = False
+        self._down = False
 
     def _own(self, entry: Closeable) -> Closeable:
         self._owned.append(entry)
@@ -86,6 +87,8 @@ class LoopbackTransport(Transport):
 
     def put(self, key: str, payload: bytes) -> None:
         self._check()
+        if self._down:
+            return  # no link: lost, as a Zenoh client's put while its router is gone
         payload = bytes(payload)
         for entry in self.bus._routes(key):
             self.bus.enqueue(_deliver, entry, key, payload)
@@ -145,6 +148,43 @@ class LoopbackTransport(Transport):
         for entry in reversed(self._owned):
             entry.close()
         self._owned.clear()
+
+    def link(self, up: bool) -> None:
+        """What a Zenoh client sees when its link to its router goes, then comes back (for
+        tests of ``tokens_follow_links``). Down: what it puts is lost, and so is whatever is
+        still queued for it; every token goes for it, and its tokens go for everyone else. Up:
+        its subscriptions, watches and tokens are back, and it is told of every token again."""
+        self._check()
+        if up != self._down:
+            return
+        entries = [e for e in self._owned if isinstance(e, (_Entry, _Invalidating))]
+        watches = [e for e in entries if isinstance(e, _Entry)
+                   and e._registry is self.bus.watchers]
+        tokens = [e for e in self._owned if isinstance(e, _Token) and e.open]
+        if not up:
+            for w in watches:
+                for key in sorted(self.bus.tokens):
+                    if key_matches(w.item[0], key):
+                        self.bus.enqueue(w.item[1], key, False)  # told now, though cut off
+            for e in entries:
+                e.close()  # closed entries get nothing still queued for them
+            for token in tokens:
+                token.close()
+                token.open = True  # ours still: it comes back with the link
+            self._down = True
+            return
+        self._down = False
+        for token in tokens:
+            token.open = False
+            token.__init__(self.bus, token.key)  # announced to everyone else
+        for e in entries:
+            entry = e.entry if isinstance(e, _Invalidating) else e
+            entry._registry.append(entry)
+        self.bus.invalidate()
+        for w in watches:
+            for key in sorted(self.bus.tokens):
+                if key_matches(w.item[0], key):
+                    self.bus.enqueue(_notify, w, key, True)
 
 
 def _deliver(entry: _Entry, key: str, payload: bytes) -> None:

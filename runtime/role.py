@@ -67,5 +67,40 @@ class Role:
         self._handles = []
 
 
+class TokenGrace:
+    """Lost liveliness tokens that may yet come back (``Transport.tokens_follow_links``).
+
+    A role calls ``hold(who, now)`` when a token goes: False means it counts as gone now (no
+    grace: peers, or the loopback bus); True means wait. ``back(who)`` when it appears: True if it had
+    been held, so its holder never left, and what was sent to it meanwhile may be lost (the
+    role sends it again). ``expired(now)`` lists those held longer than the grace: gone.
+    """
+
+    def __init__(self, seconds: float):
+        self.seconds = seconds
+        self.since: dict = {}
+
+    @classmethod
+    def of(cls, cfg, transport: Transport) -> "TokenGrace":
+        return cls(cfg.token_grace if transport.tokens_follow_links else 0.0)
+
+    def hold(self, who, now: float) -> bool:
+        if self.seconds <= 0:
+            return False
+        self.since.setdefault(who, now)
+        return True
+
+    def back(self, who) -> bool:
+        return self.since.pop(who, None) is not None
+
+    def expired(self, now: float) -> list:
+        if not self.since:
+            return []
+        gone = [w for w, t in self.since.items() if now - t > self.seconds]
+        for w in gone:
+            del self.since[w]
+        return gone
+
+
 def _stderr_log(text: str) -> None:
     print(text, file=sys.stderr, flush=True)

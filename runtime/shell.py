@@ -111,11 +111,22 @@ def session_for(args, mode: str | None = None, lease_ms: int = 2000, listen=None
     if mode == "client" or identity is not None:
         listen = []  # a client reaches everyone through the router
     listen = listen if listen is not None else (args.listen or ["tcp/127.0.0.1:0"])
-    conf = make_config(mode, [args.connect], listen, lease_ms, args.zenoh_config)
+    endpoints = endpoints_of(args)
+    conf = make_config(mode, endpoints, listen, lease_ms, args.zenoh_config)
     if identity is not None:
         identity.apply(conf)
-    return ZenohTransport.open(conf, retry_for=args.connect_timeout, stopped=stopped,
-                               endpoint=args.connect if identity is not None else None)
+    t = ZenohTransport.open(conf, retry_for=args.connect_timeout, stopped=stopped,
+                            endpoint=endpoints[0] if identity is not None else None)
+    t.tokens_follow_links = mode == "client" or not listen
+    return t
+
+
+def endpoints_of(args) -> list[str]:
+    """The routers of ``--connect``: one endpoint, or several meshed ones, comma-separated."""
+    endpoints = [e.strip() for e in args.connect.split(",") if e.strip()]
+    if not endpoints:
+        raise TransportError("--connect names no endpoint")
+    return endpoints
 
 
 def checkpoint_of(args, name: str) -> str | None:
@@ -140,9 +151,9 @@ def identity_of(args) -> Identity | None:
     if identity.run != args.run:
         raise TransportError(f"the identity {path} belongs to run {identity.run!r}, "
                              f"not {args.run!r}")
-    if not args.connect.startswith("tls/"):
-        raise TransportError(f"an identity logs in over TLS: --connect must be a tls/ "
-                             f"endpoint, got {args.connect}")
+    if not all(e.startswith("tls/") for e in endpoints_of(args)):
+        raise TransportError(f"an identity logs in over TLS: --connect must name tls/ "
+                             f"endpoints, got {args.connect}")
     return identity
 
 

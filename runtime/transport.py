@@ -38,6 +38,12 @@ class Transport(ABC):
     implementation may serve faster than the rest.
     """
 
+    # Whether a liveliness token can vanish while its holder lives: true where tokens travel
+    # through routers (a Zenoh client, or a peer with no listen endpoint), since a token goes
+    # with the link to a router that dies, and comes back when its holder reconnects. The roles
+    # then give a lost token ``token_grace`` seconds before they count its holder as gone.
+    tokens_follow_links = False
+
     @abstractmethod
     def put(self, key: str, payload: bytes) -> None:
         """Send ``payload`` reliably to every subscriber whose expression matches ``key``."""

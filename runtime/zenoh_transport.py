@@ -133,9 +133,14 @@ def make_config(mode: str = "peer", connect: list[str] | None = None,
         conf.insert_json5("mode", json.dumps(mode))
         if connect:
             conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-            # fail fast when the router is not there yet; open_session retries with back-off
-            conf.insert_json5("connect/exit_on_failure", json.dumps({mode: True}))
+            # a role fails fast when no router is there yet (open_session retries with
+            # back-off); a router meshed with others starts while they may be down, and keeps
+            # trying to reach them
+            conf.insert_json5("connect/exit_on_failure", json.dumps({mode: mode != "router"}))
             conf.insert_json5("connect/timeout_ms", json.dumps({mode: 1000}))
+            if mode == "router":
+                conf.insert_json5("connect/retry", json.dumps(
+                    {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
         if listen is not None:
             conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
         conf.insert_json5("scouting/multicast/enabled", "false")

@@ -7,7 +7,7 @@ import pytest
 
 from runtime.config import PRESETS, load_config
 from agent import checkpoint as ckpt
-from cmarl.loopback_run import LoopbackRun
+from cmarl.loopback_run import LoopbackRun, run_loopback
 from zhelpers import lambdas, rows
 
 
@@ -348,3 +348,66 @@ def test_an_environment_restarted_after_its_last_step_sends_it_again_and_ends(tm
     run.finish(figures=False)
     assert (tmp_path / "r" / "metrics.csv").read_bytes() == \
         (tmp_path / "plain" / "metrics.csv").read_bytes()
+
+
+def _flap(run, transports, deliveries: int) -> None:
+    """Their links go (as a router's death takes a client's), the rest of the run goes on
+    for ``deliveries`` deliveries, and the links come back, in the order given."""
+    for t in transports:
+        t.link(False)
+    run.bus.run(max_deliveries=deliveries)
+    for t in transports:
+        t.link(True)
+
+
+def _flapping_run(tmp_path, name, **over):
+    cfg = load_config("paper", None, {"transport": "loopback", "steps": 1500, **over})
+    now = [0.0]
+    run = LoopbackRun(cfg, str(tmp_path / name), quiet=True, clock=lambda: now[0],
+                      tokens_follow_links=True)
+    run.start()
+    return cfg, run, now
+
+
+def test_links_that_come_back_within_the_grace_lose_nothing(tmp_path):
+    """Each role's link goes in turn, then every link at once (a lone router restarted): what
+    was in flight is lost and every token goes for a moment. Within token_grace nobody counts
+    as gone, each role sends again what the others may have missed, and the bytes are those
+    of the run that lost nothing."""
+    cfg, run, _ = _flapping_run(tmp_path, "flap")
+    flaps = [(300, lambda: [run.agents[2].transport]), (500, lambda: [run.env.transport]),
+             (700, lambda: [run.topology.transport]), (900, lambda: [run.recorder.transport]),
+             (1100, lambda: [r.transport for r in reversed(run.roles())])]
+    for at, which in flaps:
+        run.advance(until=at)
+        _flap(run, which(), 40)
+    run.advance()
+    s = run.finish()
+    assert s["events"] == [] and s["live_agents"] == [0, 1, 2, 3, 4]
+    run_loopback(cfg, str(tmp_path / "calm"), quiet=True)
+    assert (tmp_path / "flap" / "metrics.csv").read_bytes() == \
+        (tmp_path / "calm" / "metrics.csv").read_bytes()
+
+
+def test_without_the_grace_a_flapping_link_is_a_leave(tmp_path):
+    _, run, _ = _flapping_run(tmp_path, "nograce", token_grace=0.0)
+    run.advance(until=300)
+    _flap(run, [run.agents[2].transport], 40)
+    run.advance()
+    assert ("leave", 2, "liveliness lost") in [(e[2], e[1], e[3]) for e in run.env.events]
+
+
+def test_a_link_gone_longer_than_the_grace_is_a_leave(tmp_path):
+    cfg, run, now = _flapping_run(tmp_path, "long")
+    run.advance(until=300)
+    agent = run.agents[2]
+    agent.transport.link(False)
+    run.advance()
+    assert run.env.k < 310, "the others wait for it within the grace"
+    now[0] += cfg.token_grace + 0.1
+    for role in run.roles():
+        role.poll(now[0])
+    run.advance()
+    assert [(e[1], e[2]) for e in run.env.events] == [(2, "leave")]
+    assert 2 not in run.topology.members
+    assert run.env.k == cfg.steps

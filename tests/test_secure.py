@@ -189,6 +189,14 @@ def _kill_join_and_restart(tmp_path, started):
             capture_output=True, text=True, timeout=60, cwd=REPO)
         assert status.returncode == 0, status.stderr
         assert "6 agents live" in status.stdout
+        # and the router: every role is its client, and reconnects to the one the launcher
+        # starts again on its endpoint; the tokens are back within token_grace, nobody leaves
+        w.until_round(2500)
+        os.kill(next(p["pid"] for p in run.processes() if p["role"] == "router"), signal.SIGKILL)
+        deadline = time.monotonic() + 60
+        while len([p for p in run.processes() if p["role"] == "router"]) < 2:
+            assert time.monotonic() < deadline, "the router was not restarted"
+            w.t.pump(0.05)
     finally:
         w.close()
     assert run.wait() == 0, run.stderr_text
@@ -200,6 +208,7 @@ def _kill_join_and_restart(tmp_path, started):
     assert restarted.returncode == 0, log
     assert "resumes from its checkpoint of round" in log
     s = run.summary()
+    assert [r["role"] for r in s["restarts"]] == ["router"]
     assert s["live_agents"] == [0, 1, 2, 3, 4, 6]
     assert [(e["event"], e["agent"]) for e in s["events"]] == \
         [("join", 6), ("join", 4), ("leave", 1), ("join", 1)]

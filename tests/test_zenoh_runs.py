@@ -600,3 +600,34 @@ def test_a_killed_environment_and_topology_resume_and_the_run_is_unchanged(tmp_p
     run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
     assert (tmp_path / "run" / "metrics.csv").read_bytes() == \
         (tmp_path / "loop" / "metrics.csv").read_bytes()
+
+
+@pytest.mark.parametrize("routers", [1, 2], ids=["one-router", "two-meshed"])
+def test_a_client_mode_run_loses_its_router_and_the_run_is_unchanged(tmp_path, routers):
+    """In client mode every message and every liveliness token goes through a router. Killed,
+    one router is restarted on its endpoint and the roles reconnect; of two meshed ones, the
+    roles of the dead one fail over to the other. Within token_grace nobody counts as gone,
+    whatever was lost on the way is sent again, and metrics.csv is the loopback run's."""
+    steps, seed = 3000, 5
+    out = str(tmp_path / "run")
+    run = Launched(out, "--steps", str(steps), "--seed", str(seed), "--routers", str(routers),
+                   env={"CMARL_ZENOH_MODE": "client"})
+    name = "router" if routers == 1 else "router-0"  # router-0: the environment's and ours
+    w = Watcher(run)
+    try:
+        w.until_round(1000)
+        os.kill(next(p["pid"] for p in run.processes() if p["role"] == name), signal.SIGKILL)
+        deadline = time.monotonic() + 60
+        while len([p for p in run.processes() if p["role"] == name]) < 2:
+            assert time.monotonic() < deadline, f"the {name} was not restarted"
+            w.t.pump(0.05)
+    finally:
+        w.close()
+    assert run.wait() == 0, run.stderr_text
+    s = run.summary()
+    assert [(r["role"], r["reason"]) for r in s["restarts"]] == [(name, "exited with code -9")]
+    assert s["events"] == []  # the tokens came back within the grace: nobody left
+    cfg = load_config(None, os.path.join(out, "config.toml"), {"transport": "loopback"})
+    run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
+    assert (tmp_path / "run" / "metrics.csv").read_bytes() == \
+        (tmp_path / "loop" / "metrics.csv").read_bytes()

@@ -39,13 +39,14 @@ class Launched:
     preset unless ``args`` name another: these runs test the runtime, whose figures (spreads,
     rounds) the paper's dual makes simple to state."""
 
-    def __init__(self, out_dir: str, *args: str, timeout: float = 240.0):
+    def __init__(self, out_dir: str, *args: str, timeout: float = 240.0, env: dict | None = None):
         self.out_dir = out_dir
         preset = [] if "--preset" in args else ["--preset", "paper"]
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "cmarl.cli", "run", "--transport", "zenoh", "--quiet",
              "--out", out_dir, *preset, *args],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO)
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO,
+            env=dict(os.environ, **(env or {})))
         self.timeout = timeout
         self.endpoint = self.run_id = "\0"  # until the ready line names them
         line = self.proc.stdout.readline().decode()

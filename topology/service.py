@@ -24,7 +24,7 @@ from runtime.files import BAD_FIELDS, StateFileError, StateLog
 from runtime.keys import Keys
 from runtime.messages import (JoinReply, JoinRequest, MessageError, Restart, Tick, Weights,
                               decode)
-from runtime.role import Role
+from runtime.role import Role, TokenGrace
 from runtime.seeds import ROLE_TOPOLOGY, role_rng
 from runtime.transport import Transport
 
@@ -70,6 +70,7 @@ class TopologyService(Role):
         self.state_log = StateLog(checkpoint, self.KIND) if checkpoint else None
         self.resumed_at: float | None = None  # when a resumed service started
         self.restart_reason = ""  # why we were restarted, as our supervisor tells it
+        self.grace = TokenGrace.of(cfg, transport)
 
     # -- checkpoint -------------------------------------------------------------------------------
 
@@ -140,15 +141,20 @@ class TopologyService(Role):
         if n is None:
             return
         if alive:
+            if self.grace.back(n):  # it never left; rows sent to it meanwhile may be lost
+                self.transport.await_subscribers([self.keys.weights(n)], self.grace.seconds)
             self.live.add(n)
             self.granted.pop(n, None)
             self._resend(n)  # its rows may have gone out before it subscribed
-        else:
-            self.live.discard(n)
-            if n in self.members:
-                self.members.remove(n)
-                self._save()
-                self.log(f"agent {n} left: out of the weights from round {self.sent_until}")
+        elif not self.grace.hold(n, self.clock()):
+            self._gone(n)
+
+    def _gone(self, n: int) -> None:
+        self.live.discard(n)
+        if n in self.members:
+            self.members.remove(n)
+            self._save()
+            self.log(f"agent {n} left: out of the weights from round {self.sent_until}")
 
     def on_join(self, payload: bytes) -> bytes:
         try:
@@ -201,7 +207,10 @@ class TopologyService(Role):
     def poll(self, now: float) -> None:
         """A granted id whose agent never declared its token is freed again, and leaves the
         weights not sent yet (it would be a neighbour that never gossips). A resumed service
-        drops, after the same wait, the members that left while it was down."""
+        drops, after the same wait, the members that left while it was down. A token lost
+        for longer than the grace counts as its agent's leave."""
+        for n in self.grace.expired(now):
+            self._gone(n)
         if self.resumed_at is not None and now - self.resumed_at > self.cfg.round_deadline:
             self.resumed_at = None
             gone = [n for n in self.members if n not in self.live and n not in self.granted]
