@@ -232,9 +232,9 @@ def test_killed_router_env_topology_and_recorder_restart_and_the_run_is_unchange
     from runtime.config import load_config
 
     steps = 4000
-    c = Compose(tmp_path, steps=steps, agents=3)
+    c = Compose(tmp_path, steps=steps, agents=5)
     try:
-        c("up", "-d", "--scale", "agent=3", timeout=600)
+        c("up", "-d", "--scale", "agent=5", timeout=600)
         keys = Keys(c.run_id)
         kills = (("router", 800), ("env", 1600), ("topology", 2400), ("recorder", 3200))
         for service, at in kills:
