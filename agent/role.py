@@ -46,6 +46,7 @@ from .learner import (
     softmax_policy,
 )
 
+RECORDER = "recorder"  # in our TokenGrace's schedule beside the neighbours' ids
 GOSSIP_WINDOW = 64  # rounds ahead a neighbour's gossip is buffered; further ahead is refused
 # Reports kept to send again to a recorder that comes back. The environment starts no step while
 # the recorder is away, so only those of the steps in flight when it went are missed: a lease's
@@ -117,7 +118,9 @@ class AgentRole(Role):
         self.committed = (self.state, first_gossip_round)
         self.max_agents = max_agents
         self.sent_reports: deque = deque(maxlen=reports_kept(cfg))  # encoded, oldest first
-        self.recorder_gone = False
+        self.reports_sent = 0  # ever
+        self.recorder_gone: int | None = None  # reports_sent when the recorder's token went
+        self.recents = 0  # how many of the last reports go again while the recorder is due
         self._alts_cache = None
         # A missing environment must not leave us waiting forever: with ``env_timeout`` set
         # (process runs), give up when its token has not been seen for env_timeout seconds
@@ -181,13 +184,21 @@ class AgentRole(Role):
 
     def on_recorder(self, key: str, alive: bool) -> None:
         """A recorder that comes back (restarted, resumed from its checkpoint) gets our recent
-        reports again: it keeps those of the rows it has not written."""
+        reports again: it keeps those of the rows it has not written. With a grace (client
+        mode), those sent since it went, and a few before, go again for a grace period."""
         if not alive:
-            self.recorder_gone = True
-        elif self.recorder_gone:
-            self.recorder_gone = False
-            for payload in self.sent_reports:
-                self.transport.put(self.keys.report(self.id), payload)
+            if self.recorder_gone is None:
+                self.recorder_gone = self.reports_sent
+        elif self.recorder_gone is not None:
+            self.recents = self.reports_sent - self.recorder_gone + 8
+            self.recorder_gone = None
+            self._reports_again(len(self.sent_reports))
+            self.grace.again(RECORDER, self.clock())
+
+    def _reports_again(self, count: int) -> None:
+        kept = self.sent_reports
+        for payload in list(kept)[max(0, len(kept) - count):]:
+            self.transport.put(self.keys.report(self.id), payload)
 
     def on_env(self, key: str, alive: bool) -> None:
         self.env_since = None if alive else self.clock()
@@ -222,7 +233,7 @@ class AgentRole(Role):
         if n is None or n == self.id:
             return
         if alive:
-            if self.grace.back(n):  # it never left; our gossip to it meanwhile may be lost
+            if self.grace.back(n, self.clock()):  # it never left; our gossip may be lost
                 self._gossip_again(n)
             self.dead.discard(n)
         elif not self.grace.hold(n, self.clock()):
@@ -239,7 +250,6 @@ class AgentRole(Role):
         if not sent:
             return
         key = self.keys.gossip(n, self.id)
-        self.transport.await_subscribers([key], self.grace.seconds)
         for payload in sent:
             self.transport.put(key, payload)
 
@@ -496,6 +506,11 @@ class AgentRole(Role):
         grace counts as its leave."""
         for n in self.grace.expired(now):
             self._gone(n)
+        for n in self.grace.due(now):
+            if n == RECORDER:
+                self._reports_again(self.recents)
+            else:
+                self._gossip_again(n)
         if self.env_timeout is not None and not self.finished and self.env_since is not None:
             started = self.round is not None
             limit = self.cfg.round_deadline if started else self.env_timeout
@@ -527,6 +542,7 @@ class AgentRole(Role):
                          None if table is None else table.ravel(), self.game.n_states,
                          self.game.n_actions).encode()
         self.sent_reports.append(payload)
+        self.reports_sent += 1
         self.transport.put(self.keys.report(self.id), payload)
 
     def _finish(self) -> None:

@@ -230,10 +230,11 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         recorder.start()
         started = None
         ready = False
-        live_roles: set[str] = set()
+        seen_roles: set[str] = set()  # every role whose token has been up, if only once
 
         def on_alive(key: str, alive: bool) -> None:
-            (live_roles.add if alive else live_roles.discard)(key.rsplit("/alive/", 1)[-1])
+            if alive:
+                seen_roles.add(key.rsplit("/alive/", 1)[-1])
 
         transport.watch_liveliness(f"{keys.prefix}/alive/**", on_alive)
         wanted = {"env", "topology", *(f"agent/{n}" for n in range(cfg.agents))}
@@ -262,7 +263,7 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
                                    f"row waits for reports that did not come (was this process "
                                    f"paused or cut off for longer than the lease?) "
                                    f"(see {out_dir}/logs/)")
-            if not ready and wanted <= live_roles:
+            if not ready and wanted <= seen_roles:
                 ready = True  # one line a script or test can wait on (no sleeps)
                 print(f"cmarl: ready endpoint={endpoint} run={run_id} dir={out_dir}", flush=True)
             if started is None and recorder.last_row >= 0:

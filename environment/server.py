@@ -179,7 +179,7 @@ class EnvironmentServer(Role):
         if n is None or self.finished:
             return
         if alive:
-            if self.grace.back(n):  # it never left: what we sent it meanwhile may be lost
+            if self.grace.back(n, self.clock()):  # it never left: what we sent may be lost
                 return self._send_again(n)
             self.live.add(n)
             if not self.started:
@@ -202,9 +202,8 @@ class EnvironmentServer(Role):
         """Agent n's token went and came back within the grace (a router restarted or failed
         over): the observation of step k may not have reached it, nor its action us. It gets
         the observation again; an agent that had acted on it sends its action again."""
-        if not self.started or n not in self.market or n in self.actions:
-            return
-        self.transport.await_subscribers([self.keys.obs(n)], self.grace.seconds)
+        if not self.started or self.finished or n not in self.market or n in self.actions:
+            return self.grace.settle(n)  # it has answered this step (or is out of it)
         self.transport.put(self.keys.obs(n), self._observation(n).encode())
 
     def _event(self, agent: int, what: str, reason: str) -> None:
@@ -352,6 +351,8 @@ class EnvironmentServer(Role):
         lost for longer than the grace counts as its agent's leave."""
         for n in self.grace.expired(now):
             self._gone(n)
+        for n in self.grace.due(now):
+            self._send_again(n)
         if not self.started and self.resumed is not None and not self.finished \
                 and {"recorder", "topology"} <= self.roles_live \
                 and now - self.resume_since > self.cfg.round_deadline:

@@ -252,7 +252,7 @@ class Recorder(Role):
         if n is None:
             return
         if alive:
-            self.grace.back(n)
+            self.grace.back(n, self.clock())
             self.dead.discard(n)
         elif not self.grace.hold(n, self.clock()):
             self._gone(n)
@@ -265,6 +265,7 @@ class Recorder(Role):
         """A token lost for longer than the grace counts as its agent's end."""
         for n in self.grace.expired(now):
             self._gone(n)
+        self.grace.due(now)  # nothing to send again: only the schedule to clear
 
     def on_report(self, key: str, payload: bytes) -> None:
         msg = self.decode(payload, Report)

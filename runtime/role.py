@@ -67,18 +67,25 @@ class Role:
         self._handles = []
 
 
+RESEND_EVERY = 0.25  # seconds between sends again to a holder whose token came back
+
+
 class TokenGrace:
     """Lost liveliness tokens that may yet come back (``Transport.tokens_follow_links``).
 
     A role calls ``hold(who, now)`` when a token goes: False means it counts as gone now (no
-    grace: peers, or the loopback bus); True means wait. ``back(who)`` when it appears: True if it had
-    been held, so its holder never left, and what was sent to it meanwhile may be lost (the
-    role sends it again). ``expired(now)`` lists those held longer than the grace: gone.
+    grace: peers, or the loopback bus); True means wait. ``back(who, now)`` when it appears:
+    True if it had been held, so its holder never left, and what was sent to it meanwhile may
+    be lost: the role sends it again at once, and again whenever ``due(now)`` names it, every
+    RESEND_EVERY seconds for a grace period. A link's first moments after a failover can lose
+    a put too (a route or a subscriber not known yet), and a duplicate costs the receiver one
+    refused message. ``expired(now)`` lists those held longer than the grace: gone.
     """
 
     def __init__(self, seconds: float):
         self.seconds = seconds
         self.since: dict = {}
+        self.resend: dict = {}  # who -> (until, next send again)
 
     @classmethod
     def of(cls, cfg, transport: Transport) -> "TokenGrace":
@@ -88,10 +95,35 @@ class TokenGrace:
         if self.seconds <= 0:
             return False
         self.since.setdefault(who, now)
+        self.resend.pop(who, None)
         return True
 
-    def back(self, who) -> bool:
-        return self.since.pop(who, None) is not None
+    def back(self, who, now: float) -> bool:
+        if self.since.pop(who, None) is None:
+            return False
+        self.again(who, now)
+        return True
+
+    def again(self, who, now: float) -> None:
+        """Name ``who`` in ``due`` for a grace period from now."""
+        if self.seconds > 0:
+            self.resend[who] = (now + self.seconds, now + RESEND_EVERY)
+
+    def settle(self, who) -> None:
+        """Nothing more to send ``who`` again (it has answered)."""
+        self.resend.pop(who, None)
+
+    def due(self, now: float) -> list:
+        if not self.resend:
+            return []
+        out = []
+        for who, (until, at) in list(self.resend.items()):
+            if now >= until:
+                del self.resend[who]
+            elif now >= at:
+                self.resend[who] = (until, now + RESEND_EVERY)
+                out.append(who)
+        return out
 
     def expired(self, now: float) -> list:
         if not self.since:

@@ -78,13 +78,14 @@ def test_a_run_across_namespaces_writes_the_bytes_of_the_loopback_run(tmp_path):
 
 
 def test_a_short_soak_of_mixed_faults_loses_no_row(tmp_path):
-    """Kill, add, freeze, cut and loss, every 3 s or so, from a seed: the run completes, every row
-    holds every agent it lists, and summary.json lists each fault with what it did."""
+    """Kill, add, freeze, cut and loss, every 2 s or so, from a seed: the run completes, every row
+    holds every agent it lists, and summary.json lists each fault with what it did. Every 2 s, so
+    that the first kill's restart comes early enough to be checked on a fast machine too."""
     from cmarl.netlab import main
 
     out = str(tmp_path / "soak")
     steps = 3500
-    assert main(["--soak", "--every", "3", "--steps", str(steps), "--out", out,
+    assert main(["--soak", "--every", "2", "--steps", str(steps), "--out", out,
                  "--time-limit", "240", "--fault-seed", "2"]) == 0
     s = summary(out)
     assert s["soak"]["rows"] == s["soak"]["rows_expected"] == steps // 10 + 1

@@ -141,8 +141,7 @@ class TopologyService(Role):
         if n is None:
             return
         if alive:
-            if self.grace.back(n):  # it never left; rows sent to it meanwhile may be lost
-                self.transport.await_subscribers([self.keys.weights(n)], self.grace.seconds)
+            self.grace.back(n, self.clock())  # if it never left, rows sent to it may be lost
             self.live.add(n)
             self.granted.pop(n, None)
             self._resend(n)  # its rows may have gone out before it subscribed
@@ -211,6 +210,8 @@ class TopologyService(Role):
         for longer than the grace counts as its agent's leave."""
         for n in self.grace.expired(now):
             self._gone(n)
+        for n in self.grace.due(now):
+            self._resend(n)
         if self.resumed_at is not None and now - self.resumed_at > self.cfg.round_deadline:
             self.resumed_at = None
             gone = [n for n in self.members if n not in self.live and n not in self.granted]
