@@ -6,6 +6,7 @@ figures beside the bare lockstep prototype."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import resource
@@ -300,6 +301,21 @@ def cmd_bench(args) -> int:
     return 0
 
 
+@contextlib.contextmanager
+def zenoh_mode(mode: str):
+    """CMARL_ZENOH_MODE set to ``mode`` (peer or client) inside the block: the launcher and
+    every child it starts read it."""
+    before = os.environ.get("CMARL_ZENOH_MODE")
+    os.environ["CMARL_ZENOH_MODE"] = mode
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("CMARL_ZENOH_MODE", None)
+        else:
+            os.environ["CMARL_ZENOH_MODE"] = before
+
+
 def comparison_args(prog: str, doc: str, argv=None):
     """The options of a comparison script (--agents, --steps, --repeats); None, said on
     stderr, when they are out of range."""
@@ -314,6 +330,15 @@ def comparison_args(prog: str, doc: str, argv=None):
         print(f"{prog}: --agents >= 1, --steps >= 10, --repeats >= 1", file=sys.stderr)
         return None
     return args
+
+
+def compare(prog: str, doc: str, modes: tuple, measure, argv=None) -> int:
+    """The main of a comparison script: its options, then ``interleaved``; its exit code."""
+    args = comparison_args(prog, doc, argv)
+    if args is None:
+        return 2
+    interleaved(modes, measure, args.agents, args.steps, args.repeats)
+    return 0
 
 
 def interleaved(modes: tuple, measure, agents: int, steps: int, repeats: int) -> None:

@@ -13,33 +13,21 @@ machine's speed falls on all alike:
 
 from __future__ import annotations
 
-import os
 import sys
 
-from .bench import comparison_args, interleaved, measure_zenoh
+from .bench import compare, measure_zenoh, zenoh_mode
 
 MODES = ("peer-1", "peer-2", "client-1", "client-2")
 
 
 def measure(mode: str, agents: int, steps: int) -> dict:
-    zenoh_mode, routers = mode.split("-")
-    before = os.environ.get("CMARL_ZENOH_MODE")
-    os.environ["CMARL_ZENOH_MODE"] = zenoh_mode  # the launcher and every child read it
-    try:
+    kind, routers = mode.split("-")
+    with zenoh_mode(kind):
         return measure_zenoh(agents, steps, routers=int(routers))
-    finally:
-        if before is None:
-            del os.environ["CMARL_ZENOH_MODE"]
-        else:
-            os.environ["CMARL_ZENOH_MODE"] = before
 
 
 def main(argv=None) -> int:
-    args = comparison_args("lab.router_bench", __doc__, argv)
-    if args is None:
-        return 2
-    interleaved(MODES, measure, args.agents, args.steps, args.repeats)
-    return 0
+    return compare("lab.router_bench", __doc__, MODES, measure, argv)
 
 
 if __name__ == "__main__":

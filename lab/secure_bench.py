@@ -15,33 +15,20 @@ Each figure is the median over the repeats; CPU is that of all the run's process
 
 from __future__ import annotations
 
-import os
 import sys
 
-from .bench import comparison_args, interleaved, measure_zenoh
+from .bench import compare, measure_zenoh, zenoh_mode
 
 MODES = ("peers", "clients", "secure")
 
 
 def measure(mode: str, agents: int, steps: int) -> dict:
-    old = os.environ.get("CMARL_ZENOH_MODE")
-    if mode == "clients":
-        os.environ["CMARL_ZENOH_MODE"] = "client"  # read by every child the launcher starts
-    try:
+    with zenoh_mode("client" if mode == "clients" else "peer"):
         return measure_zenoh(agents, steps, secure=mode == "secure")
-    finally:
-        if old is None:
-            os.environ.pop("CMARL_ZENOH_MODE", None)
-        else:
-            os.environ["CMARL_ZENOH_MODE"] = old
 
 
 def main(argv=None) -> int:
-    args = comparison_args("lab.secure_bench", __doc__, argv)
-    if args is None:
-        return 2
-    interleaved(MODES, measure, args.agents, args.steps, args.repeats)
-    return 0
+    return compare("lab.secure_bench", __doc__, MODES, measure, argv)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ import sys
 import tempfile
 import time
 
-from .bench import comparison_args, interleaved, measure_zenoh
+from .bench import compare, measure_zenoh
 
 MODES = ("without", "with")
 
@@ -47,13 +47,11 @@ def save_cost_us(repeats: int = 2000) -> float:
 
 
 def main(argv=None) -> int:
-    args = comparison_args("lab.supervision_bench", __doc__, argv)
-    if args is None:
-        return 2
-    interleaved(MODES, lambda mode, agents, steps: measure_zenoh(
-        agents, steps, role_checkpoints=mode == "with"), args.agents, args.steps, args.repeats)
-    print(f"one environment checkpoint: {save_cost_us():.1f} us")
-    return 0
+    code = compare("lab.supervision_bench", __doc__, MODES, lambda mode, agents, steps:
+                   measure_zenoh(agents, steps, role_checkpoints=mode == "with"), argv)
+    if code == 0:
+        print(f"one environment checkpoint: {save_cost_us():.1f} us")
+    return code
 
 
 if __name__ == "__main__":

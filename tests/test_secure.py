@@ -24,7 +24,8 @@ from runtime.messages import Gossip, Stop
 from runtime.secure import load_identity
 from runtime.transport import TransportError
 from runtime.zenoh_transport import ZenohTransport, make_config
-from zhelpers import REPO, Launched, Watcher, lambdas, pump_until, rows, zenoh_transport
+from zhelpers import (REPO, Launched, Watcher, kill_until_restarted, lambdas, pump_until, rows,
+                      zenoh_transport)
 
 pytestmark = pytest.mark.zenoh
 
@@ -192,11 +193,7 @@ def _kill_join_and_restart(tmp_path, started):
         # and the router: every role is its client, and reconnects to the one the launcher
         # starts again on its endpoint; the tokens are back within token_grace, nobody leaves
         w.until_round(2500)
-        os.kill(next(p["pid"] for p in run.processes() if p["role"] == "router"), signal.SIGKILL)
-        deadline = time.monotonic() + 60
-        while len([p for p in run.processes() if p["role"] == "router"]) < 2:
-            assert time.monotonic() < deadline, "the router was not restarted"
-            w.t.pump(0.05)
+        kill_until_restarted(run, w, "router")
     finally:
         w.close()
     assert run.wait() == 0, run.stderr_text

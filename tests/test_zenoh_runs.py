@@ -20,8 +20,8 @@ from runtime.config import load_config
 from runtime.keys import Keys
 from runtime.messages import VERSION, Action, Event, Gossip, Observation, Report, Tick, Weights
 from cmarl.loopback_run import run_loopback
-from zhelpers import (REPO, Launched, Watcher, free_endpoint, lambdas, pump_until, rows,
-                      zenoh_transport)
+from zhelpers import (REPO, Launched, Watcher, free_endpoint, kill_until_restarted, lambdas,
+                      pump_until, rows, zenoh_transport)
 
 pytestmark = pytest.mark.zenoh
 
@@ -528,13 +528,7 @@ def test_a_killed_router_is_restarted_and_the_run_does_not_notice(tmp_path):
     joiner = None
     try:
         w.until_round(800)
-        first = next(p["pid"] for p in run.processes() if p["role"] == "router")
-        os.kill(first, signal.SIGKILL)
-        # the launcher's processes.json names the new router once it is started
-        deadline = time.monotonic() + 60
-        while len([p for p in run.processes() if p["role"] == "router"]) < 2:
-            assert time.monotonic() < deadline, "the router was not restarted"
-            w.t.pump(0.05)
+        kill_until_restarted(run, w, "router")
         w.until_round(1500)
         joiner = subprocess.Popen(
             [sys.executable, "-m", "cmarl.cli", "agent", "--connect", run.endpoint,
@@ -580,12 +574,7 @@ def test_a_killed_environment_and_topology_resume_and_the_run_is_unchanged(tmp_p
     try:
         for role, at in (("env", 700), ("topology", 1600)):
             w.until_round(at)
-            pid = next(p["pid"] for p in run.processes() if p["role"] == role)
-            os.kill(pid, signal.SIGKILL)
-            deadline = time.monotonic() + 60
-            while len([p for p in run.processes() if p["role"] == role]) < 2:
-                assert time.monotonic() < deadline, f"the {role} was not restarted"
-                w.t.pump(0.05)
+            kill_until_restarted(run, w, role)
     finally:
         w.close()
     assert run.wait() == 0, run.stderr_text
@@ -616,11 +605,7 @@ def test_a_client_mode_run_loses_its_router_and_the_run_is_unchanged(tmp_path, r
     w = Watcher(run)
     try:
         w.until_round(1000)
-        os.kill(next(p["pid"] for p in run.processes() if p["role"] == name), signal.SIGKILL)
-        deadline = time.monotonic() + 60
-        while len([p for p in run.processes() if p["role"] == name]) < 2:
-            assert time.monotonic() < deadline, f"the {name} was not restarted"
-            w.t.pump(0.05)
+        kill_until_restarted(run, w, name)
     finally:
         w.close()
     assert run.wait() == 0, run.stderr_text

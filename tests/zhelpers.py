@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -114,6 +115,17 @@ def pump_until(transport, predicate, timeout: float, what: str):
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout} s waiting for {what}")
         transport.pump(0.05)
+
+
+def kill_until_restarted(run: "Launched", watcher: "Watcher", role: str,
+                         timeout: float = 60.0) -> None:
+    """SIGKILL the process of ``role`` (its first entry in processes.json); return once the
+    launcher lists the one it started in its place."""
+    os.kill(next(p["pid"] for p in run.processes() if p["role"] == role), signal.SIGKILL)
+    deadline = time.monotonic() + timeout
+    while len([p for p in run.processes() if p["role"] == role]) < 2:
+        assert time.monotonic() < deadline, f"the {role} was not restarted"
+        watcher.t.pump(0.05)
 
 
 def rows(out_dir):
