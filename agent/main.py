@@ -16,8 +16,8 @@ from environment import game_from_config
 from runtime.config import Config, load_config
 from runtime.files import atomic_write
 from runtime.keys import Keys
-from runtime.messages import Document, JoinReply, JoinRequest
-from runtime.shell import ask, identity_of, serve, session_for, setup
+from runtime.messages import JOIN_AGAIN, Document, JoinReply, JoinRequest
+from runtime.shell import ask, identity_of, serve, session_for, setup, stopped
 from runtime.transport import Transport, TransportError
 
 from . import checkpoint as ckpt
@@ -40,11 +40,20 @@ def fetch_config(transport: Transport, keys: Keys, timeout: float) -> Config:
 
 
 def ask_to_join(transport: Transport, keys: Keys, agent_id, timeout: float) -> JoinReply:
-    reply = ask(transport, keys.join, JoinRequest(agent_id).encode(), JoinReply, timeout,
-                 f"the topology service of run {keys.run_id!r} did not answer the join request")
-    if not reply.accepted:
-        raise TransportError(f"join refused: {reply.reason}")
-    return reply
+    """The topology's grant; TransportError on a refusal, or after ``timeout`` seconds of
+    refusals to ask again (an id whose previous process still counts as live)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        reply = ask(transport, keys.join, JoinRequest(agent_id).encode(), JoinReply, timeout,
+                    f"the topology service of run {keys.run_id!r} did not answer the join "
+                    f"request")
+        if reply.accepted:
+            return reply
+        if not reply.reason.startswith(JOIN_AGAIN) or time.monotonic() >= deadline:
+            raise TransportError(f"join refused: {reply.reason}")
+        if stopped():
+            raise KeyboardInterrupt
+        time.sleep(0.25)  # a back-off between requests: the grace ends on the topology's clock
 
 
 def pool_of(args) -> str | None:

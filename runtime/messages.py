@@ -346,6 +346,11 @@ class JoinRequest(Message):
     agent: int | None
 
 
+# The start of a refusal that is not final: the id's previous process lost its token less than
+# token_grace ago, and counts as live until then (a client restarted at once); ask again.
+JOIN_AGAIN = "ask again"
+
+
 @message("join_reply", agent=_int, accepted=_BOOL, reason=_TEXT, round=_int)
 class JoinReply(Message):
     """The id granted (or the refusal) and the first round whose consensus weights list it

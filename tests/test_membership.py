@@ -411,3 +411,28 @@ def test_a_link_gone_longer_than_the_grace_is_a_leave(tmp_path):
     assert [(e[1], e[2]) for e in run.env.events] == [(2, "leave")]
     assert 2 not in run.topology.members
     assert run.env.k == cfg.steps
+
+
+def test_an_agent_restarted_within_the_grace_is_asked_to_wait_then_rejoins(tmp_path):
+    """A client's new process asks for its id while the others still hold its old token: the
+    topology tells it to ask again (JOIN_AGAIN) until the grace has ended everywhere, so that no
+    role takes the new process's token for the old one's return."""
+    from runtime.messages import JOIN_AGAIN
+
+    cfg, run, now = _flapping_run(tmp_path, "quick")
+    run.advance(until=400)
+    kill(run, 2)
+    run.advance()
+    with pytest.raises(RuntimeError, match=JOIN_AGAIN):
+        run.add_agent(2)
+    now[0] += cfg.token_grace + 0.1
+    for role in run.roles():
+        role.poll(now[0])
+    with pytest.raises(RuntimeError, match=JOIN_AGAIN):  # just ended: not yet everywhere
+        run.add_agent(2)
+    now[0] += 1.1
+    run.add_agent(2)
+    run.advance()
+    s = run.finish()
+    assert [(e["event"], e["agent"]) for e in s["events"]] == [("leave", 2), ("join", 2)]
+    assert s["live_agents"] == [0, 1, 2, 3, 4]

@@ -180,9 +180,11 @@ def _kill_join_and_restart(tmp_path, started):
         w.until_event("join", 4, timeout=60.0)
         w.until_round(1000)
         os.kill(run.pid_of_agent(1), signal.SIGKILL)
-        w.until_event("leave", 1)
+        # restarted at once: the others hold its token for token_grace still, and the topology
+        # has it ask again until the grace is over
         restarted = agent(os.path.join(agents, "agent-1"), "--checkpoint-dir",
                           os.path.join(out, "checkpoints"))
+        w.until_event("leave", 1)
         w.until_event("join", 1, timeout=60.0)
         status = subprocess.run(
             [sys.executable, "-m", "cmarl.cli", "status", "--connect", run.endpoint, "--run",

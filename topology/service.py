@@ -15,6 +15,7 @@ there: it sends each live agent its rows again and goes on drawing the same matr
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -22,13 +23,16 @@ import numpy as np
 from runtime.config import Config, max_agents
 from runtime.files import BAD_FIELDS, StateFileError, StateLog
 from runtime.keys import Keys
-from runtime.messages import (JoinReply, JoinRequest, MessageError, Restart, Tick, Weights,
-                              decode)
+from runtime.messages import (JOIN_AGAIN, JoinReply, JoinRequest, MessageError, Restart, Tick,
+                              Weights, decode)
 from runtime.role import Role, TokenGrace
 from runtime.seeds import ROLE_TOPOLOGY, role_rng
 from runtime.transport import Transport
 
 from .weights import WeightGenerator, check_doubly_stochastic_batch, generator_from_config
+
+
+EXPIRY_MARGIN = 1.0  # seconds an id whose grace ended is refused still (JOIN_AGAIN)
 
 
 class TopologyService(Role):
@@ -71,6 +75,7 @@ class TopologyService(Role):
         self.resumed_at: float | None = None  # when a resumed service started
         self.restart_reason = ""  # why we were restarted, as our supervisor tells it
         self.grace = TokenGrace.of(cfg, transport)
+        self.expired_at: dict[int, float] = {}  # when an agent's grace ended (client mode)
 
     # -- checkpoint -------------------------------------------------------------------------------
 
@@ -166,6 +171,14 @@ class TopologyService(Role):
             if n >= self.max_agents:
                 return JoinReply(n, False, f"id {n} is beyond max_agents={self.max_agents}",
                                  self.env_round).encode()
+            if n in self.grace.since or \
+                    self.clock() - self.expired_at.get(n, -math.inf) < EXPIRY_MARGIN:
+                # its token went and may yet come back, or its grace ended just now here and
+                # perhaps not yet at the environment, which would take the new process's token
+                # for the old one's return
+                return JoinReply(n, False, f"{JOIN_AGAIN}: agent {n}'s token is gone, and it "
+                                 f"counts as live for token_grace = {self.grace.seconds:g} s",
+                                 self.env_round).encode()
             if n in self.live:
                 return JoinReply(n, False, f"agent {n} is live already", self.env_round).encode()
         else:
@@ -209,6 +222,7 @@ class TopologyService(Role):
         drops, after the same wait, the members that left while it was down. A token lost
         for longer than the grace counts as its agent's leave."""
         for n in self.grace.expired(now):
+            self.expired_at[n] = now
             self._gone(n)
         for n in self.grace.due(now):
             self._resend(n)
