@@ -171,11 +171,7 @@ class TopologyService(Role):
             if n >= self.max_agents:
                 return JoinReply(n, False, f"id {n} is beyond max_agents={self.max_agents}",
                                  self.env_round).encode()
-            if n in self.grace.since or \
-                    self.clock() - self.expired_at.get(n, -math.inf) < EXPIRY_MARGIN:
-                # its token went and may yet come back, or its grace ended just now here and
-                # perhaps not yet at the environment, which would take the new process's token
-                # for the old one's return
+            if self._settling(n):
                 return JoinReply(n, False, f"{JOIN_AGAIN}: agent {n}'s token is gone, and it "
                                  f"counts as live for token_grace = {self.grace.seconds:g} s",
                                  self.env_round).encode()
@@ -185,7 +181,8 @@ class TopologyService(Role):
             # first the start-up slots still waiting for their agent, then ids never used
             taken = self.live | self.granted.keys()
             free = [i for i in self.members if i not in taken] + \
-                [i for i in range(self.max_agents) if i not in self.members and i not in taken]
+                [i for i in range(self.max_agents) if i not in self.members and i not in taken
+                 and not self._settling(i)]
             if not free:
                 return JoinReply(0, False, f"no free id below max_agents={self.max_agents}",
                                  self.env_round).encode()
@@ -199,6 +196,13 @@ class TopologyService(Role):
             self._save()
             self.log(f"agent {n} joins: in the weights from round {first}")
         return JoinReply(n, True, "", first).encode()
+
+    def _settling(self, n: int) -> bool:
+        """Whether agent n's token went and may yet come back, or its grace ended here just
+        now and perhaps not yet at the environment: a new process given n now would have its
+        token taken for the old one's return."""
+        return n in self.grace.since or \
+            self.clock() - self.expired_at.get(n, -math.inf) < EXPIRY_MARGIN
 
     def _rows_since_left(self, n: int) -> int:
         """The first round of a (re)joiner's rows. An agent back soon after it left is still in
