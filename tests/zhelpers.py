@@ -119,11 +119,12 @@ def pump_until(transport, predicate, timeout: float, what: str):
 
 def kill_until_restarted(run: "Launched", watcher: "Watcher", role: str,
                          timeout: float = 60.0) -> None:
-    """SIGKILL the process of ``role`` (its first entry in processes.json); return once the
-    launcher lists the one it started in its place."""
-    os.kill(next(p["pid"] for p in run.processes() if p["role"] == role), signal.SIGKILL)
+    """SIGKILL the running process of ``role`` (its last entry in processes.json); return once
+    the launcher lists the one it started in its place."""
+    entries = [p for p in run.processes() if p["role"] == role]
+    os.kill(entries[-1]["pid"], signal.SIGKILL)
     deadline = time.monotonic() + timeout
-    while len([p for p in run.processes() if p["role"] == role]) < 2:
+    while len([p for p in run.processes() if p["role"] == role]) <= len(entries):
         assert time.monotonic() < deadline, f"the {role} was not restarted"
         watcher.t.pump(0.05)
 
