@@ -182,6 +182,30 @@ def test_compose_run_survives_a_kill_an_add_and_a_restart(images, tmp_path):
     assert left == [], "compose down left containers behind"
 
 
+def _kill_until_restarted(c, service: str) -> None:
+    """SIGKILL the cmarl process of ``service`` in its container (by its pid, as the host sees
+    it); return once compose's restart policy has started the container again."""
+    (container,) = c.ids(service)
+    top = subprocess.run(["docker", "top", container, "-eo", "pid,args"],
+                         capture_output=True, text=True, check=True).stdout.splitlines()
+    (pid,) = [int(line.split()[0]) for line in top[1:] if f" {service} " in f"{line} "
+              and "cmarl" in line and "entrypoint" not in line]
+    # its start events from now on: the restart
+    events = subprocess.Popen(["docker", "events", "--since", f"{time.time():.3f}",
+                               "--filter", f"container={container}",
+                               "--filter", "event=start", "--format", "{{.Status}}"],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        os.kill(pid, 9)
+        ready, _, _ = select.select([events.stdout], [], [], 120)
+        assert ready and events.stdout.readline().strip() == "start", \
+            f"{service} was not restarted"
+    finally:
+        events.kill()
+        events.wait()
+        events.stdout.close()
+
+
 def test_a_secure_compose_run_completes_and_refuses_strangers(images, tmp_path):
     from cmarl.secure import create
     from runtime.transport import TransportError
@@ -205,8 +229,12 @@ def test_a_secure_compose_run_completes_and_refuses_strangers(images, tmp_path):
             ZenohTransport.open(make_config("peer", [f"tcp/127.0.0.1:{c.port}"],
                                             ["tcp/127.0.0.1:0"]), retry_for=20.0,
                                 endpoint=endpoint)
+        _until_round(watcher, keys, 1000)
         watcher.close()
         watcher = None
+        # every role is a client of the router: killed, compose restarts it, they reconnect,
+        # and within token_grace nobody leaves
+        _kill_until_restarted(c, "router")
         s = c.recorder_done()
         assert s["steps"] == steps and s["metrics_rows"] == steps // 10 + 1
         assert s["live_agents"] == [0, 1, 2] and s["events"] == []
@@ -241,25 +269,7 @@ def test_killed_router_env_topology_and_recorder_restart_and_the_run_is_unchange
             w = _client(f"tcp/127.0.0.1:{c.port}")
             _until_round(w, keys, at)
             w.close()
-            (container,) = c.ids(service)
-            top = subprocess.run(["docker", "top", container, "-eo", "pid,args"],
-                                 capture_output=True, text=True, check=True).stdout.splitlines()
-            (pid,) = [int(line.split()[0]) for line in top[1:] if f" {service} " in f"{line} "
-                      and "cmarl" in line and "entrypoint" not in line]
-            # compose's restart policy starts it again: its start events from before the kill
-            events = subprocess.Popen(["docker", "events", "--since", f"{time.time():.3f}",
-                                       "--filter", f"container={container}",
-                                       "--filter", "event=start", "--format", "{{.Status}}"],
-                                      stdout=subprocess.PIPE, text=True)
-            try:
-                os.kill(pid, 9)  # the role's process in our own container, by its pid
-                ready, _, _ = select.select([events.stdout], [], [], 120)
-                assert ready and events.stdout.readline().strip() == "start", \
-                    f"{service} was not restarted"
-            finally:
-                events.kill()
-                events.wait()
-                events.stdout.close()
+            _kill_until_restarted(c, service)
         s = c.recorder_done()
         run_dir = os.path.join(c.runs, c.run_id)
         assert s["metrics_rows"] == steps // 10 + 1 and s["events"] == []
