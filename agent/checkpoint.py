@@ -11,6 +11,7 @@ import os
 import numpy as np
 
 from runtime.files import atomic_write
+from runtime.seeds import generator_at
 
 from .learner import AgentState
 
@@ -67,8 +68,7 @@ def load(directory: str, agent_id: int, expect_dims: tuple[int, int, int]):
             tracker=np.array(data["constraint_avg"], dtype=float),
             tracker_prev=np.array(data["constraint_avg"], dtype=float),
         )
-        rng = np.random.Generator(np.random.PCG64())
-        rng.bit_generator.state = json.loads(str(data["rng_state"]))
+        rng = generator_at(json.loads(str(data["rng_state"])))
         round_done = int(data["round"])
     except CheckpointError:
         raise

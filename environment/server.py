@@ -19,11 +19,11 @@ import time
 import numpy as np
 
 from runtime.config import Config
-from runtime.files import BAD_FIELDS, StateFileError, StateLog
+from runtime.files import StateFileError, StateLog, fields_of
 from runtime.keys import Keys
 from runtime.messages import TICK_EVERY, Action, Event, Observation, Restart, Tick
 from runtime.role import Role, TokenGrace
-from runtime.seeds import ROLE_ENV, role_rng
+from runtime.seeds import ROLE_ENV, generator_at, role_rng
 from runtime.transport import Transport
 
 
@@ -91,7 +91,7 @@ class EnvironmentServer(Role):
             "finished": self.finished})
 
     def _restore(self, doc: dict, path: str) -> None:
-        try:
+        with fields_of(path):
             if doc["seed"] != self.cfg.seed or doc["steps"] != self.cfg.steps:
                 raise StateFileError(f"{path} was saved by a run of seed {doc['seed']} and "
                                      f"{doc['steps']} steps, not this config's")
@@ -119,12 +119,7 @@ class EnvironmentServer(Role):
             fresh = {int(n) for n in doc["fresh"]}
             if not fresh <= set(market):
                 raise StateFileError(f"{path}: admitted agents outside the market")
-            rng = np.random.Generator(np.random.PCG64())
-            rng.bit_generator.state = doc["rng"]
-        except StateFileError:
-            raise
-        except BAD_FIELDS as exc:
-            raise StateFileError(f"{path} is missing or has bad fields: {exc!r}") from None
+            rng = generator_at(doc["rng"])
         if not isinstance(finished, bool):
             raise StateFileError(f"{path} is missing or has bad fields: finished")
         self.rng, self.k, self.s, self.market, self.fresh = rng, k, s, market, fresh

@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from runtime.config import Config, max_agents
-from runtime.files import BAD_FIELDS, StateFileError, StateLog
+from runtime.files import StateFileError, StateLog, fields_of
 from runtime.keys import Keys
 from runtime.messages import TICK_SLACK, Document, Event, Report, Restart, Tick
 from runtime.role import Role, TokenGrace
@@ -98,7 +98,7 @@ class Recorder(Role):
             "events": self.events, "restarts": self.restarts, "last_eval": self.last_eval})
 
     def _restore(self, doc: dict, path: str) -> None:
-        try:
+        with fields_of(path):
             if doc["steps"] != self.steps:
                 raise StateFileError(f"{path} was saved by a run of {doc['steps']} steps")
             self.market = {int(n) for n in doc["market"]}
@@ -112,10 +112,6 @@ class Recorder(Role):
             last = doc["last_eval"]
             self.last_eval = None if last is None else (
                 int(last[0]), float(last[1]), [float(g) for g in last[2]])
-        except StateFileError:
-            raise
-        except BAD_FIELDS as exc:
-            raise StateFileError(f"{path} is missing or has bad fields: {exc!r}") from None
         self.resumed = True
 
     @property

@@ -7,6 +7,7 @@ that saves every step: appends, not renames."""
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -77,6 +78,18 @@ class StateFileError(ValueError):
 
 # what reading the fields of a hostile or damaged checkpoint can raise
 BAD_FIELDS = (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError)
+
+
+@contextlib.contextmanager
+def fields_of(path: str):
+    """Reading a checkpoint's fields inside the block: what a damaged or hostile one raises
+    (BAD_FIELDS) becomes a StateFileError naming ``path``."""
+    try:
+        yield
+    except StateFileError:
+        raise  # a ValueError too, and said already
+    except BAD_FIELDS as exc:
+        raise StateFileError(f"{path} is missing or has bad fields: {exc!r}") from None
 
 
 class StateLog:

@@ -10,3 +10,10 @@ ROLE_ENV, ROLE_TOPOLOGY, ROLE_AGENT = 1, 2, 3
 
 def role_rng(seed: int, role: int, agent: int = 0) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(role, agent))))
+
+
+def generator_at(state) -> np.random.Generator:
+    """A generator where a checkpoint left one: ``state`` is its ``bit_generator.state``."""
+    rng = np.random.Generator(np.random.PCG64())
+    rng.bit_generator.state = state
+    return rng

@@ -21,12 +21,12 @@ import time
 import numpy as np
 
 from runtime.config import Config, max_agents
-from runtime.files import BAD_FIELDS, StateFileError, StateLog
+from runtime.files import StateFileError, StateLog, fields_of
 from runtime.keys import Keys
 from runtime.messages import (JOIN_AGAIN, JoinReply, JoinRequest, MessageError, Restart, Tick,
                               Weights, decode)
 from runtime.role import Role, TokenGrace
-from runtime.seeds import ROLE_TOPOLOGY, role_rng
+from runtime.seeds import ROLE_TOPOLOGY, generator_at, role_rng
 from runtime.transport import Transport
 
 from .weights import WeightGenerator, check_doubly_stochastic_batch, generator_from_config
@@ -90,7 +90,7 @@ class TopologyService(Role):
                               for r, (ids, w) in rows.items()} for n, rows in self.sent.items()}})
 
     def _restore(self, doc: dict, path: str) -> None:
-        try:
+        with fields_of(path):
             if doc["seed"] != self.cfg.seed:
                 raise StateFileError(f"{path} was saved by a run of seed {doc['seed']}, not "
                                      f"{self.cfg.seed}")
@@ -101,12 +101,7 @@ class TopologyService(Role):
                 raise StateFileError(f"{path} holds impossible members or rounds")
             sent = {int(n): {int(r): ([int(j) for j in ids], np.asarray(w, dtype=float))
                              for r, (ids, w) in rows.items()} for n, rows in doc["sent"].items()}
-            rng = np.random.Generator(np.random.PCG64())
-            rng.bit_generator.state = doc["rng"]
-        except StateFileError:
-            raise
-        except BAD_FIELDS as exc:
-            raise StateFileError(f"{path} is missing or has bad fields: {exc!r}") from None
+            rng = generator_at(doc["rng"])
         self.members, self.sent_until, self.env_round = members, sent_until, env_round
         self.sent, self.rng = sent, rng
         self.resumed_at = self.clock()
