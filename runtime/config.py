@@ -87,7 +87,7 @@ class Config:
     # -- distributed runtime
     round_deadline: float = _f(10.0, "seconds a role waits for a live agent before dropping it")
     lease_ms: int = _f(2000, "Zenoh transport lease on every process (failure detection)")
-    token_grace: float = _f(3.0, "client mode: seconds a lost liveliness token has to come back "
+    token_grace: float = _f(5.0, "client mode: seconds a lost liveliness token has to come back "
                             "(a router restarted or failed over) before its role counts as gone")
     checkpoint_every: int = _f(1000, "rounds between agent checkpoints (0: only on clean exit)")
 

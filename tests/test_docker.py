@@ -75,12 +75,12 @@ class Compose:
     def ids(self, service: str) -> list[str]:
         return self("ps", "-q", service).stdout.split()
 
-    def recorder_done(self) -> dict:
+    def recorder_done(self, timeout: float = 300.0) -> dict:
         """Wait for the recorder container to exit 0 (its logs say why not) and return the
         run's summary.json."""
         (recorder,) = self.ids("recorder")
         r = subprocess.run(["docker", "wait", recorder], capture_output=True, text=True,
-                           timeout=900)
+                           timeout=timeout)
         assert r.stdout.strip() == "0", self("logs", "recorder", check=False).stdout[-3000:]
         with open(os.path.join(self.runs, self.run_id, "summary.json")) as fh:
             return json.load(fh)
