@@ -321,9 +321,9 @@ def validate(cfg: Config) -> Config:
         math.isfinite(cfg.round_deadline) and cfg.round_deadline > 0,
         f"round_deadline must be a positive number of seconds, got {cfg.round_deadline}",
     )
-    need(math.isfinite(cfg.token_grace) and 0 <= cfg.token_grace < cfg.round_deadline,
-         f"token_grace must lie in [0, round_deadline={cfg.round_deadline}) seconds, got "
-         f"{cfg.token_grace}")
+    # a grace as long as the round deadline is allowed: the deadline then acts first
+    need(math.isfinite(cfg.token_grace) and 0 <= cfg.token_grace <= 600,
+         f"token_grace must lie in [0, 600] seconds, got {cfg.token_grace}")
     need(100 <= cfg.lease_ms <= 600_000,
          f"lease_ms must lie in [100, 600000] milliseconds, got {cfg.lease_ms}")
     need(cfg.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {cfg.checkpoint_every}")
