@@ -224,7 +224,6 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
             load_identity(os.path.join(secure_dir, "recorder")).apply(conf)
         transport = ZenohTransport.open(conf, retry_for=30.0, inbox=keys.metrics_inbox,
                                         endpoint=endpoint if secure else None)
-        transport.tokens_follow_links = mode == "client" or secure
         log = (lambda text: None) if quiet else None
         recorder = Recorder.from_config(cfg, game, transport, keys, out_dir, log=log)
         recorder.start()

@@ -115,10 +115,8 @@ def session_for(args, mode: str | None = None, lease_ms: int = 2000, listen=None
     conf = make_config(mode, endpoints, listen, lease_ms, args.zenoh_config)
     if identity is not None:
         identity.apply(conf)
-    t = ZenohTransport.open(conf, retry_for=args.connect_timeout, stopped=stopped,
-                            endpoint=endpoints[0] if identity is not None else None)
-    t.tokens_follow_links = mode == "client" or not listen
-    return t
+    return ZenohTransport.open(conf, retry_for=args.connect_timeout, stopped=stopped,
+                               endpoint=endpoints[0] if identity is not None else None)
 
 
 def endpoints_of(args) -> list[str]:

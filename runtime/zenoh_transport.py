@@ -152,6 +152,17 @@ def make_config(mode: str = "peer", connect: list[str] | None = None,
     return conf
 
 
+def tokens_follow_links(conf: zenoh.Config) -> bool:
+    """Whether a session of ``conf`` reaches the others through routers only (a client, or a
+    peer that listens nowhere), so that its tokens, and theirs for it, go with its link to a
+    router (Transport.tokens_follow_links)."""
+    mode = json.loads(conf.get_json("mode")) or "peer"
+    listen = json.loads(conf.get_json("listen/endpoints"))
+    if isinstance(listen, dict):  # Zenoh's defaults, per mode
+        listen = listen.get(mode)
+    return mode == "client" or not listen
+
+
 def open_session(conf: zenoh.Config, retry_for: float = 30.0, stopped=None,
                  endpoint: str | None = None) -> zenoh.Session:
     """Open a session, retrying while the router is not up yet (connect with retry, no sleeps
@@ -261,8 +272,9 @@ class ZenohTransport(Transport):
     @classmethod
     def open(cls, conf: zenoh.Config, retry_for: float = 30.0, inbox: str | None = None,
              stopped=None, endpoint: str | None = None) -> "ZenohTransport":
-        return cls(open_session(conf, retry_for, stopped, endpoint), inbox=inbox,
-                   stopped=stopped)
+        t = cls(open_session(conf, retry_for, stopped, endpoint), inbox=inbox, stopped=stopped)
+        t.tokens_follow_links = tokens_follow_links(conf)
+        return t
 
     def _tick(self, every: float) -> None:
         while not self._ticker_stop.wait(every):

@@ -193,3 +193,17 @@ def test_await_subscribers_names_the_keys_nobody_listens_to_and_then_none(net):
     a.put(key, b"first")
     net.until(lambda: got == [b"first"], "the first put after the wait")
     assert a.await_subscribers([lonely], 0.2) == [lonely]
+
+
+def test_tokens_follow_links_for_clients_and_peers_that_listen_nowhere():
+    """A role's grace on lost tokens hangs on this: true only where every link of the session
+    goes through a router."""
+    import zenoh
+
+    from runtime.zenoh_transport import make_config, tokens_follow_links
+
+    router = ["tcp/127.0.0.1:7447"]
+    assert tokens_follow_links(make_config("client", router, [], 2000))
+    assert tokens_follow_links(make_config("peer", router, [], 2000))
+    assert not tokens_follow_links(make_config("peer", router, ["tcp/127.0.0.1:0"], 2000))
+    assert not tokens_follow_links(zenoh.Config())  # Zenoh's default: a peer that listens
