@@ -89,6 +89,8 @@ def build_parser(lab: bool = True) -> argparse.ArgumentParser:
     _config_args(p)
     p.add_argument("--out", metavar="DIR", help="run directory (default runs/<timestamp>)")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no role logs")
+    p.add_argument("--no-figures", action="store_true",
+                   help="draw no figures at the end (`cmarl plot DIR` draws them any time)")
     p.add_argument("--secure", action="store_true",
                    help="credentials, mutual TLS and an access-controlled router for this run "
                         "(DIR/secure/); every role a client of the router (docs/security.md)")
@@ -279,12 +281,14 @@ def cmd_run(args) -> int:
         if cfg.transport == "loopback":
             from .loopback_run import run_loopback
 
-            summary = run_loopback(cfg, out, progress=bar, quiet=args.quiet, bound=bound)
+            summary = run_loopback(cfg, out, progress=bar, quiet=args.quiet, bound=bound,
+                                   figures=not args.no_figures)
         else:
             from .launcher import run_zenoh
 
             summary = run_zenoh(cfg, out, progress=bar, quiet=args.quiet, bound=bound,
-                                secure=args.secure, routers=args.routers)
+                                secure=args.secure, routers=args.routers,
+                                figures=not args.no_figures)
     finally:
         bar.close()
     summary["rho"] = rho

@@ -140,7 +140,7 @@ class Children:
 def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
               run_id: str | None = None, endpoint: str | None = None,
               bound: Bound | None = None, secure: bool = False,
-              role_checkpoints: bool = True, routers: int = 1) -> dict:
+              role_checkpoints: bool = True, routers: int = 1, figures: bool = True) -> dict:
     """With ``secure``, DIR/secure/ gets the run's credentials (cmarl/secure.py), the router
     enforces its access control, and every role, this process included, is a client of it over
     mutual TLS with its own identity. ``role_checkpoints=False`` (for lab/supervision_bench.py):
@@ -325,7 +325,8 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         return finish_recorded_run(cfg, out_dir, game, bound, recorder, wall,
                                    extra={"run_id": run_id, "endpoint": endpoint,
                                           **({"secure": True} if secure else {}),
-                                          **({"restarts": restarts} if restarts else {})})
+                                          **({"restarts": restarts} if restarts else {})},
+                                   figures=figures)
     finally:
         if transport is not None:
             try:

@@ -60,13 +60,13 @@ def finish_run(cfg: Config, out_dir: str, game, bound: Bound, metrics, wall: flo
 
 
 def finish_recorded_run(cfg: Config, out_dir: str, game, bound: Bound, recorder, wall: float,
-                        extra: dict | None = None) -> dict:
+                        extra: dict | None = None, figures: bool = True) -> dict:
     """finish_run for a Zenoh run, from what its recorder saw: who reported the last row,
     the join and leave events, the messages it refused."""
     events = [(e["round"], e["agent"], e["event"], e["reason"]) for e in recorder.events]
     return finish_run(cfg, out_dir, game, bound, recorder, wall, transport="zenoh",
                       live=recorder.final["ids"], events=events,
-                      dropped=sum(recorder.dropped.values()), extra=extra)
+                      dropped=sum(recorder.dropped.values()), extra=extra, figures=figures)
 
 
 def print_summary(s: dict, out: str) -> None:
