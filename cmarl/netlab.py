@@ -384,7 +384,6 @@ def main(argv=None) -> int:
     (--loss AGENT:P, --latency AGENT:MS) or at a round (--cut AGENT:ROUND:SECONDS, healed and
     the agent restarted from its checkpoint after SECONDS). Prints the summary's figures."""
     import argparse
-    import json
     import time
 
     from runtime.config import ConfigError, load_config

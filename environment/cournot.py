@@ -34,8 +34,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-# scipy (the LP and the binomial pmf of exact evaluation) is imported where it is used: agents
-# and the environment server never need it, and importing it takes most of a role's start-up.
+# scipy (the LP) is imported where it is used: agents and the environment server never need it,
+# and importing it takes most of a role's start-up.
 
 __all__ = ["Cournot", "SEED_M"]
 
@@ -533,10 +533,13 @@ def _num_like(b) -> bool:
 
 
 def _binom_pmf(n: int, p: np.ndarray) -> np.ndarray:
-    """P(Binomial(n, p_i) = s) for s = 0..n: rows i of an (len(p), n + 1) array."""
-    from scipy.stats import binom
-
-    return binom.pmf(np.arange(n + 1)[None, :], n, p[:, None])
+    """P(Binomial(n, p_i) = s) for s = 0..n: rows i of an (len(p), n + 1) array. The product
+    form, exact to rounding for n = 9 (scipy.stats would cost every evaluating process 0.4 s of
+    import for it)."""
+    s = np.arange(n + 1)
+    coef = np.array([math.comb(n, k) for k in s], dtype=float)
+    p = np.asarray(p, dtype=float)[:, None]
+    return coef * p ** s * (1.0 - p) ** (n - s)
 
 
 def _stationary(chain: np.ndarray) -> np.ndarray:
