@@ -1,10 +1,146 @@
-"""Shared fixtures: a Zenoh router on a free loopback port."""
+"""Shared fixtures (a Zenoh router on a free loopback port, the Docker images) and the shape of a
+session (docs/testing.md).
+
+The tests that start whole runs (marked `run`) or Docker stacks form one xdist group: under
+`-n 2` (the default, pyproject.toml) one worker runs them one after another, since a 5-agent run
+keeps most of both cores busy and their timing assertions want that; the other tests run in the
+other worker beside them. In that group the network-lab runs come after the others (their faults
+come by the clock, so their length grows with the load, and by then the other worker is done),
+then Docker's. Without xdist the whole session runs in that order, the other tests first.
+
+The image build (deploy/build.sh) starts with the session, in the background, when Docker tests
+are collected and an engine is reachable: the first process to collect them starts it, and the
+first test of the group waits for it to end, so that it overlaps only the tests of one process.
+"""
 
 from __future__ import annotations
+
+import fcntl
+import json
+import os
+import shutil
+import tempfile
+import threading
 
 import pytest
 
 from zhelpers import free_endpoint
+
+SHARED = "CMARL_TEST_SHARED"  # a directory every process of the session sees
+_build = None
+
+
+def _phase(item) -> int:
+    for phase, marker in ((3, "docker"), (2, "netlab"), (1, "run")):
+        if item.get_closest_marker(marker):
+            return phase
+    return 0
+
+
+def pytest_configure(config):
+    if not hasattr(config, "workerinput"):  # the controller (or the only process)
+        config._cmarl_shared = tempfile.mkdtemp(prefix="cmarl-tests-")
+        os.environ[SHARED] = config._cmarl_shared  # inherited by the workers
+
+
+def pytest_unconfigure(config):
+    shared = getattr(config, "_cmarl_shared", None)
+    if shared:
+        shutil.rmtree(shared, ignore_errors=True)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_collection_modifyitems(session, config, items):
+    items.sort(key=_phase)  # stable: each phase keeps its files' order
+    for item in items:
+        if _phase(item) > 0:
+            item.add_marker(pytest.mark.xdist_group("runs"))
+
+
+class _Build:
+    """The one background build of a session. Every process that collects Docker tests races to
+    link its locked file as the session's lock; the winner builds, holding that lock until the
+    result (exit code, output) is written, and the others wait on the lock: no polling."""
+
+    def __init__(self, shared: str):
+        self.result = os.path.join(shared, "build.json")
+        self.lock = os.path.join(shared, "build.lock")
+        self.image = None
+        self.done = threading.Event()
+        mine = os.path.join(shared, f"build.lock.{os.getpid()}")
+        fd = os.open(mine, os.O_CREAT | os.O_WRONLY, 0o600)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        try:
+            os.link(mine, self.lock)
+        except FileExistsError:
+            os.close(fd)  # another process of the session builds
+            return
+        finally:
+            os.unlink(mine)
+        from dockerhelpers import ImageBuild
+
+        self.image = ImageBuild()
+        threading.Thread(target=self._record, args=(fd,), daemon=True).start()
+
+    def _record(self, fd: int):
+        try:
+            code, out = self.image.wait()
+            tmp = self.result + ".tmp"
+            with open(tmp, "w") as fh:
+                json.dump({"code": code, "output": out[-20000:]}, fh)
+            os.replace(tmp, self.result)
+        finally:
+            os.close(fd)  # releases the lock
+            self.done.set()
+
+    def wait(self) -> dict:
+        if self.image is not None:
+            self.done.wait()
+        else:
+            with open(self.lock) as fh:
+                fcntl.flock(fh, fcntl.LOCK_SH)  # returns once the builder has let go
+        try:
+            with open(self.result) as fh:
+                return json.load(fh)
+        except FileNotFoundError:
+            return {"code": -1, "output": "the process building the images ended without a "
+                                          "result"}
+
+
+def pytest_collection_finish(session):
+    global _build
+    if session.config.option.collectonly or not any(_phase(i) == 3 for i in session.items):
+        return
+    from dockerhelpers import COMPOSE
+
+    if COMPOSE is not None and os.environ.get(SHARED):
+        _build = _Build(os.environ[SHARED])
+
+
+def pytest_runtest_setup(item):
+    if _build is not None and _phase(item) > 0:
+        _build.wait()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if _build is not None and _build.image is not None:
+        if exitstatus == pytest.ExitCode.INTERRUPTED:
+            _build.image.stop()
+        else:  # a worker done early still owes the others the build
+            _build.wait()
+            _build.image.stop()
+
+
+@pytest.fixture(scope="session")
+def images():
+    """The image cmarl:latest, built by deploy/build.sh; skips where no Docker engine is."""
+    from dockerhelpers import WHY_NOT
+
+    if _build is None:
+        pytest.skip(WHY_NOT or "no Docker test was collected at the session's start")
+    result = _build.wait()
+    assert result["code"] == 0, result["output"]
+    return "cmarl:latest"
 
 
 @pytest.fixture(scope="session")

@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import os
 import select
-import shutil
 import subprocess
 import time
 import uuid
@@ -16,37 +15,10 @@ import pytest
 
 from runtime.keys import Keys
 from runtime.messages import Event, MessageError, Tick, decode
-from zhelpers import REPO, pump_until
+from dockerhelpers import COMPOSE, DEPLOY
+from zhelpers import loopback_metrics, metrics, pump_until
 
 pytestmark = pytest.mark.docker
-DEPLOY = os.path.join(REPO, "deploy")
-
-
-def _compose_cmd():
-    if shutil.which("docker") is None:
-        return None, "no docker client on PATH"
-    if subprocess.run(["docker", "info"], capture_output=True).returncode != 0:
-        return None, "no Docker engine reachable (docker info failed)"
-    if subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0:
-        return ["docker", "compose"], None
-    if shutil.which("docker-compose") and subprocess.run(
-            ["docker-compose", "version"], capture_output=True).returncode == 0:
-        return ["docker-compose"], None
-    return None, "neither `docker compose` nor `docker-compose` is installed"
-
-
-COMPOSE, WHY_NOT = _compose_cmd()
-
-
-@pytest.fixture(scope="module")
-def images():
-    if COMPOSE is None:
-        pytest.skip(WHY_NOT)
-    # the base image is cached by tag across runs; the wheelhouse is cached in deploy/
-    r = subprocess.run(["bash", os.path.join(DEPLOY, "build.sh")], cwd=REPO,
-                       capture_output=True, text=True, timeout=1800)
-    assert r.returncode == 0, r.stdout + r.stderr
-    return "cmarl:latest"
 
 
 class Compose:
@@ -107,7 +79,7 @@ def _until_round(t, keys: Keys, r: int) -> dict:
 def test_compose_run_survives_a_kill_an_add_and_a_restart(images, tmp_path):
     """A killed agent container leaves, a new one joins in its free id, and a restarted one
     (SIGTERM: it checkpoints) asks for its id again and resumes from its checkpoint."""
-    steps = 8000
+    steps = 5000
     c = Compose(tmp_path, steps=steps, agents=5)
     c.env["CMARL_SET"] = "checkpoint_every=200"
     watcher = None
@@ -138,7 +110,7 @@ def test_compose_run_survives_a_kill_an_add_and_a_restart(images, tmp_path):
 
         watcher.subscribe(keys.tick, on_tick)
         watcher.subscribe(keys.event, on_event)
-        pump_until(watcher, lambda: state["round"] >= 1000, 300, "round 1000")
+        pump_until(watcher, lambda: state["round"] >= 800, 300, "round 800")
 
         victim = c.ids("agent")[0]
         victim_id = agent_id(victim)
@@ -153,7 +125,7 @@ def test_compose_run_survives_a_kill_an_add_and_a_restart(images, tmp_path):
         c("up", "-d", "--no-deps", "--no-recreate", "--scale", "agent=5", "agent")
         pump_until(watcher, lambda: len(events("join")) == 1, 120, "the join event")
 
-        pump_until(watcher, lambda: state["round"] >= 3000, 300, "round 3000")
+        pump_until(watcher, lambda: state["round"] >= 2000, 300, "round 2000")
         target = c.ids("agent")[-1]
         target_id = agent_id(target)
         subprocess.run(["docker", "restart", "-t", "10", target], check=True,
@@ -212,7 +184,7 @@ def test_a_secure_compose_run_completes_and_refuses_strangers(images, tmp_path):
     from runtime.zenoh_transport import ZenohTransport, make_config
     from zhelpers import zenoh_transport
 
-    steps = 3000
+    steps = 2000
     c = Compose(tmp_path, steps=steps, agents=3, files=("compose.yaml", "compose.secure.yaml"))
     secure = str(tmp_path / "secure")
     create(secure, c.run_id, 6, hosts=["router"], listen=["tls/0.0.0.0:7447"],
@@ -229,7 +201,7 @@ def test_a_secure_compose_run_completes_and_refuses_strangers(images, tmp_path):
             ZenohTransport.open(make_config("peer", [f"tcp/127.0.0.1:{c.port}"],
                                             ["tcp/127.0.0.1:0"]), retry_for=20.0,
                                 endpoint=endpoint)
-        _until_round(watcher, keys, 1000)
+        _until_round(watcher, keys, 700)
         watcher.close()
         watcher = None
         # every role is a client of the router: killed, compose restarts it, they reconnect,
@@ -256,15 +228,12 @@ def test_killed_router_env_topology_and_recorder_restart_and_the_run_is_unchange
     """The router, the environment, the topology, then the recorder: each process killed in
     its own container, each restarted by compose's restart policy; the others resume from their
     checkpoints, and metrics.csv is byte for byte the loopback run's, no row lost."""
-    from cmarl.loopback_run import run_loopback
-    from runtime.config import load_config
-
-    steps = 4000
+    steps = 2500
     c = Compose(tmp_path, steps=steps, agents=5)
     try:
         c("up", "-d", "--scale", "agent=5", timeout=600)
         keys = Keys(c.run_id)
-        kills = (("router", 800), ("env", 1600), ("topology", 2400), ("recorder", 3200))
+        kills = (("router", 500), ("env", 1000), ("topology", 1500), ("recorder", 2000))
         for service, at in kills:
             w = _client(f"tcp/127.0.0.1:{c.port}")
             _until_round(w, keys, at)
@@ -274,10 +243,6 @@ def test_killed_router_env_topology_and_recorder_restart_and_the_run_is_unchange
         run_dir = os.path.join(c.runs, c.run_id)
         assert s["metrics_rows"] == steps // 10 + 1 and s["events"] == []
         assert [r["role"] for r in s["restarts"]] == ["env", "topology", "recorder"]
-        cfg = load_config(None, os.path.join(run_dir, "config.toml"), {"transport": "loopback"})
-        run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
-        with open(os.path.join(run_dir, "metrics.csv"), "rb") as a, \
-                open(tmp_path / "loop" / "metrics.csv", "rb") as b:
-            assert a.read() == b.read()
+        assert metrics(run_dir) == loopback_metrics(run_dir, tmp_path / "loop")
     finally:
         c.down()

@@ -217,7 +217,7 @@ def assert_same_metrics(dir_a, dir_b, tol=1e-9):
 ])
 def test_fast_path_equals_the_per_agent_runtime(tmp_path, preset, overrides):
     cfg = load_config(preset, None, {"steps": 2000, "seed": 11, **overrides})
-    loop = run_loopback(cfg, str(tmp_path / "loopback"), quiet=True)
+    loop = run_loopback(cfg, str(tmp_path / "loopback"), quiet=True, figures=False)
     fast = run_fast(cfg, str(tmp_path / "fast"), figures=False)
     rows, evaluated = assert_same_metrics(tmp_path / "loopback", tmp_path / "fast")
     assert rows == 2000 // cfg.log_every + 1 and evaluated == 2000 // cfg.eval_every + 1

@@ -89,11 +89,24 @@ def test_loopback_run_is_golden(tmp_path, name):
 
 
 @pytest.mark.zenoh
+@pytest.mark.run
 def test_zenoh_run_is_golden(tmp_path):
-    from cmarl.launcher import run_zenoh
+    """`cmarl run` over Zenoh, every role its own process: the recorded bytes, which are the
+    loopback run's (test_loopback_run_is_golden records the same code path)."""
+    from zhelpers import Launched
 
-    run_zenoh(config("paper-seed7-1000"), str(tmp_path), quiet=True)
-    assert_same_run(str(tmp_path), "paper-seed7-1000")
+    out = str(tmp_path / "run")
+    run = Launched(out, "--steps", "1000", "--seed", "7")
+    assert run.wait() == 0, run.stderr_text
+    assert_same_run(out, "paper-seed7-1000")
+    s = run.summary()
+    assert s["transport"] == "zenoh" and s["live_agents"] == [0, 1, 2, 3, 4]
+    assert s["dropped_messages"] == 0
+    assert not [f for f in os.listdir(out) if f.endswith(".png")]  # --no-figures
+    # every agent wrote its checkpoint on clean exit, at the end of the run
+    for n in range(5):
+        with np.load(os.path.join(out, "checkpoints", f"agent-{n}.npz")) as z:
+            assert int(z["round"]) == 1000
 
 
 def rows(path):
@@ -120,6 +133,7 @@ def test_fast_path_is_golden_to_1e9(tmp_path, name):
 
 
 @pytest.mark.zenoh
+@pytest.mark.run
 def test_the_pid_dual_is_the_same_on_every_transport(tmp_path):
     """The tuned preset gossips the tracker y_n as well: loopback and Zenoh write the same
     bytes, and the fast path the same numbers to 1e-9."""
@@ -130,7 +144,7 @@ def test_the_pid_dual_is_the_same_on_every_transport(tmp_path):
     cfg = load_config("tuned", None, {"seed": 3, "steps": 1500})
     assert cfg.dual == "pid" and cfg.pid_kp > 0
     run_loopback(cfg, str(tmp_path / "loopback"), quiet=True, figures=False)
-    run_zenoh(cfg, str(tmp_path / "zenoh"), quiet=True)
+    run_zenoh(cfg, str(tmp_path / "zenoh"), quiet=True, figures=False)
     run_fast(cfg, str(tmp_path / "fast"), figures=False)
     for f in ("metrics.csv", "policy.npy"):
         assert read(tmp_path / "zenoh" / f) == read(tmp_path / "loopback" / f), f

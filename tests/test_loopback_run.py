@@ -19,7 +19,7 @@ MAX_AGENTS = 10  # max(2 N, N + 4): the width of the lambda columns
 def run(tmp_path_factory, name, preset="paper", **overrides):
     out = tmp_path_factory.mktemp(name)
     cfg = load_config(preset, None, overrides)
-    summary = run_loopback(cfg, str(out), quiet=True)
+    summary = run_loopback(cfg, str(out), quiet=True, figures=False)
     with open(out / "metrics.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     return cfg, out, summary, rows

@@ -33,7 +33,7 @@ def test_an_agent_that_dies_is_dropped_and_the_survivors_agree(tmp_path):
     run.advance(until=700)
     kill(run, 2)
     run.advance()
-    s = run.finish()
+    s = run.finish(figures=False)
     assert s["live_agents"] == [0, 1, 3, 4]
     assert [(e["event"], e["agent"], e["round"]) for e in s["events"]] == [("leave", 2, 700)]
     body = rows(tmp_path / "a")
@@ -51,7 +51,7 @@ def test_a_fault_is_deterministic_too(tmp_path):
         run.advance(until=400)
         kill(run, 0)
         run.advance()
-        run.finish()
+        run.finish(figures=False)
     assert (tmp_path / "x" / "metrics.csv").read_bytes() == \
         (tmp_path / "y" / "metrics.csv").read_bytes()
 
@@ -73,7 +73,7 @@ def test_a_hung_but_alive_agent_is_dropped_at_the_round_deadline(tmp_path):
     for a in run.agents:
         a.poll(now[0])
     run.advance()
-    s = run.finish()
+    s = run.finish(figures=False)
     assert s["live_agents"] == [0, 2, 3, 4]
     (ev,) = s["events"]
     assert (ev["event"], ev["agent"]) == ("leave", 1) and "deadline" in ev["reason"]
@@ -87,7 +87,7 @@ def test_a_new_agent_joins_gets_a_free_id_and_converges(tmp_path):
     assert new.id == 4
     assert new.first_gossip_round >= 400, "its first round in the weights lies ahead"
     run.advance()
-    s = run.finish()
+    s = run.finish(figures=False)
     assert s["live_agents"] == [0, 1, 2, 3, 4]
     assert [(e["event"], e["agent"]) for e in s["events"]] == [("join", 4)]
     body = rows(tmp_path / "j")
@@ -105,7 +105,7 @@ def test_join_refuses_a_live_id_and_ids_beyond_the_limit(tmp_path):
     with pytest.raises(RuntimeError, match="max_agents"):
         run.add_agent(99)
     run.advance()
-    run.finish()
+    run.finish(figures=False)
 
 
 def test_agent_mixing_folds_absent_neighbours_into_its_own_weight():
@@ -147,7 +147,7 @@ def test_a_granted_id_whose_agent_never_comes_is_freed(tmp_path):
     again = decode(t.query(run.keys.join, JoinRequest(None).encode(), 1.0), JoinReply)
     assert again.agent == 5, "the id is free again"
     run.advance()
-    assert run.finish()["live_agents"] == [0, 1, 2, 3, 4]
+    assert run.finish(figures=False)["live_agents"] == [0, 1, 2, 3, 4]
 
 
 def test_a_joiner_keeps_the_rows_sent_before_its_first_observation():
@@ -232,7 +232,7 @@ def test_an_agent_that_dies_after_the_last_step_does_not_stall_the_last_row(tmp_
     kill(run, 2)  # its last gossip and report were still to come
     run.advance()
     assert run.recorder.complete, f"the last row waits: {sorted(run.recorder.pending)}"
-    s = run.finish()
+    s = run.finish(figures=False)
     assert int(rows(run.out_dir)[-1]["round"]) == 200
     assert s["live_agents"] == [0, 1, 3, 4]
 
@@ -258,7 +258,7 @@ def test_the_pid_trackers_restart_on_a_market_change_and_track_the_survivors(tmp
         run.agents = [a for a in run.agents if a.id != 2]
         run.add_agent(2, resume=(saved_state, rng))
     run.advance()
-    s = run.finish()
+    s = run.finish(figures=False)
     live = [a for a in run.agents if a.id in s["live_agents"]]
     assert len(live) == {"leave": 4, "join": 6, "resume": 5}[change]
     y = np.array([a.state.tracker[0] for a in live])
@@ -288,7 +288,7 @@ def test_an_agent_restarted_within_the_rows_sent_ahead_gossips_where_they_list_i
     assert back.first_gossip_round <= 606
     run.advance()
     assert run.env.k == 1200, "no round may wait on a gossip that never comes"
-    s = run.finish()
+    s = run.finish(figures=False)
     assert s["live_agents"] == [0, 1, 2, 3, 4]
     assert [(e["event"], e["agent"]) for e in s["events"]] == [("leave", 2), ("join", 2)]
     final = lambdas(rows(tmp_path / "q")[-1])
@@ -328,7 +328,7 @@ def test_an_environment_restarted_just_after_readmitting_an_agent_sends_it_its_f
     # on the loopback bus the first one, already queued, still arrives, but over Zenoh it can
     # die with the environment)
     assert not back.dropped, back.dropped
-    s = run.finish()
+    s = run.finish(figures=False)
     assert s["live_agents"] == [1]
 
 
@@ -382,9 +382,9 @@ def test_links_that_come_back_within_the_grace_lose_nothing(tmp_path):
         run.advance(until=at)
         _flap(run, which(), 40)
     run.advance()
-    s = run.finish()
+    s = run.finish(figures=False)
     assert s["events"] == [] and s["live_agents"] == [0, 1, 2, 3, 4]
-    run_loopback(cfg, str(tmp_path / "calm"), quiet=True)
+    run_loopback(cfg, str(tmp_path / "calm"), quiet=True, figures=False)
     assert (tmp_path / "flap" / "metrics.csv").read_bytes() == \
         (tmp_path / "calm" / "metrics.csv").read_bytes()
 
@@ -433,6 +433,6 @@ def test_an_agent_restarted_within_the_grace_is_asked_to_wait_then_rejoins(tmp_p
     now[0] += 1.1
     run.add_agent(2)
     run.advance()
-    s = run.finish()
+    s = run.finish(figures=False)
     assert [(e["event"], e["agent"]) for e in s["events"]] == [("leave", 2), ("join", 2)]
     assert s["live_agents"] == [0, 1, 2, 3, 4]

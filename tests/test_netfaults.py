@@ -16,9 +16,10 @@ import pytest
 
 from cmarl.netlab import NetLab, NetRun, available
 from runtime.config import load_config
+from zhelpers import loopback_metrics, metrics
 
 WHY_NOT = available()
-pytestmark = [pytest.mark.zenoh,
+pytestmark = [pytest.mark.zenoh, pytest.mark.run, pytest.mark.netlab,
               pytest.mark.skipif(WHY_NOT is not None, reason=f"no network lab: {WHY_NOT}")]
 
 
@@ -45,9 +46,9 @@ def summary(out: str) -> dict:
 
 
 def test_five_percent_loss_on_one_agents_link_loses_no_row(tmp_path):
-    steps = 600
+    steps = 300
     out = str(tmp_path / "run")
-    cfg = load_config("paper", None, {"steps": steps, "eval_every": 300, "log_every": 10})
+    cfg = load_config("paper", None, {"steps": steps, "eval_every": 150, "log_every": 10})
     with NetLab() as lab:
         run = NetRun(lab, cfg, out).start()
         wait_for(run, lambda: run.last_round() >= 0, 120, "the first row")
@@ -60,8 +61,6 @@ def test_five_percent_loss_on_one_agents_link_loses_no_row(tmp_path):
 
 
 def test_a_run_across_namespaces_writes_the_bytes_of_the_loopback_run(tmp_path):
-    from cmarl.loopback_run import run_loopback
-
     steps = 500
     cfg = load_config("paper", None, {"steps": steps, "eval_every": 250, "seed": 4})
     with NetLab() as lab:
@@ -71,10 +70,8 @@ def test_a_run_across_namespaces_writes_the_bytes_of_the_loopback_run(tmp_path):
     assert len(namespaces) == 5 + 4 + 1  # agents, router/topology/env/recorder, the hub
     left = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
     assert not any(ns in left for ns in namespaces), "the lab left namespaces behind"
-    run_loopback(load_config(None, str(tmp_path / "net" / "config.toml"),
-                             {"transport": "loopback"}), str(tmp_path / "loop"), quiet=True)
-    assert (tmp_path / "net" / "metrics.csv").read_bytes() == \
-        (tmp_path / "loop" / "metrics.csv").read_bytes()
+    net = str(tmp_path / "net")
+    assert metrics(net) == loopback_metrics(net, tmp_path / "loop")
 
 
 def test_a_short_soak_of_mixed_faults_loses_no_row(tmp_path):

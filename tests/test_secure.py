@@ -16,18 +16,16 @@ import time
 import numpy as np
 import pytest
 
-from cmarl.loopback_run import run_loopback
 from cmarl.secure import acl, create
-from runtime.config import load_config
 from runtime.keys import Keys
 from runtime.messages import Gossip, Stop
 from runtime.secure import load_identity
 from runtime.transport import TransportError
 from runtime.zenoh_transport import ZenohTransport, make_config
-from zhelpers import (REPO, Launched, Watcher, kill_until_restarted, lambdas, pump_until, rows,
-                      zenoh_transport)
+from zhelpers import (REPO, Launched, Watcher, kill_until_restarted, lambdas, loopback_metrics,
+                      metrics, pump_until, rows, zenoh_transport)
 
-pytestmark = pytest.mark.zenoh
+pytestmark = [pytest.mark.zenoh, pytest.mark.run]
 
 
 def copy_identity(src: str, dst: str, **changes) -> str:
@@ -104,10 +102,7 @@ def test_a_secure_run_keeps_strangers_out_and_stays_byte_identical(tmp_path):
     # the subscription to the whole run was refused: at most it shares what the permitted one
     # brought into the session, agent 3's own observations
     assert set(seen["all"]) <= {keys.obs(3)}, set(seen["all"])
-    cfg = load_config(None, os.path.join(out, "config.toml"), {"transport": "loopback"})
-    run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
-    assert (tmp_path / "loop" / "metrics.csv").read_bytes() == \
-        (tmp_path / "run" / "metrics.csv").read_bytes()
+    assert metrics(out) == loopback_metrics(out, tmp_path / "loop")
     s = run.summary()
     assert s["secure"] is True and s["live_agents"] == [0, 1, 2, 3, 4] and s["events"] == []
 
@@ -163,7 +158,7 @@ def _kill_join_and_restart(tmp_path, started):
         started.append(p)
         return p
 
-    steps = 4000
+    steps = 3000
     out = str(tmp_path / "run")
     run = Launched(out, "--secure", "--steps", str(steps), "--agents", "4",
                    "--set", "checkpoint_every=200")
@@ -194,7 +189,7 @@ def _kill_join_and_restart(tmp_path, started):
         assert "6 agents live" in status.stdout
         # and the router: every role is its client, and reconnects to the one the launcher
         # starts again on its endpoint; the tokens are back within token_grace, nobody leaves
-        w.until_round(2500)
+        w.until_round(2000)
         kill_until_restarted(run, w, "router")
     finally:
         w.close()

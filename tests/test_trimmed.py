@@ -49,7 +49,7 @@ def _final(tmp_path, name, **over):
     cfg = load_config("oracle", None, {"transport": "loopback", "steps": 2000,
                                        "topology": "complete", "eval_every": 1000, **over})
     out = str(tmp_path / name)
-    s = run_loopback(cfg, out, quiet=True)
+    s = run_loopback(cfg, out, quiet=True, figures=False)
     with open(os.path.join(out, "metrics.csv"), newline="") as fh:
         last = list(csv.DictReader(fh))[-1]
     lam = {n: float(last[f"lambda_{n}"]) for n in range(5)}

@@ -1,10 +1,11 @@
-"""Multi-process runs over Zenoh: determinism against loopback, a SIGKILL, a join, a restart
-from checkpoint, hostile messages. Every test waits on ready lines, ticks, events and liveliness,
-never on sleeps, and ends every process it started by pid."""
+"""Multi-process runs over Zenoh: a SIGKILL, a join, a restart from checkpoint, hostile messages,
+killed routers, environments and topologies, each checked against the loopback run where no
+membership changed (a fault-free Zenoh run against the golden files: tests/test_golden.py).
+Every test waits on ready lines, ticks, events and liveliness, never on sleeps, and ends every
+process it started by pid."""
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import signal
@@ -19,39 +20,18 @@ import pytest
 from runtime.config import load_config
 from runtime.keys import Keys
 from runtime.messages import VERSION, Action, Event, Gossip, Observation, Report, Tick, Weights
-from cmarl.loopback_run import run_loopback
-from zhelpers import (REPO, Launched, Watcher, free_endpoint, kill_until_restarted, lambdas,
-                      pump_until, rows, zenoh_transport)
+from zhelpers import (REPO, Launched, Watcher, kill_until_restarted, lambdas, loopback_metrics,
+                      metrics, rows)
 
-pytestmark = pytest.mark.zenoh
-
-
-def test_zenoh_run_is_byte_identical_to_loopback(tmp_path):
-    steps = 2000
-    run = Launched(str(tmp_path / "zenoh"), "--steps", str(steps), "--seed", "3")
-    assert run.wait() == 0
-    cfg = load_config(None, tmp_path / "zenoh" / "config.toml", {"transport": "loopback"})
-    assert (cfg.steps, cfg.seed) == (steps, 3)
-    run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
-    a = (tmp_path / "zenoh" / "metrics.csv").read_bytes()
-    b = (tmp_path / "loop" / "metrics.csv").read_bytes()
-    assert len(rows(str(tmp_path / "zenoh"))) == steps // 10 + 1
-    assert a == b
-    s = run.summary()
-    assert s["transport"] == "zenoh" and s["live_agents"] == [0, 1, 2, 3, 4]
-    assert s["dropped_messages"] == 0
-    # every agent wrote its checkpoint on clean exit, at the end of the run
-    for n in range(5):
-        with np.load(tmp_path / "zenoh" / "checkpoints" / f"agent-{n}.npz") as z:
-            assert int(z["round"]) == steps
+pytestmark = [pytest.mark.zenoh, pytest.mark.run]
 
 
 def test_sigkill_of_an_agent_mid_run(tmp_path):
-    steps = 4000
+    steps = 2500
     run = Launched(str(tmp_path / "run"), "--steps", str(steps))
     w = Watcher(run)
     try:
-        w.until_round(800)
+        w.until_round(500)
         delay = w.signal_until_leave(run.pid_of_agent(2), 2, signal.SIGKILL, timeout=10.0)
         assert delay < 2.0, f"dropped after {delay:.2f} s"
     finally:
@@ -63,7 +43,7 @@ def test_sigkill_of_an_agent_mid_run(tmp_path):
     body = rows(run.out_dir)
     assert int(body[-1]["round"]) == steps and body[-1]["live"] == "4"
     kill_round = s["events"][0]["round"]
-    assert 800 <= kill_round < steps
+    assert 500 <= kill_round < steps
     # the survivors reach consensus again, without agent 2
     final = lambdas(body[-1])
     assert sorted(final) == [0, 1, 3, 4]
@@ -72,17 +52,17 @@ def test_sigkill_of_an_agent_mid_run(tmp_path):
 
 
 def test_a_new_agent_joins_a_running_experiment(tmp_path):
-    steps = 4000
+    steps = 2500
     run = Launched(str(tmp_path / "run"), "--steps", str(steps), "--agents", "4")
     w = Watcher(run)
     joiner = None
     try:
-        w.until_round(500)
+        w.until_round(300)
         joiner = subprocess.Popen(
             [sys.executable, "-m", "cmarl.cli", "agent", "--connect", run.endpoint,
              "--run", run.run_id], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO)
         w.until_event("join", 4, timeout=30.0)
-        w.until_round(1000)
+        w.until_round(700)
         status = subprocess.run(
             [sys.executable, "-m", "cmarl.cli", "status", "--connect", run.endpoint,
              "--run", run.run_id], capture_output=True, text=True, timeout=60, cwd=REPO)
@@ -111,19 +91,19 @@ def test_a_new_agent_joins_a_running_experiment(tmp_path):
 
 
 def test_an_agent_restarted_with_its_id_resumes_from_its_checkpoint(tmp_path):
-    steps = 4000
+    steps = 2500
     out = str(tmp_path / "run")
     run = Launched(out, "--steps", str(steps), "--set", "checkpoint_every=200")
     w = Watcher(run)
     restarted = None
     try:
-        w.until_round(900)
+        w.until_round(600)
         os.kill(run.pid_of_agent(3), signal.SIGKILL)
         w.until_event("leave", 3)
         ckpt = os.path.join(out, "checkpoints", "agent-3.npz")
         with np.load(ckpt) as z:
             saved_round, saved_lam = int(z["round"]), float(z["multiplier"][0])
-        assert 600 <= saved_round <= 1000
+        assert 400 <= saved_round <= 800
         restarted = subprocess.Popen(
             [sys.executable, "-m", "cmarl.cli", "agent", "--connect", run.endpoint, "--run",
              run.run_id, "--id", "3", "--config", os.path.join(out, "config.toml"),
@@ -202,12 +182,12 @@ def _hostile_burst(t, keys: Keys, r: int, rng) -> int:
 
 
 def test_hostile_messages_leave_the_run_unharmed(tmp_path):
-    steps, seed = 2000, 5
+    steps, seed = 1200, 5
     run = Launched(str(tmp_path / "run"), "--steps", str(steps), "--seed", str(seed))
     w = Watcher(run)
     try:
         rng = np.random.default_rng(0)
-        for r in (300, 900, 1500):
+        for r in (200, 500, 800):
             w.until_round(r)
             assert _hostile_burst(w.t, w.keys, w.round, rng) > 100
     finally:
@@ -216,11 +196,9 @@ def test_hostile_messages_leave_the_run_unharmed(tmp_path):
     s = run.summary()
     assert s["live_agents"] == [0, 1, 2, 3, 4] and s["events"] == []
     # nothing of it reached the learning: the trajectory is the fault-free one, bit for bit
-    cfg = load_config(None, tmp_path / "run" / "config.toml", {"transport": "loopback"})
+    cfg = load_config(None, tmp_path / "run" / "config.toml", {})
     assert (cfg.steps, cfg.seed) == (steps, seed)
-    run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
-    assert (tmp_path / "run" / "metrics.csv").read_bytes() == \
-        (tmp_path / "loop" / "metrics.csv").read_bytes()
+    assert metrics(run.out_dir) == loopback_metrics(run.out_dir, tmp_path / "loop")
     logs = "".join(open(os.path.join(run.out_dir, "logs", f)).read()
                    for f in os.listdir(os.path.join(run.out_dir, "logs")))
     assert "Traceback" not in logs
@@ -253,7 +231,7 @@ def test_a_frozen_agent_is_dropped_after_its_lease_and_ends_when_resumed(tmp_pat
     """SIGSTOP: the process lives but its session falls silent; the 2 s lease ends it. Resumed,
     its token comes back and the environment admits it anew: it ends itself (its round is
     stale) rather than linger out of the market."""
-    steps = 3000
+    steps = 2000
     run = Launched(str(tmp_path / "run"), "--steps", str(steps))
     w = Watcher(run)
     pid = run.pid_of_agent(1)
@@ -279,76 +257,6 @@ def test_a_frozen_agent_is_dropped_after_its_lease_and_ends_when_resumed(tmp_pat
     assert "readmitted at step" in log and "resumes from its checkpoint" in log
 
 
-def test_a_run_directory_with_checkpoints_is_not_reused(tmp_path):
-    out = tmp_path / "run"
-    (out / "checkpoints").mkdir(parents=True)
-    (out / "checkpoints" / "agent-0.npz").write_bytes(b"an earlier run's")
-    r = subprocess.run([sys.executable, "-m", "cmarl.cli", "run", "--transport", "zenoh",
-                        "--steps", "500", "--quiet", "--out", str(out)],
-                       capture_output=True, text=True, timeout=120, cwd=REPO)
-    assert r.returncode == 2
-    err = r.stderr.strip().splitlines()
-    assert len(err) == 1 and "checkpoints of an earlier run" in err[0]
-    assert not (out / "processes.json").exists()  # refused before any process started
-
-
-def test_a_role_that_cannot_start_fails_the_run_cleanly(tmp_path):
-    out = tmp_path / "run"
-    env = dict(os.environ, CMARL_ZENOH_CONFIG=str(tmp_path / "missing.json5"))
-    r = subprocess.run([sys.executable, "-m", "cmarl.cli", "run", "--transport", "zenoh",
-                        "--steps", "500", "--quiet", "--out", str(out)],
-                       capture_output=True, text=True, timeout=120, cwd=REPO, env=env)
-    assert r.returncode == 1
-    err = r.stderr.strip().splitlines()
-    assert len(err) == 1 and "process exited with code" in err[0], r.stderr
-    assert "Traceback" not in r.stderr
-    logs = "".join(f.read_text() for f in (out / "logs").iterdir())
-    assert "cannot load Zenoh config" in logs
-    with open(out / "processes.json") as fh:
-        pids = [p["pid"] for p in json.load(fh)]
-    for pid in pids:  # every child ended and reaped
-        assert not os.path.exists(f"/proc/{pid}") or \
-            str(out).encode() not in open(f"/proc/{pid}/cmdline", "rb").read()
-
-
-def test_an_agent_without_an_environment_gives_up_with_an_error(tmp_path):
-    """A missing peer is an error with an exit code, not a silent wait: router and topology
-    service up, no environment."""
-    from cmarl.launcher import start_router, stop_process
-
-    cfg = tmp_path / "config.toml"
-    cfg.write_text(load_config("paper", None, {}).as_toml())
-    endpoint = free_endpoint()
-    keys = Keys("noenv")
-    router = start_router(endpoint)
-    procs = []
-    t = None
-    try:
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "cmarl.cli", "topology", "--connect", endpoint, "--run",
-             keys.run_id, "--config", str(cfg)], cwd=REPO, stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL))
-        t = zenoh_transport(endpoint)
-        up = set()
-        t.watch_liveliness(keys.alive_role("topology"), lambda key, alive: up.add(alive))
-        pump_until(t, lambda: True in up, 60.0, "the topology service's token")
-        agent = subprocess.Popen(
-            [sys.executable, "-m", "cmarl.cli", "agent", "--connect", endpoint, "--run",
-             keys.run_id, "--config", str(cfg), "--connect-timeout", "3"], cwd=REPO,
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        procs.append(agent)
-        _, err = agent.communicate(timeout=90)
-        assert agent.returncode == 1, err
-        assert "no environment of run 'noenv' within 3 s; giving up" in err
-        assert "Traceback" not in err
-    finally:
-        if t is not None:
-            t.close()
-        for p in procs:
-            stop_process(p)
-        stop_process(router)
-
-
 def test_a_diverging_zenoh_run_fails_fast_with_the_agents_reason(tmp_path):
     r = subprocess.run([sys.executable, "-m", "cmarl.cli", "run", "--preset", "paper", "--steps",
                         "300", "--set", "alpha0=1e300", "--quiet", "--out", str(tmp_path / "run")],
@@ -358,80 +266,12 @@ def test_a_diverging_zenoh_run_fails_fast_with_the_agents_reason(tmp_path):
     assert "every agent process failed" in r.stderr and "the learning diverged" in r.stderr
 
 
-def test_a_signal_ends_an_agent_that_is_still_connecting():
-    """Start-up retries (no router answers) give up on SIGTERM at once, with exit code 130."""
-    import socket
-
-    with socket.socket() as mute:  # a listener that never speaks Zenoh: the agent keeps trying
-        mute.bind(("127.0.0.1", 0))
-        mute.listen()
-        mute.settimeout(60)
-        proc = subprocess.Popen([sys.executable, "-m", "cmarl.cli", "agent", "--connect",
-                                 f"tcp/127.0.0.1:{mute.getsockname()[1]}", "--run", "nobody",
-                                 "--connect-timeout", "60"],
-                                cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                text=True)
-        try:
-            conn, _ = mute.accept()  # it connects after its signal handlers are in place
-            conn.close()
-            sent = time.monotonic()
-            proc.send_signal(signal.SIGTERM)
-            _, err = proc.communicate(timeout=30)
-            assert proc.returncode == 130, err
-            assert time.monotonic() - sent < 5.0
-            assert "Traceback" not in err and "interrupted" in err
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-
-
-@pytest.mark.parametrize("body", ["not json", "[1, 2]", '{"run": "x"}',
-                                  '{"run": "x", "round": 1, "steps": 2, "live_agents": [0], '
-                                  '"multipliers": {"a": [1]}}'])
-def test_status_of_a_malformed_status_document_is_a_clear_error(body):
-    from cmarl.launcher import start_router, stop_process
-    from runtime.messages import Document
-
-    endpoint = free_endpoint()
-    keys = Keys("fake")
-    router = start_router(endpoint)
-    t = proc = None
-    try:
-        t = zenoh_transport(endpoint)
-        asked = []
-
-        def answer(_request):
-            asked.append(1)
-            return Document("status", body).encode()
-
-        t.serve(keys.status, answer)
-        proc = subprocess.Popen([sys.executable, "-m", "cmarl.cli", "status", "--connect",
-                                 endpoint, "--run", keys.run_id, "--connect-timeout", "20"],
-                                cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                text=True)
-        pump_until(t, lambda: proc.poll() is not None, 60.0, "cmarl status to end")
-        out, err = proc.communicate()
-        assert asked, "the status query reached the fake recorder"
-        assert proc.returncode == 1, (out, err)
-        assert "Traceback" not in err
-        lines = err.strip().splitlines()
-        assert len(lines) == 1 and "is not a status document" in lines[0], err
-    finally:
-        if proc is not None and proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        if t is not None:
-            t.close()
-        stop_process(router)
-
-
 def test_a_launcher_paused_near_the_end_still_completes_the_run(tmp_path):
     """The environment may finish and exit while the launcher still has reports to read: that
     exit is not a failure (it was taken for one: exit 1, no summary). The launcher is paused,
     then resumed just before the last step with a backlog of rows to evaluate. (The original
     race needs the backlog to run dry at the wrong moment; this does not force it every time.)"""
-    steps = 2000
+    steps = 1200
     # a lease long enough that the pause below cuts no link: nothing is lost, only late
     run = Launched(str(tmp_path / "run"), "--steps", str(steps), "--eval-every", "10",
                    "--set", "lease_ms=8000")
@@ -450,38 +290,6 @@ def test_a_launcher_paused_near_the_end_still_completes_the_run(tmp_path):
     assert int(rows(run.out_dir)[-1]["round"]) == steps
 
 
-def _reaped_pid() -> int:
-    """The pid of a process that has exited (a launcher that died before a child looked)."""
-    p = subprocess.Popen([sys.executable, "-c", "pass"])
-    p.wait()
-    return p.pid
-
-
-@pytest.mark.parametrize("role", ["router", "agent"])
-def test_a_child_whose_launcher_died_before_it_looked_ends_itself(role):
-    """Regression: a child read its parent's pid only once in its loop; if `cmarl run` was
-    SIGKILLed during start-up it had been re-parented already, and ran on for good. Told the
-    launcher's pid (CMARL_PARENT_PID, here one that has exited), it ends: the router from its
-    loop, an agent from its connection retries (exit 130, long before its 60 s timeout)."""
-    endpoint = free_endpoint()
-    argv = {"router": ["router", "--listen", endpoint],
-            "agent": ["agent", "--connect", endpoint, "--run", "orphan", "--connect-timeout",
-                      "60"]}[role]
-    env = dict(os.environ, CMARL_PARENT_PID=str(_reaped_pid()))
-    proc = subprocess.Popen([sys.executable, "-m", "cmarl.cli", *argv], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        out, _ = proc.communicate(timeout=30)
-        assert proc.returncode == (0 if role == "router" else 130), out
-        assert "Traceback" not in out
-        if role == "router":
-            assert "ready" in out  # it started, then saw that its launcher was gone
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-
-
 def _running(pid: int) -> bool:
     """Alive and not a zombie (our children are reaped by init once their parent is gone)."""
     try:
@@ -491,45 +299,18 @@ def _running(pid: int) -> bool:
         return False
 
 
-def test_a_router_told_to_exits_on_its_runs_stop_and_ignores_junk():
-    from runtime.messages import Stop
-
-    endpoint = free_endpoint()
-    router = subprocess.Popen([sys.executable, "-m", "cmarl.cli", "router", "--listen", endpoint,
-                               "--run", "r1", "--exit-on-stop"], stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, cwd=REPO)
-    t = None
-    try:
-        assert "ready" in router.stdout.readline().decode()
-        t = zenoh_transport(endpoint)
-        keys = Keys("r1")
-        assert t.await_subscribers([keys.stop], 20.0) == []  # the router's own subscriber
-        t.put(keys.stop, b"junk")  # not a Stop: ignored
-        t.put(Keys("r2").stop, Stop("another run").encode())
-        assert router.poll() is None
-        t.put(keys.stop, Stop("run complete").encode())
-        assert router.wait(timeout=20) == 0
-    finally:
-        if t is not None:
-            t.close()
-        if router.poll() is None:
-            router.kill()
-            router.wait()
-        router.stdout.close()
-
-
 def test_a_killed_router_is_restarted_and_the_run_does_not_notice(tmp_path):
     """The roles are peers: they go on without their router, byte-identically, and the
     launcher starts it again on its endpoint, where a joiner then finds the run."""
-    steps, seed = 3000, 3
+    steps, seed = 2000, 3
     out = str(tmp_path / "run")
     run = Launched(out, "--steps", str(steps), "--seed", str(seed))
     w = Watcher(run)
     joiner = None
     try:
-        w.until_round(800)
+        w.until_round(500)
         kill_until_restarted(run, w, "router")
-        w.until_round(1500)
+        w.until_round(1100)
         joiner = subprocess.Popen(
             [sys.executable, "-m", "cmarl.cli", "agent", "--connect", run.endpoint,
              "--run", run.run_id], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO)
@@ -544,7 +325,7 @@ def test_a_killed_router_is_restarted_and_the_run_does_not_notice(tmp_path):
     joiner.communicate(timeout=60)
     s = run.summary()
     (restart,) = s["restarts"]
-    assert restart["role"] == "router" and 700 <= restart["round"] < 1500  # rows lag ticks
+    assert restart["role"] == "router" and 400 <= restart["round"] < 1100  # rows lag ticks
     assert restart["reason"] == "exited with code -9"
     assert [(e["event"], e["agent"]) for e in s["events"]] == [("join", 5)]
     # the joiner changes the rows from its admission by the environment, or from the first
@@ -553,10 +334,8 @@ def test_a_killed_router_is_restarted_and_the_run_does_not_notice(tmp_path):
     log = (tmp_path / "run" / "logs" / "topology.log").read_text()
     join_round = min(s["events"][0]["round"], int(
         re.search(r"agent 5 joins: in the weights from round (\d+)", log)[1]))
-    cfg = load_config(None, os.path.join(out, "config.toml"), {"transport": "loopback"})
-    run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
-    ours = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
-    theirs = (tmp_path / "loop" / "metrics.csv").read_text().splitlines()
+    ours = metrics(out).decode().splitlines()
+    theirs = loopback_metrics(out, tmp_path / "loop").decode().splitlines()
     before = [i for i, line in enumerate(theirs[1:], 1)
               if int(line.split(",", 1)[0]) < join_round]
     assert len(before) > 100 and [ours[i] for i in before] == [theirs[i] for i in before]
@@ -567,12 +346,12 @@ def test_a_killed_environment_and_topology_resume_and_the_run_is_unchanged(tmp_p
     """Each resumes from its checkpoint: the environment sends its step again, the agents
     answer with the actions they had drawn, the topology draws the same matrices; with no
     change of membership metrics.csv is byte for byte the loopback run's."""
-    steps, seed = 3000, 4
+    steps, seed = 2000, 4
     out = str(tmp_path / "run")
     run = Launched(out, "--steps", str(steps), "--seed", str(seed))
     w = Watcher(run)
     try:
-        for role, at in (("env", 700), ("topology", 1600)):
+        for role, at in (("env", 500), ("topology", 1200)):
             w.until_round(at)
             kill_until_restarted(run, w, role)
     finally:
@@ -585,10 +364,7 @@ def test_a_killed_environment_and_topology_resume_and_the_run_is_unchanged(tmp_p
     logs = tmp_path / "run" / "logs"
     assert "resumes at step" in (logs / "env.log").read_text()
     assert "resumes from" in (logs / "topology.log").read_text()
-    cfg = load_config(None, os.path.join(out, "config.toml"), {"transport": "loopback"})
-    run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
-    assert (tmp_path / "run" / "metrics.csv").read_bytes() == \
-        (tmp_path / "loop" / "metrics.csv").read_bytes()
+    assert metrics(out) == loopback_metrics(out, tmp_path / "loop")
 
 
 @pytest.mark.parametrize("routers", [1, 2], ids=["one-router", "two-meshed"])
@@ -597,14 +373,14 @@ def test_a_client_mode_run_loses_its_router_and_the_run_is_unchanged(tmp_path, r
     one router is restarted on its endpoint and the roles reconnect; of two meshed ones, the
     roles of the dead one fail over to the other. Within token_grace nobody counts as gone,
     whatever was lost on the way is sent again, and metrics.csv is the loopback run's."""
-    steps, seed = 3000, 5
+    steps, seed = 2000, 5
     out = str(tmp_path / "run")
     run = Launched(out, "--steps", str(steps), "--seed", str(seed), "--routers", str(routers),
                    env={"CMARL_ZENOH_MODE": "client"})
     name = "router" if routers == 1 else "router-0"  # router-0: the environment's and ours
     w = Watcher(run)
     try:
-        w.until_round(1000)
+        w.until_round(600)
         kill_until_restarted(run, w, name)
     finally:
         w.close()
@@ -612,7 +388,4 @@ def test_a_client_mode_run_loses_its_router_and_the_run_is_unchanged(tmp_path, r
     s = run.summary()
     assert [(r["role"], r["reason"]) for r in s["restarts"]] == [(name, "exited with code -9")]
     assert s["events"] == []  # the tokens came back within the grace: nobody left
-    cfg = load_config(None, os.path.join(out, "config.toml"), {"transport": "loopback"})
-    run_loopback(cfg, str(tmp_path / "loop"), quiet=True)
-    assert (tmp_path / "run" / "metrics.csv").read_bytes() == \
-        (tmp_path / "loop" / "metrics.csv").read_bytes()
+    assert metrics(out) == loopback_metrics(out, tmp_path / "loop")

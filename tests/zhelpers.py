@@ -38,14 +38,14 @@ def zenoh_transport(endpoint: str, inbox: str | None = None, identity: str | Non
 class Launched:
     """A `cmarl run --transport zenoh` child, its ready line parsed; ended by pid. The paper
     preset unless ``args`` name another: these runs test the runtime, whose figures (spreads,
-    rounds) the paper's dual makes simple to state."""
+    rounds) the paper's dual makes simple to state. No figures drawn: test_cli checks them."""
 
     def __init__(self, out_dir: str, *args: str, timeout: float = 240.0, env: dict | None = None):
         self.out_dir = out_dir
         preset = [] if "--preset" in args else ["--preset", "paper"]
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "cmarl.cli", "run", "--transport", "zenoh", "--quiet",
-             "--out", out_dir, *preset, *args],
+             "--no-figures", "--out", out_dir, *preset, *args],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO,
             env=dict(os.environ, **(env or {})))
         self.timeout = timeout
@@ -127,6 +127,23 @@ def kill_until_restarted(run: "Launched", watcher: "Watcher", role: str,
     while len([p for p in run.processes() if p["role"] == role]) <= len(entries):
         assert time.monotonic() < deadline, f"the {role} was not restarted"
         watcher.t.pump(0.05)
+
+
+def loopback_metrics(run_dir: str, out_dir: str) -> bytes:
+    """metrics.csv of the loopback run of ``run_dir``'s config.toml (in ``out_dir``, without
+    figures): what a fault-free run of any transport must write, byte for byte."""
+    from cmarl.loopback_run import run_loopback
+    from runtime.config import load_config
+
+    cfg = load_config(None, os.path.join(run_dir, "config.toml"), {"transport": "loopback"})
+    run_loopback(cfg, str(out_dir), quiet=True, figures=False)
+    with open(os.path.join(out_dir, "metrics.csv"), "rb") as fh:
+        return fh.read()
+
+
+def metrics(run_dir: str) -> bytes:
+    with open(os.path.join(run_dir, "metrics.csv"), "rb") as fh:
+        return fh.read()
 
 
 def rows(out_dir):
