@@ -228,12 +228,13 @@ def test_killed_router_env_topology_and_recorder_restart_and_the_run_is_unchange
     """The router, the environment, the topology, then the recorder: each process killed in
     its own container, each restarted by compose's restart policy; the others resume from their
     checkpoints, and metrics.csv is byte for byte the loopback run's, no row lost."""
-    steps = 2500
+    steps = 2000
     c = Compose(tmp_path, steps=steps, agents=5)
+    c.env["CMARL_SEED"] = "5"  # zhelpers.FAULT_RUN: the Zenoh fault tests' loopback twin
     try:
         c("up", "-d", "--scale", "agent=5", timeout=600)
         keys = Keys(c.run_id)
-        kills = (("router", 500), ("env", 1000), ("topology", 1500), ("recorder", 2000))
+        kills = (("router", 400), ("env", 800), ("topology", 1200), ("recorder", 1600))
         for service, at in kills:
             w = _client(f"tcp/127.0.0.1:{c.port}")
             _until_round(w, keys, at)

@@ -20,8 +20,8 @@ import pytest
 from runtime.config import load_config
 from runtime.keys import Keys
 from runtime.messages import VERSION, Action, Event, Gossip, Observation, Report, Tick, Weights
-from zhelpers import (REPO, Launched, Watcher, kill_until_restarted, lambdas, loopback_metrics,
-                      metrics, rows)
+from zhelpers import (FAULT_RUN, REPO, Launched, Watcher, kill_until_restarted, lambdas,
+                      loopback_metrics, metrics, rows)
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.run]
 
@@ -302,9 +302,9 @@ def _running(pid: int) -> bool:
 def test_a_killed_router_is_restarted_and_the_run_does_not_notice(tmp_path):
     """The roles are peers: they go on without their router, byte-identically, and the
     launcher starts it again on its endpoint, where a joiner then finds the run."""
-    steps, seed = 2000, 3
+    steps = 2000
     out = str(tmp_path / "run")
-    run = Launched(out, "--steps", str(steps), "--seed", str(seed))
+    run = Launched(out, *FAULT_RUN)
     w = Watcher(run)
     joiner = None
     try:
@@ -346,9 +346,8 @@ def test_a_killed_environment_and_topology_resume_and_the_run_is_unchanged(tmp_p
     """Each resumes from its checkpoint: the environment sends its step again, the agents
     answer with the actions they had drawn, the topology draws the same matrices; with no
     change of membership metrics.csv is byte for byte the loopback run's."""
-    steps, seed = 2000, 4
     out = str(tmp_path / "run")
-    run = Launched(out, "--steps", str(steps), "--seed", str(seed))
+    run = Launched(out, *FAULT_RUN)
     w = Watcher(run)
     try:
         for role, at in (("env", 500), ("topology", 1200)):
@@ -373,9 +372,8 @@ def test_a_client_mode_run_loses_its_router_and_the_run_is_unchanged(tmp_path, r
     one router is restarted on its endpoint and the roles reconnect; of two meshed ones, the
     roles of the dead one fail over to the other. Within token_grace nobody counts as gone,
     whatever was lost on the way is sent again, and metrics.csv is the loopback run's."""
-    steps, seed = 2000, 5
     out = str(tmp_path / "run")
-    run = Launched(out, "--steps", str(steps), "--seed", str(seed), "--routers", str(routers),
+    run = Launched(out, *FAULT_RUN, "--routers", str(routers),
                    env={"CMARL_ZENOH_MODE": "client"})
     name = "router" if routers == 1 else "router-0"  # router-0: the environment's and ours
     w = Watcher(run)

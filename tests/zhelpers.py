@@ -129,16 +129,29 @@ def kill_until_restarted(run: "Launched", watcher: "Watcher", role: str,
         watcher.t.pump(0.05)
 
 
+# The fault tests that compare with loopback share one config where they can (FAULT_RUN), so
+# that this process computes its loopback twin once: the twins are in-process work in the runs'
+# lane, whose time is the session's.
+FAULT_RUN = ("--steps", "2000", "--seed", "5")
+_twins: dict[bytes, bytes] = {}
+
+
 def loopback_metrics(run_dir: str, out_dir: str) -> bytes:
     """metrics.csv of the loopback run of ``run_dir``'s config.toml (in ``out_dir``, without
-    figures): what a fault-free run of any transport must write, byte for byte."""
+    figures; once per config in this process): what a fault-free run of any transport must
+    write, byte for byte."""
     from cmarl.loopback_run import run_loopback
     from runtime.config import load_config
 
-    cfg = load_config(None, os.path.join(run_dir, "config.toml"), {"transport": "loopback"})
-    run_loopback(cfg, str(out_dir), quiet=True, figures=False)
-    with open(os.path.join(out_dir, "metrics.csv"), "rb") as fh:
-        return fh.read()
+    path = os.path.join(run_dir, "config.toml")
+    with open(path, "rb") as fh:
+        key = fh.read()
+    if key not in _twins:
+        cfg = load_config(None, path, {"transport": "loopback"})
+        run_loopback(cfg, str(out_dir), quiet=True, figures=False)
+        with open(os.path.join(out_dir, "metrics.csv"), "rb") as fh:
+            _twins[key] = fh.read()
+    return _twins[key]
 
 
 def metrics(run_dir: str) -> bytes:
