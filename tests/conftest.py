@@ -24,7 +24,7 @@ import threading
 
 import pytest
 
-from zhelpers import free_endpoint
+from zhelpers import REPO, free_endpoint
 
 SHARED = "CMARL_TEST_SHARED"  # a directory every process of the session sees
 _build = None
@@ -37,10 +37,26 @@ def _phase(item) -> int:
     return 0
 
 
+def _compile_sources() -> None:
+    """Where the machine sets PYTHONDONTWRITEBYTECODE no process writes bytecode, and every child
+    a test starts (a run starts eight) compiles the packages' sources again: 0.15-0.2 s of CPU
+    each, measured. Python still reads bytecode that exists, so the session compiles them once
+    (into the __pycache__ folders git ignores)."""
+    import compileall
+    import sys
+
+    if not sys.dont_write_bytecode:
+        return  # every process writes what it compiled
+    for name in sorted(os.listdir(REPO)):
+        if os.path.isfile(os.path.join(REPO, name, "__init__.py")):
+            compileall.compile_dir(os.path.join(REPO, name), quiet=1)
+
+
 def pytest_configure(config):
     if not hasattr(config, "workerinput"):  # the controller (or the only process)
         config._cmarl_shared = tempfile.mkdtemp(prefix="cmarl-tests-")
         os.environ[SHARED] = config._cmarl_shared  # inherited by the workers
+        _compile_sources()
 
 
 def pytest_unconfigure(config):
