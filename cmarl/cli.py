@@ -293,7 +293,7 @@ def cmd_run(args) -> int:
         bar.close()
     summary["rho"] = rho
     if not args.quiet:
-        print_summary(summary, out)
+        print_summary(summary, out, figures=not args.no_figures)
     return 0 if summary.get("completed", True) else EXIT_FAIL
 
 

@@ -69,7 +69,7 @@ def finish_recorded_run(cfg: Config, out_dir: str, game, bound: Bound, recorder,
                       dropped=sum(recorder.dropped.values()), extra=extra, figures=figures)
 
 
-def print_summary(s: dict, out: str) -> None:
+def print_summary(s: dict, out: str, figures: bool = True) -> None:
     def f(x, spec=".6g"):
         return "-" if x is None else format(x, spec)
 
@@ -97,5 +97,5 @@ def print_summary(s: dict, out: str) -> None:
     for k, v in rows:
         print(f"{k:<{width}}  {v}")
     print("-" * (width + 24))
-    print(f"wrote {out}/: config.toml metrics.csv summary.json policy.npy "
-          f"multipliers.png objective.png")
+    print(f"wrote {out}/: config.toml metrics.csv summary.json policy.npy"
+          + (" multipliers.png objective.png" if figures else ""))

@@ -234,6 +234,17 @@ def test_run_writes_policy(run_dir):
     assert np.atleast_1d(G)[0] == pytest.approx(summary["G"][0], rel=1e-12)
 
 
+def test_no_figures_writes_and_names_none(tmp_path):
+    out = tmp_path / "run"
+    proc = cmarl("run", "--steps", 100, "--out", out, "--transport", "loopback", "--no-figures",
+                 cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert (out / "summary.json").exists() and (out / "metrics.csv").exists()
+    assert not list(out.glob("*.png"))
+    wrote = next(line for line in proc.stdout.splitlines() if line.startswith("wrote "))
+    assert "policy.npy" in wrote and ".png" not in wrote
+
+
 def test_run_writes_figures_and_plot_redraws_them(run_dir):
     for name in ("multipliers.png", "objective.png"):
         assert (run_dir / name).read_bytes()[:8] == PNG
