@@ -4,8 +4,8 @@
 # packages (no registry needed); where a registry is reachable, the standard image works:
 #   docker build -f deploy/Dockerfile --build-arg BASE=python:3.11-slim -t cmarl:latest .
 # Python packages come from deploy/wheelhouse, gathered on the host with pip: the build itself
-# needs no network. What seldom changes comes first (the scripts, the dependencies' layer), and
-# cmarl's own wheel last, so that a change of cmarl's code rebuilds only its two steps.
+# needs no network. The dependencies are one layer, cached while they hold; the scripts and
+# cmarl's own wheel come after it, so that a change of either rebuilds only the last steps.
 ARG BASE=cmarl-base:bookworm
 FROM ${BASE}
 ENV PATH=/opt/cmarl/bin:$PATH \
@@ -13,14 +13,14 @@ ENV PATH=/opt/cmarl/bin:$PATH \
     CMARL_HEALTH_FILE=/tmp/cmarl-health
 ENTRYPOINT ["/bin/sh", "/usr/local/bin/cmarl-entrypoint"]
 CMD ["agent"]
-COPY deploy/entrypoint.sh /usr/local/bin/cmarl-entrypoint
-COPY deploy/health.sh /usr/local/bin/cmarl-health
 COPY deploy/wheelhouse/deps/ /tmp/deps/
 RUN python3 -m venv /opt/cmarl \
  && /opt/cmarl/bin/python -m pip install --no-index --find-links /tmp/deps --no-cache-dir \
       -r /tmp/deps/requirements.txt \
  && rm -rf /tmp/deps \
  && mkdir -p /runs /config /var/lib/cmarl
+COPY deploy/entrypoint.sh /usr/local/bin/cmarl-entrypoint
+COPY deploy/health.sh /usr/local/bin/cmarl-health
 COPY deploy/wheelhouse/cmarl/ /tmp/cmarl/
 RUN /opt/cmarl/bin/python -m pip install --no-index --no-deps --no-cache-dir /tmp/cmarl/*.whl \
  && rm -rf /tmp/cmarl

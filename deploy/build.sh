@@ -22,7 +22,7 @@ python3 -m pip wheel --quiet --no-deps --wheel-dir "$wh/cmarl" .
 # the dependencies by name, from pyproject.toml: the image's first layer, cached while they hold
 python3 -c 'import tomllib; print("\n".join(tomllib.load(open("pyproject.toml", "rb"))["project"]["dependencies"]))' \
   > "$wh/deps/requirements.txt"
-python3 -m pip download --quiet --dest "$wh/deps" \
+python3 -m pip download --quiet --dest "$wh/deps" --find-links "$wh/deps" \
   --only-binary=:all: --python-version 3.11 --implementation cp --abi cp311 --abi abi3 --abi none \
   --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
   --platform manylinux_2_28_x86_64 --platform any -r "$wh/deps/requirements.txt"
