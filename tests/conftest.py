@@ -19,6 +19,7 @@ import fcntl
 import json
 import os
 import shutil
+import subprocess
 import tempfile
 import threading
 
@@ -65,12 +66,18 @@ def pytest_unconfigure(config):
         shutil.rmtree(shared, ignore_errors=True)
 
 
-@pytest.hookimpl(trylast=True)
+@pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(session, config, items):
+    # first: xdist's own hook of this name reads the groups (in its versions before 3.9), and
+    # deselection by -k or -m, which comes later, keeps this order
     items.sort(key=_phase)  # stable: each phase keeps its files' order
     for item in items:
         if _phase(item) > 0:
             item.add_marker(pytest.mark.xdist_group("runs"))
+
+
+def pytest_collection_finish(session):
+    _start_build(session)
 
 
 class _Build:
@@ -100,7 +107,11 @@ class _Build:
 
     def _record(self, fd: int):
         try:
-            code, out = self.image.wait()
+            try:
+                code, out = self.image.wait()
+            except subprocess.TimeoutExpired:
+                self.image.stop()
+                code, out = -1, "the image build did not end within its 1800 s"
             tmp = self.result + ".tmp"
             with open(tmp, "w") as fh:
                 json.dump({"code": code, "output": out[-20000:]}, fh)
@@ -123,7 +134,7 @@ class _Build:
                                           "result"}
 
 
-def pytest_collection_finish(session):
+def _start_build(session):
     global _build
     if session.config.option.collectonly or not any(_phase(i) == 3 for i in session.items):
         return
@@ -140,10 +151,10 @@ def pytest_runtest_setup(item):
 
 def pytest_sessionfinish(session, exitstatus):
     if _build is not None and _build.image is not None:
-        if exitstatus == pytest.ExitCode.INTERRUPTED:
-            _build.image.stop()
-        else:  # a worker done early still owes the others the build
-            _build.wait()
+        try:
+            if exitstatus != pytest.ExitCode.INTERRUPTED:
+                _build.wait()  # a worker done early still owes the others the build
+        finally:
             _build.image.stop()
 
 
