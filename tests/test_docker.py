@@ -234,7 +234,7 @@ def test_killed_router_env_topology_and_recorder_restart_and_the_run_is_unchange
     try:
         c("up", "-d", "--scale", "agent=5", timeout=600)
         keys = Keys(c.run_id)
-        kills = (("router", 400), ("env", 800), ("topology", 1200), ("recorder", 1600))
+        kills = (("router", 300), ("env", 600), ("topology", 900), ("recorder", 1200))
         for service, at in kills:
             w = _client(f"tcp/127.0.0.1:{c.port}")
             _until_round(w, keys, at)

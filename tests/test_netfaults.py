@@ -53,6 +53,7 @@ def test_five_percent_loss_on_one_agents_link_loses_no_row(tmp_path):
         run = NetRun(lab, cfg, out).start()
         wait_for(run, lambda: run.last_round() >= 0, 120, "the first row")
         lab.loss("agent-1", 0.05)
+        assert run.last_round() < steps // 2  # the loss is on for most of the run
         assert run.roles["recorder"].wait(timeout=600) == 0
     s = summary(out)
     assert s["metrics_rows"] == steps // 10 + 1 and s["events"] == []
