@@ -40,14 +40,12 @@ class ImageBuild:
         self.proc = subprocess.Popen(["bash", os.path.join(DEPLOY, "build.sh")], cwd=REPO,
                                      stdout=self.log, stderr=subprocess.STDOUT,
                                      start_new_session=True)
-        self.code = None
 
     def wait(self, timeout: float = 1800.0) -> tuple[int, str]:
         """The build's exit code and output, once it has ended."""
-        if self.code is None:
-            self.code = self.proc.wait(timeout=timeout)
+        code = self.proc.wait(timeout=timeout)
         self.log.seek(0)
-        return self.code, self.log.read()
+        return code, self.log.read()
 
     def stop(self) -> None:
         if self.proc.poll() is None:

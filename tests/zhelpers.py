@@ -149,8 +149,7 @@ def loopback_metrics(run_dir: str, out_dir: str) -> bytes:
     if key not in _twins:
         cfg = load_config(None, path, {"transport": "loopback"})
         run_loopback(cfg, str(out_dir), quiet=True, figures=False)
-        with open(os.path.join(out_dir, "metrics.csv"), "rb") as fh:
-            _twins[key] = fh.read()
+        _twins[key] = metrics(str(out_dir))
     return _twins[key]
 
 
