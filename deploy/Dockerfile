@@ -5,7 +5,7 @@
 #   docker build -f deploy/Dockerfile --build-arg BASE=python:3.11-slim -t cmarl:latest .
 # Python packages come from deploy/wheelhouse, gathered on the host with pip: the build itself
 # needs no network. The dependencies are one layer, cached while they hold; the scripts and
-# cmarl's own wheel come after it, so that a change of either rebuilds only the last steps.
+# cmarl's own wheel come after it, so that a change of either rebuilds only the last two steps.
 ARG BASE=cmarl-base:bookworm
 FROM ${BASE}
 ENV PATH=/opt/cmarl/bin:$PATH \
@@ -14,13 +14,17 @@ ENV PATH=/opt/cmarl/bin:$PATH \
 ENTRYPOINT ["/bin/sh", "/usr/local/bin/cmarl-entrypoint"]
 CMD ["agent"]
 COPY deploy/wheelhouse/deps/ /tmp/deps/
+# bytecode compiled after the install, on every core, rather than by pip one file at a time
 RUN python3 -m venv /opt/cmarl \
  && /opt/cmarl/bin/python -m pip install --no-index --find-links /tmp/deps --no-cache-dir \
-      -r /tmp/deps/requirements.txt \
+      --no-compile -r /tmp/deps/requirements.txt \
+ && /opt/cmarl/bin/python -m compileall -q -j 0 /opt/cmarl/lib >/dev/null \
  && rm -rf /tmp/deps \
  && mkdir -p /runs /config /var/lib/cmarl
-COPY deploy/entrypoint.sh /usr/local/bin/cmarl-entrypoint
-COPY deploy/health.sh /usr/local/bin/cmarl-health
+# one COPY for cmarl's wheel and the two scripts (build.sh puts them side by side): each step of
+# this builder costs seconds
 COPY deploy/wheelhouse/cmarl/ /tmp/cmarl/
 RUN /opt/cmarl/bin/python -m pip install --no-index --no-deps --no-cache-dir /tmp/cmarl/*.whl \
+ && install -m 755 /tmp/cmarl/entrypoint.sh /usr/local/bin/cmarl-entrypoint \
+ && install -m 755 /tmp/cmarl/health.sh /usr/local/bin/cmarl-health \
  && rm -rf /tmp/cmarl
