@@ -4,13 +4,15 @@ session (docs/testing.md).
 The tests that start whole runs (marked `run`) or Docker stacks form one xdist group: under
 `-n 2` (the default, pyproject.toml) one worker runs them one after another, since a 5-agent run
 keeps most of both cores busy and their timing assertions want that; the other tests run in the
-other worker beside them. In that group the network-lab runs come after the others (their faults
-come by the clock, so their length grows with the load, and by then the other worker is done),
-then Docker's. Without xdist the whole session runs in that order, the other tests first.
+other worker beside them. In that group the untimed runs come first, the network-lab runs after
+the other runs (their faults come by the clock, so their length grows with the load, and by then
+the other worker is done), then Docker's. Without xdist the whole session runs in that order,
+the other tests first.
 
 The image build (deploy/build.sh) starts with the session, in the background, when Docker tests
-are collected and an engine is reachable: the first process to collect them starts it, and the
-first test of the group waits for it to end, so that it overlaps only the tests of one process.
+are collected and an engine is reachable: the first process to collect them starts it. The
+untimed runs (marked `untimed`: no fault on the clock, no tight timing check) go on beside it;
+the first test of the group after them waits for it to end.
 """
 
 from __future__ import annotations
@@ -32,9 +34,13 @@ _build = None
 
 
 def _phase(item) -> int:
-    for phase, marker in ((3, "docker"), (2, "netlab"), (1, "run")):
+    """0: the other lane; then the runs lane in order: 1 untimed runs, 2 the other runs,
+    3 network-lab runs, 4 Docker."""
+    for phase, marker in ((4, "docker"), (3, "netlab")):
         if item.get_closest_marker(marker):
             return phase
+    if item.get_closest_marker("run"):
+        return 1 if item.get_closest_marker("untimed") else 2
     return 0
 
 
@@ -136,7 +142,7 @@ class _Build:
 
 def _start_build(session):
     global _build
-    if session.config.option.collectonly or not any(_phase(i) == 3 for i in session.items):
+    if session.config.option.collectonly or not any(_phase(i) == 4 for i in session.items):
         return
     from dockerhelpers import COMPOSE
 
@@ -145,7 +151,9 @@ def _start_build(session):
 
 
 def pytest_runtest_setup(item):
-    if _build is not None and _phase(item) > 0:
+    # the runs whose checks hold under any load go on beside the build; the others have the
+    # machine to themselves but for the other lane
+    if _build is not None and _phase(item) > 1:
         _build.wait()
 
 

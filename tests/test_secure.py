@@ -22,8 +22,8 @@ from runtime.messages import Gossip, Stop
 from runtime.secure import load_identity
 from runtime.transport import TransportError
 from runtime.zenoh_transport import ZenohTransport, make_config
-from zhelpers import (REPO, Launched, Watcher, kill_until_restarted, lambdas, loopback_metrics,
-                      metrics, pump_until, rows, zenoh_transport)
+from zhelpers import (FAULT_RUN, REPO, Launched, Watcher, kill_until_restarted, lambdas,
+                      loopback_metrics, metrics, pump_until, rows, zenoh_transport)
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.run]
 
@@ -45,10 +45,11 @@ def agent_cmd(run: Launched, identity: str, *extra: str) -> list[str]:
             os.path.join(run.out_dir, "config.toml"), *extra]
 
 
+@pytest.mark.untimed
 def test_a_secure_run_keeps_strangers_out_and_stays_byte_identical(tmp_path):
-    steps, seed = 3000, 3
+    steps = int(FAULT_RUN[1])  # its loopback twin is the fault tests' (zhelpers.FAULT_RUN)
     out = str(tmp_path / "run")
-    run = Launched(out, "--secure", "--steps", str(steps), "--seed", str(seed))
+    run = Launched(out, "--secure", *FAULT_RUN)
     ids = os.path.join(out, "secure")
     agents = os.path.join(ids, "agents")
     keys = Keys(run.run_id)
@@ -107,6 +108,7 @@ def test_a_secure_run_keeps_strangers_out_and_stays_byte_identical(tmp_path):
     assert s["secure"] is True and s["live_agents"] == [0, 1, 2, 3, 4] and s["events"] == []
 
 
+@pytest.mark.untimed
 def test_a_wrong_password_or_an_untrusted_certificate_is_a_one_line_error(tmp_path):
     out = str(tmp_path / "run")
     run = Launched(out, "--secure", "--steps", "100000")
