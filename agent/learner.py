@@ -170,14 +170,14 @@ def trimmed_consensus(weights: np.ndarray, vectors: np.ndarray, own: int, f: int
     others = np.array([i for i in range(m) if i != own], dtype=int)
     if len(others):
         ov = v[others]  # (m-1, d)
-        # largest first, ties in id order: stable sort of the negated values
-        down = np.argsort(-ov, axis=0, kind="stable")
-        up = np.argsort(ov, axis=0, kind="stable")
-        for c in range(v.shape[1]):
-            above = [i for i in down[:, c] if ov[i, c] > mine[c]][:f]
-            below = [i for i in up[:, c] if ov[i, c] < mine[c]][:f]
-            for i in above + below:
-                keep[others[i], c] = False
+        # each value's rank among the others' of its coordinate, ties in id order: how many
+        # come before it largest first (for the values above ours) or smallest first (below)
+        a, b = ov[:, None, :], ov[None, :, :]  # [i, j, c]: value i against value j
+        ids = np.arange(len(others))
+        tie = (b == a) & (ids[None, :] < ids[:, None])[:, :, None]
+        rank_down = ((b > a) | tie).sum(axis=1)
+        rank_up = ((b < a) | tie).sum(axis=1)
+        keep[others] = ~(((ov > mine) & (rank_down < f)) | ((ov < mine) & (rank_up < f)))
     kw = np.where(keep, w[:, None], 0.0)
     kw[own] += (w[:, None] * ~keep).sum(axis=0)
     total = kw[0] * v[0]

@@ -28,6 +28,33 @@ def test_trimming_drops_the_extremes_and_keeps_the_weights_summing_to_one():
     assert np.allclose(trimmed_consensus(w, np.ones((5, 3)), 2, 1), 1.0)
 
 
+def _trimmed_by_definition(w, v, own, f):
+    """W-MSR one coordinate at a time, as its definition reads: rank the others' values above
+    (largest first) and below (smallest first) the own one, ties in id order, drop f of each."""
+    out = np.zeros(v.shape[1])
+    for c in range(v.shape[1]):
+        others = [i for i in range(len(w)) if i != own]
+        above = sorted((i for i in others if v[i, c] > v[own, c]), key=lambda i: (-v[i, c], i))
+        below = sorted((i for i in others if v[i, c] < v[own, c]), key=lambda i: (v[i, c], i))
+        dropped = set(above[:f] + below[:f])
+        out[c] = sum(w[i] * v[i, c] for i in range(len(w)) if i not in dropped) \
+            + sum(w[i] for i in dropped) * v[own, c]
+    return out
+
+
+def test_trimming_is_its_definition_coordinate_by_coordinate_ties_included():
+    rng = np.random.default_rng(3)
+    for trial in range(2000):
+        m, d, f = int(rng.integers(1, 8)), int(rng.integers(1, 6)), int(rng.integers(0, 4))
+        # small integers: many ties, between the others and with the own value
+        v = rng.integers(-3, 4, size=(m, d)).astype(float) if trial % 2 else \
+            rng.normal(size=(m, d))
+        w = rng.dirichlet(np.ones(m))
+        own = int(rng.integers(0, m))
+        np.testing.assert_allclose(trimmed_consensus(w, v, own, f),
+                                   _trimmed_by_definition(w, v, own, f), rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("own", range(5))
 def test_an_honest_value_stays_within_the_honest_values_whatever_one_liar_says(own):
     rng = np.random.default_rng(own)
