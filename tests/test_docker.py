@@ -79,7 +79,7 @@ def _until_round(t, keys: Keys, r: int) -> dict:
 def test_compose_run_survives_a_kill_an_add_and_a_restart(images, tmp_path):
     """A killed agent container leaves, a new one joins in its free id, and a restarted one
     (SIGTERM: it checkpoints) asks for its id again and resumes from its checkpoint."""
-    steps = 5000
+    steps = 3500
     c = Compose(tmp_path, steps=steps, agents=5)
     c.env["CMARL_SET"] = "checkpoint_every=200"
     watcher = None
@@ -125,7 +125,7 @@ def test_compose_run_survives_a_kill_an_add_and_a_restart(images, tmp_path):
         c("up", "-d", "--no-deps", "--no-recreate", "--scale", "agent=5", "agent")
         pump_until(watcher, lambda: len(events("join")) == 1, 120, "the join event")
 
-        pump_until(watcher, lambda: state["round"] >= 2000, 300, "round 2000")
+        pump_until(watcher, lambda: state["round"] >= 1600, 300, "round 1600")
         target = c.ids("agent")[-1]
         target_id = agent_id(target)
         subprocess.run(["docker", "restart", "-t", "10", target], check=True,

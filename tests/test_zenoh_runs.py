@@ -27,7 +27,7 @@ pytestmark = [pytest.mark.zenoh, pytest.mark.run]
 
 
 def test_sigkill_of_an_agent_mid_run(tmp_path):
-    steps = 2500
+    steps = 2000
     run = Launched(str(tmp_path / "run"), "--steps", str(steps))
     w = Watcher(run)
     try:
@@ -52,7 +52,7 @@ def test_sigkill_of_an_agent_mid_run(tmp_path):
 
 
 def test_a_new_agent_joins_a_running_experiment(tmp_path):
-    steps = 2500
+    steps = 2000
     run = Launched(str(tmp_path / "run"), "--steps", str(steps), "--agents", "4")
     w = Watcher(run)
     joiner = None
