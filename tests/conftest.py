@@ -4,10 +4,10 @@ session (docs/testing.md).
 The tests that start whole runs (marked `run`) or Docker stacks form one xdist group: under
 `-n 2` (the default, pyproject.toml) one worker runs them one after another, since a 5-agent run
 keeps most of both cores busy and their timing assertions want that; the other tests run in the
-other worker beside them. In that group the untimed runs come first, the network-lab runs after
-the other runs (their faults come by the clock, so their length grows with the load, and by then
-the other worker is done), then Docker's. Without xdist the whole session runs in that order,
-the other tests first.
+other worker beside them. In that group the untimed runs come first, then the other runs, then
+Docker's, and the network-lab runs last (their faults come by the clock, so their length grows
+with the load, and by then the other worker is done). Without xdist the whole session runs in
+that order, the other tests first.
 
 The image build (deploy/build.sh) starts with the session, in the background, when Docker tests
 are collected and an engine is reachable: the first process to collect them starts it. The
@@ -33,15 +33,21 @@ SHARED = "CMARL_TEST_SHARED"  # a directory every process of the session sees
 _build = None
 
 
+OTHER, UNTIMED, TIMED, DOCKER, NETLAB = range(5)  # the phases, in the order they run
+
+
 def _phase(item) -> int:
-    """0: the other lane; then the runs lane in order: 1 untimed runs, 2 the other runs,
-    3 network-lab runs, 4 Docker."""
-    for phase, marker in ((4, "docker"), (3, "netlab")):
-        if item.get_closest_marker(marker):
-            return phase
+    """OTHER: the other lane; then the runs lane, in this order: untimed runs (beside the image
+    build), the other runs, Docker's, and last the network-lab runs, whose faults come by the
+    clock and which are the ones a loaded machine stretches most (the soak: 18 s alone, 47 s
+    beside the other lane)."""
+    if item.get_closest_marker("netlab"):
+        return NETLAB
+    if item.get_closest_marker("docker"):
+        return DOCKER
     if item.get_closest_marker("run"):
-        return 1 if item.get_closest_marker("untimed") else 2
-    return 0
+        return UNTIMED if item.get_closest_marker("untimed") else TIMED
+    return OTHER
 
 
 def _compile_sources() -> None:
@@ -78,7 +84,7 @@ def pytest_collection_modifyitems(session, config, items):
     # deselection by -k or -m, which comes later, keeps this order
     items.sort(key=_phase)  # stable: each phase keeps its files' order
     for item in items:
-        if _phase(item) > 0:
+        if _phase(item) > OTHER:
             item.add_marker(pytest.mark.xdist_group("runs"))
 
 
@@ -142,7 +148,7 @@ class _Build:
 
 def _start_build(session):
     global _build
-    if session.config.option.collectonly or not any(_phase(i) == 4 for i in session.items):
+    if session.config.option.collectonly or not any(_phase(i) == DOCKER for i in session.items):
         return
     from dockerhelpers import COMPOSE
 
@@ -153,7 +159,7 @@ def _start_build(session):
 def pytest_runtest_setup(item):
     # the runs whose checks hold under any load go on beside the build; the others have the
     # machine to themselves but for the other lane
-    if _build is not None and _phase(item) > 1:
+    if _build is not None and _phase(item) > UNTIMED:
         _build.wait()
 
 
