@@ -156,7 +156,21 @@ def _start_build(session):
         _build = _Build(os.environ[SHARED])
 
 
+OTHER_LANE_NICE = 10
+_lane = None  # the phase of this process's first test: which lane it is
+
+
 def pytest_runtest_setup(item):
+    global _lane
+    if _lane is None:
+        _lane = _phase(item)
+        workers = getattr(item.config, "workerinput", {}).get("workercount", 1)
+        if _lane == OTHER and workers > 1:
+            # The other lane yields the CPU to the runs lane, whose runs are the session's
+            # critical path and whose checks want the machine: it runs in their gaps instead
+            # (and the processes its tests start inherit this). xdist gives the group of runs
+            # to one worker first, so a worker whose first test is not a run is the other lane.
+            os.nice(OTHER_LANE_NICE)
     # the runs whose checks hold under any load go on beside the build; the others have the
     # machine to themselves but for the other lane
     if _build is not None and _phase(item) > UNTIMED:

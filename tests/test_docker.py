@@ -123,9 +123,10 @@ def test_compose_run_survives_a_kill_an_add_and_a_restart(images, tmp_path):
                                  f"{state['round']})\n{logs.stdout[-6000:]}") from None
         subprocess.run(["docker", "rm", victim], check=True, capture_output=True)
         c("up", "-d", "--no-deps", "--no-recreate", "--scale", "agent=5", "agent")
-        pump_until(watcher, lambda: len(events("join")) == 1, 120, "the join event")
+        pump_until(watcher, lambda: [e for e in events("join") if e.agent == victim_id], 120,
+                   f"the join of a new agent in id {victim_id}")
 
-        pump_until(watcher, lambda: state["round"] >= 1600, 300, "round 1600")
+        pump_until(watcher, lambda: state["round"] >= 2000, 300, "round 2000")
         target = c.ids("agent")[-1]
         target_id = agent_id(target)
         subprocess.run(["docker", "restart", "-t", "10", target], check=True,
@@ -228,9 +229,11 @@ def test_killed_router_env_topology_and_recorder_restart_and_the_run_is_unchange
     """The router, the environment, the topology, then the recorder: each process killed in
     its own container, each restarted by compose's restart policy; the others resume from their
     checkpoints, and metrics.csv is byte for byte the loopback run's, no row lost."""
-    steps = 2000
+    # long enough for the four kill-and-restart cycles, which take seconds each whatever the
+    # rounds a second: a run that ends first leaves the next kill's watcher waiting for ever
+    steps = 3000
     c = Compose(tmp_path, steps=steps, agents=5)
-    c.env["CMARL_SEED"] = "5"  # zhelpers.FAULT_RUN: the Zenoh fault tests' loopback twin
+    c.env["CMARL_SEED"] = "5"
     try:
         c("up", "-d", "--scale", "agent=5", timeout=600)
         keys = Keys(c.run_id)
