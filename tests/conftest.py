@@ -4,10 +4,10 @@ session (docs/testing.md).
 The tests that start whole runs (marked `run`) or Docker stacks form one xdist group: under
 `-n 2` (the default, pyproject.toml) one worker runs them one after another, since a 5-agent run
 keeps most of both cores busy and their timing assertions want that; the other tests run in the
-other worker beside them. In that group the untimed runs come first, then the other runs, then
-Docker's, and the network-lab runs last (their faults come by the clock, so their length grows
-with the load, and by then the other worker is done). Without xdist the whole session runs in
-that order, the other tests first.
+other worker beside them. In that group the untimed runs come first, then the other runs, the
+network-lab runs (their faults come by the clock, so their length grows with the load), and
+Docker's last, when the other worker is done. Without xdist the whole session runs in that
+order, the other tests first.
 
 The image build (deploy/build.sh) starts with the session, in the background, when Docker tests
 are collected and an engine is reachable: the first process to collect them starts it. The
@@ -33,18 +33,18 @@ SHARED = "CMARL_TEST_SHARED"  # a directory every process of the session sees
 _build = None
 
 
-OTHER, UNTIMED, TIMED, DOCKER, NETLAB = range(5)  # the phases, in the order they run
+OTHER, UNTIMED, TIMED, NETLAB, DOCKER = range(5)  # the phases, in the order they run
 
 
 def _phase(item) -> int:
     """OTHER: the other lane; then the runs lane, in this order: untimed runs (beside the image
-    build), the other runs, Docker's, and last the network-lab runs, whose faults come by the
-    clock and which are the ones a loaded machine stretches most (the soak: 18 s alone, 47 s
-    beside the other lane)."""
-    if item.get_closest_marker("netlab"):
-        return NETLAB
+    build), the other runs, the network-lab runs (their faults come by the clock, so a loaded
+    machine stretches them: the soak took 18 s alone and 47 s beside the other lane), and
+    Docker's last, when the other lane has ended (a container's start slows most under load)."""
     if item.get_closest_marker("docker"):
         return DOCKER
+    if item.get_closest_marker("netlab"):
+        return NETLAB
     if item.get_closest_marker("run"):
         return UNTIMED if item.get_closest_marker("untimed") else TIMED
     return OTHER
@@ -156,21 +156,7 @@ def _start_build(session):
         _build = _Build(os.environ[SHARED])
 
 
-OTHER_LANE_NICE = 10
-_lane = None  # the phase of this process's first test: which lane it is
-
-
 def pytest_runtest_setup(item):
-    global _lane
-    if _lane is None:
-        _lane = _phase(item)
-        workers = getattr(item.config, "workerinput", {}).get("workercount", 1)
-        if _lane == OTHER and workers > 1:
-            # The other lane yields the CPU to the runs lane, whose runs are the session's
-            # critical path and whose checks want the machine: it runs in their gaps instead
-            # (and the processes its tests start inherit this). xdist gives the group of runs
-            # to one worker first, so a worker whose first test is not a run is the other lane.
-            os.nice(OTHER_LANE_NICE)
     # the runs whose checks hold under any load go on beside the build; the others have the
     # machine to themselves but for the other lane
     if _build is not None and _phase(item) > UNTIMED:

@@ -230,8 +230,9 @@ def test_killed_router_env_topology_and_recorder_restart_and_the_run_is_unchange
     its own container, each restarted by compose's restart policy; the others resume from their
     checkpoints, and metrics.csv is byte for byte the loopback run's, no row lost."""
     # long enough for the four kill-and-restart cycles, which take seconds each whatever the
-    # rounds a second: a run that ends first leaves the next kill's watcher waiting for ever
-    steps = 3000
+    # rounds a second (1-3 s idle, 5-10 s under load, seen): a run that ends first leaves the
+    # next kill's watcher waiting for ever
+    steps = 5000
     c = Compose(tmp_path, steps=steps, agents=5)
     c.env["CMARL_SEED"] = "5"
     try:
