@@ -4,15 +4,13 @@ session (docs/testing.md).
 The tests that start whole runs (marked `run`) or Docker stacks form one xdist group: under
 `-n 2` (the default, pyproject.toml) one worker runs them one after another, since a 5-agent run
 keeps most of both cores busy and their timing assertions want that; the other tests run in the
-other worker beside them. In that group the untimed runs come first, then the other runs, the
-network-lab runs (their faults come by the clock, so their length grows with the load), and
-Docker's last, when the other worker is done. Without xdist the whole session runs in that
-order, the other tests first.
+other worker beside them. In that group the network-lab runs come after the others (their
+faults come by the clock, so their length grows with the load), then Docker's, when the other
+worker is done. Without xdist the whole session runs in that order, the other tests first.
 
 The image build (deploy/build.sh) starts with the session, in the background, when Docker tests
-are collected and an engine is reachable: the first process to collect them starts it. The
-untimed runs (marked `untimed`: no fault on the clock, no tight timing check) go on beside it;
-the first test of the group after them waits for it to end.
+are collected and an engine is reachable: the first process to collect them starts it, and the
+first test of the group waits for it to end, so that it overlaps only the tests of one process.
 """
 
 from __future__ import annotations
@@ -33,20 +31,20 @@ SHARED = "CMARL_TEST_SHARED"  # a directory every process of the session sees
 _build = None
 
 
-OTHER, UNTIMED, TIMED, NETLAB, DOCKER = range(5)  # the phases, in the order they run
+OTHER, RUNS, NETLAB, DOCKER = range(4)  # the phases, in the order they run
 
 
 def _phase(item) -> int:
-    """OTHER: the other lane; then the runs lane, in this order: untimed runs (beside the image
-    build), the other runs, the network-lab runs (their faults come by the clock, so a loaded
-    machine stretches them: the soak took 18 s alone and 47 s beside the other lane), and
-    Docker's last, when the other lane has ended (a container's start slows most under load)."""
+    """OTHER: the other lane; then the runs lane, in this order: the runs, the network-lab runs
+    (their faults come by the clock, so a loaded machine stretches them: the soak took 18 s
+    alone and 47 s beside the other lane), and Docker's last (a container's restart took 1-3 s
+    on an idle machine and 5-10 s under load)."""
     if item.get_closest_marker("docker"):
         return DOCKER
     if item.get_closest_marker("netlab"):
         return NETLAB
     if item.get_closest_marker("run"):
-        return UNTIMED if item.get_closest_marker("untimed") else TIMED
+        return RUNS
     return OTHER
 
 
@@ -157,9 +155,7 @@ def _start_build(session):
 
 
 def pytest_runtest_setup(item):
-    # the runs whose checks hold under any load go on beside the build; the others have the
-    # machine to themselves but for the other lane
-    if _build is not None and _phase(item) > UNTIMED:
+    if _build is not None and _phase(item) > OTHER:
         _build.wait()
 
 

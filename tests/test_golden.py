@@ -90,7 +90,6 @@ def test_loopback_run_is_golden(tmp_path, name):
 
 @pytest.mark.zenoh
 @pytest.mark.run
-@pytest.mark.untimed
 def test_zenoh_run_is_golden(tmp_path):
     """`cmarl run` over Zenoh, every role its own process: the recorded bytes, which are the
     loopback run's (test_loopback_run_is_golden records the same code path)."""
@@ -135,7 +134,6 @@ def test_fast_path_is_golden_to_1e9(tmp_path, name):
 
 @pytest.mark.zenoh
 @pytest.mark.run
-@pytest.mark.untimed
 def test_the_pid_dual_is_the_same_on_every_transport(tmp_path):
     """The tuned preset gossips the tracker y_n as well: loopback and Zenoh write the same
     bytes, and the fast path the same numbers to 1e-9."""

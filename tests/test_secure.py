@@ -45,7 +45,6 @@ def agent_cmd(run: Launched, identity: str, *extra: str) -> list[str]:
             os.path.join(run.out_dir, "config.toml"), *extra]
 
 
-@pytest.mark.untimed
 def test_a_secure_run_keeps_strangers_out_and_stays_byte_identical(tmp_path):
     steps = int(FAULT_RUN[1])  # its loopback twin is the fault tests' (zhelpers.FAULT_RUN)
     out = str(tmp_path / "run")
@@ -108,7 +107,6 @@ def test_a_secure_run_keeps_strangers_out_and_stays_byte_identical(tmp_path):
     assert s["secure"] is True and s["live_agents"] == [0, 1, 2, 3, 4] and s["events"] == []
 
 
-@pytest.mark.untimed
 def test_a_wrong_password_or_an_untrusted_certificate_is_a_one_line_error(tmp_path):
     out = str(tmp_path / "run")
     run = Launched(out, "--secure", "--steps", "100000")

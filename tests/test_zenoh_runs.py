@@ -181,7 +181,6 @@ def _hostile_burst(t, keys: Keys, r: int, rng) -> int:
     return sent
 
 
-@pytest.mark.untimed
 def test_hostile_messages_leave_the_run_unharmed(tmp_path):
     steps, seed = 1200, 5
     run = Launched(str(tmp_path / "run"), "--steps", str(steps), "--seed", str(seed))
@@ -206,7 +205,6 @@ def test_hostile_messages_leave_the_run_unharmed(tmp_path):
     assert "dropped a message" in logs
 
 
-@pytest.mark.untimed
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_launcher_stops_every_child_on_a_signal(tmp_path, sig):
     run = Launched(str(tmp_path / "run"), "--steps", "1000000")
@@ -259,7 +257,6 @@ def test_a_frozen_agent_is_dropped_after_its_lease_and_ends_when_resumed(tmp_pat
     assert "readmitted at step" in log and "resumes from its checkpoint" in log
 
 
-@pytest.mark.untimed
 def test_a_diverging_zenoh_run_fails_fast_with_the_agents_reason(tmp_path):
     r = subprocess.run([sys.executable, "-m", "cmarl.cli", "run", "--preset", "paper", "--steps",
                         "300", "--set", "alpha0=1e300", "--quiet", "--out", str(tmp_path / "run")],
