@@ -5,9 +5,9 @@
 #
 # The base is a minimal Debian bookworm (python3 3.11, python3-venv, ca-certificates) made with
 # mmdebstrap from Debian's package mirror into a tarball, then `docker import`ed. mmdebstrap
-# fetches the packages in parallel and installs them with apt: about half of debootstrap's time
-# here. Where a registry is reachable, skip this and build with --build-arg
-# BASE=python:3.11-slim instead.
+# fetches the packages in parallel and installs them with apt: 38 s here with the import,
+# against debootstrap's 50 s. Where a registry is reachable, skip this and build with
+# --build-arg BASE=python:3.11-slim instead.
 set -euo pipefail
 TAG="${CMARL_BASE_TAG:-cmarl-base:bookworm}"
 MIRROR="${DEBIAN_MIRROR:-http://deb.debian.org/debian}"
