@@ -234,7 +234,6 @@ def test_killed_router_env_topology_and_recorder_restart_and_the_run_is_unchange
     # next kill's watcher waiting for ever
     steps = 5000
     c = Compose(tmp_path, steps=steps, agents=5)
-    c.env["CMARL_SEED"] = "5"
     try:
         c("up", "-d", "--scale", "agent=5", timeout=600)
         keys = Keys(c.run_id)
