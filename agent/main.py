@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import sys
-import tempfile
 import time
 
 from environment import game_from_config
@@ -30,13 +29,7 @@ def fetch_config(transport: Transport, keys: Keys, timeout: float) -> Config:
     """The run's resolved config, from the topology service (for agents that join by hand)."""
     doc = ask(transport, keys.config, b"", Document, timeout,
                f"no run {keys.run_id!r} answers at this endpoint")
-    with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as fh:
-        fh.write(doc.body)
-        path = fh.name
-    try:
-        return load_config(None, path)
-    finally:
-        os.unlink(path)
+    return load_config(None, text=doc.body)
 
 
 def ask_to_join(transport: Transport, keys: Keys, agent_id, timeout: float) -> JoinReply:

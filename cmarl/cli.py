@@ -7,7 +7,6 @@ reason on stderr), 130 interrupted.
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
 import sys
 
@@ -323,6 +322,8 @@ def cmd_secure(args) -> int:
 
 def default_out_dir() -> str:
     """runs/<timestamp>, made unique: two runs started in the same second get two folders."""
+    import datetime  # here: no role process needs it
+
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     path, n = os.path.join("runs", stamp), 1
     while os.path.exists(path):

@@ -10,9 +10,12 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import asdict, dataclass, field, fields, replace
-from pathlib import Path
+from typing import TYPE_CHECKING
 
 from runtime.messages import MAX_LIST
+
+if TYPE_CHECKING:  # only a type here: a role process need not import pathlib
+    from pathlib import Path
 
 GENERATORS = ("erdos_renyi", "ring", "complete", "pairwise")
 FEATURES = ("paper", "structured")
@@ -209,30 +212,35 @@ def parse_override(text: str) -> tuple[str, object]:
 
 
 def load_config(
-    preset: str | None = "paper", path: str | Path | None = None, overrides: dict | None = None
+    preset: str | None = "paper", path: str | Path | None = None, overrides: dict | None = None,
+    text: str | None = None,
 ) -> Config:
-    """Preset, then TOML file, then overrides; validated. Raises ConfigError."""
+    """Preset, then TOML file (or ``text``, a config file's contents), then overrides;
+    validated. Raises ConfigError."""
     values: dict = {}
     if preset is not None:
         if preset not in PRESETS:
             raise ConfigError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}")
         values.update(PRESETS[preset])
-    if path is not None:
+    if path is not None or text is not None:
+        where = f"config file {path}" if path is not None else "the config"
         try:
-            with open(path, "rb") as fh:
-                data = tomllib.load(fh)
+            if text is not None:
+                data = tomllib.loads(text)
+            else:
+                with open(path, "rb") as fh:
+                    data = tomllib.load(fh)
         except FileNotFoundError:
-            raise ConfigError(f"config file {path} does not exist") from None
+            raise ConfigError(f"{where} does not exist") from None
         except OSError as exc:
-            raise ConfigError(f"cannot read config file {path}: {exc.strerror}") from None
+            raise ConfigError(f"cannot read {where}: {exc.strerror}") from None
         except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
+            raise ConfigError(f"{where} is not valid TOML: {exc}") from None
         except UnicodeDecodeError as exc:
-            raise ConfigError(f"config file {path} is not valid TOML (not UTF-8: {exc.reason})"
-                              ) from None
+            raise ConfigError(f"{where} is not valid TOML (not UTF-8: {exc.reason})") from None
         for key, value in data.items():
             if isinstance(value, dict):
-                raise ConfigError(f"config file {path}: tables ([{key}]) are not used; keys are flat")
+                raise ConfigError(f"{where}: tables ([{key}]) are not used; keys are flat")
             values[key] = value
     values.update(overrides or {})
     typed = {k: _coerce(k, v) for k, v in values.items()}

@@ -11,7 +11,6 @@ import contextlib
 import io
 import json
 import os
-import tempfile
 
 import numpy as np
 
@@ -26,12 +25,24 @@ def _file_mode() -> int:
 _FILE_MODE = _file_mode()
 
 
+def _new_temporary(folder: str) -> tuple[int, str]:
+    """A new file of mode 0600 beside the target, as tempfile.mkstemp makes it (O_EXCL, a
+    random name) without the import of tempfile, shutil and random in every role process."""
+    for _ in range(100):
+        tmp = os.path.join(folder, f".tmp-{os.urandom(6).hex()}")
+        try:
+            return os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o600), tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no free temporary name in {folder}")
+
+
 def atomic_write(path: str, data: bytes, mode: int | None = None, durable: bool = True) -> None:
     """``mode``: the new file's permission bits (default: what open() would give); a secret
     passes 0o600, set before a byte is written. ``durable=False``: no fsync (see above)."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+    fd, tmp = _new_temporary(folder)
     try:
         os.fchmod(fd, _FILE_MODE if mode is None else mode)
         with os.fdopen(fd, "wb") as fh:

@@ -12,12 +12,15 @@ from __future__ import annotations
 import os
 import signal
 import time
+from typing import TYPE_CHECKING
 
 from .keys import Keys
 from .messages import MessageError, decode
-from .secure import Identity, load_identity
 from .transport import Transport, TransportError
 from .zenoh_transport import ZenohTransport, make_config
+
+if TYPE_CHECKING:  # an open run never loads the secure module
+    from .secure import Identity
 
 POLL = 0.05  # seconds the loop waits for a message before giving the role the clock
 
@@ -145,6 +148,8 @@ def identity_of(args) -> Identity | None:
     path = getattr(args, "identity", None)
     if not path:
         return None
+    from .secure import load_identity
+
     identity = load_identity(path)
     if identity.run != args.run:
         raise TransportError(f"the identity {path} belongs to run {identity.run!r}, "
