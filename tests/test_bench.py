@@ -1,4 +1,5 @@
-"""The benchmark's machine figures: CPU shares from /proc/stat."""
+"""The benchmarks' own figures: CPU shares from /proc/stat, import times from -X importtime,
+the lockstep prototype."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import os
 import pytest
 
 from lab.bench import cpu_times, share
+from lab.import_bench import after_site
 
 
 def test_share_of_synthetic_times():
@@ -17,6 +19,23 @@ def test_share_of_synthetic_times():
     assert share(before, after, "busy") == pytest.approx(6.0 / 10.0)
     assert share(before, before, "steal") is None  # no time passed: no share
     assert share(None, after, "steal") is None
+
+
+def test_import_times_count_the_top_level_modules_after_site_only():
+    lines = [
+        "import time: self [us] | cumulative | imported package",
+        "import time:       900 |       4000 |   certifi",
+        "import time:      1000 |      45000 | site",
+        "import time:       300 |      60000 |   numpy",
+        "import time:       500 |      70000 | runtime.config",
+        "Traceback or any other line",
+        "import time:       200 |       3000 | runtime.shell",
+        "import time:        50 |         50 | __main__",
+    ]
+    names, ms = after_site(lines)
+    assert names == ["runtime.config", "runtime.shell", "__main__"]
+    assert ms == pytest.approx(73.05)
+    assert after_site(lines[:2]) == ([], 0.0)  # site never finished: nothing counted
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/stat"), reason="no /proc/stat on this system")
