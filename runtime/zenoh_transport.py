@@ -168,13 +168,16 @@ def open_session(conf: zenoh.Config, retry_for: float = 30.0, stopped=None,
     """Open a session, retrying while the router is not up yet (connect with retry, no sleeps
     in the callers). Raises TransportError after ``retry_for`` seconds, and KeyboardInterrupt
     between attempts once ``stopped()`` holds (a signal arrived). ``endpoint``, given for a
-    session that logs in (an identity): where it accepts TCP connections and yet three attempts
-    in a row fail, the router is up and refuses us (a wrong password or certificate), which is
-    said at once rather than retried."""
-    deadline = time.monotonic() + retry_for
+    session that logs in (an identity): where three attempts fail while it accepts TCP
+    connections, the router is up and refuses us (a wrong password or certificate), which is
+    said at once rather than retried. A probe that gets no answer (a loaded machine, a router
+    between two lives) neither counts as a refusal nor clears the ones seen."""
+    started = time.monotonic()
+    deadline = started + retry_for
     delay = 0.05
-    refused = 0
+    attempts = refused = 0
     while True:
+        attempts += 1
         try:
             session = zenoh.open(conf)
             unlinger_zenoh_sockets()
@@ -187,10 +190,11 @@ def open_session(conf: zenoh.Config, retry_for: float = 30.0, stopped=None,
                         f"the router at {endpoint} refused this session: its credentials or "
                         f"certificate are not accepted (or it needs credentials: --identity) "
                         f"({exc})") from None
-            else:
-                refused = 0
             if time.monotonic() >= deadline:
-                raise TransportError(f"cannot open a Zenoh session: {exc}") from None
+                tried = f"{attempts} attempts in {time.monotonic() - started:.1f} s"
+                if endpoint is not None:
+                    tried += f", {refused} of them at an endpoint that accepts TCP"
+                raise TransportError(f"cannot open a Zenoh session ({tried}): {exc}") from None
             if stopped is not None and stopped():
                 raise KeyboardInterrupt from None
             time.sleep(delay)  # a back-off between connection attempts, not a synchronisation
@@ -205,7 +209,7 @@ def _accepts_tcp(endpoint: str) -> bool:
         return False
     host = host.strip("[]")
     try:
-        with socket.create_connection((host, int(port)), timeout=0.5):
+        with socket.create_connection((host, int(port)), timeout=2.0):
             return True
     except OSError:
         return False
