@@ -11,6 +11,8 @@ worker is done. Without xdist the whole session runs in that order, the other te
 The image build (deploy/build.sh) starts with the session, in the background, when Docker tests
 are collected and an engine is reachable: the first process to collect them starts it, and the
 first test of the group waits for it to end, so that it overlaps only the tests of one process.
+Before it waits, that process computes the loopback twins its tests declare (``twin`` markers):
+work the group would otherwise do between its runs.
 """
 
 from __future__ import annotations
@@ -154,9 +156,38 @@ def _start_build(session):
         _build = _Build(os.environ[SHARED])
 
 
+_twins_ready = False
+
+
+def _prepare_twins(session) -> None:
+    """The loopback twins the runs lane's tests declare (``twin`` markers), computed by the
+    process that will compare them, in the time it would wait for the image build anyway."""
+    from zhelpers import prepare_twin
+
+    wanted = []
+    for item in session.items:
+        mark = item.get_closest_marker("twin")
+        if mark is None or _phase(item) == OTHER or (_phase(item) == DOCKER and _build is None):
+            continue
+        spec = (mark.args[0], tuple(sorted(mark.kwargs.items())))
+        if spec not in wanted:
+            wanted.append(spec)
+    scratch = tempfile.mkdtemp(prefix="cmarl-twins-")
+    try:
+        for i, (preset, keys) in enumerate(wanted):
+            prepare_twin(os.path.join(scratch, str(i)), preset, **dict(keys))
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
 def pytest_runtest_setup(item):
-    if _build is not None and _phase(item) > OTHER:
-        _build.wait()
+    global _twins_ready
+    if _phase(item) > OTHER:
+        if not _twins_ready:
+            _twins_ready = True
+            _prepare_twins(item.session)
+        if _build is not None:
+            _build.wait()
 
 
 def pytest_sessionfinish(session, exitstatus):

@@ -224,6 +224,7 @@ def test_a_secure_compose_run_completes_and_refuses_strangers(images, tmp_path):
         c.down()
 
 
+@pytest.mark.twin("paper", steps=5000, agents=5, seed=0)
 def test_killed_router_env_topology_and_recorder_restart_and_the_run_is_unchanged(
         images, tmp_path):
     """The router, the environment, the topology, then the recorder: each process killed in

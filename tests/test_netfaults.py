@@ -61,6 +61,7 @@ def test_five_percent_loss_on_one_agents_link_loses_no_row(tmp_path):
     print(f"5 % loss on agent 1's link: {s['steps_per_s']:.0f} rounds/s")
 
 
+@pytest.mark.twin("paper", steps=500, eval_every=250, seed=4)
 def test_a_run_across_namespaces_writes_the_bytes_of_the_loopback_run(tmp_path):
     steps = 500
     cfg = load_config("paper", None, {"steps": steps, "eval_every": 250, "seed": 4})

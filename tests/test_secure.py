@@ -22,7 +22,7 @@ from runtime.messages import Gossip, Stop
 from runtime.secure import load_identity
 from runtime.transport import TransportError
 from runtime.zenoh_transport import ZenohTransport, make_config
-from zhelpers import (FAULT_RUN, REPO, Launched, Watcher, kill_until_restarted, lambdas,
+from zhelpers import (FAULT, FAULT_RUN, REPO, Launched, Watcher, kill_until_restarted, lambdas,
                       loopback_metrics, metrics, pump_until, rows, zenoh_transport)
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.run]
@@ -45,6 +45,7 @@ def agent_cmd(run: Launched, identity: str, *extra: str) -> list[str]:
             os.path.join(run.out_dir, "config.toml"), *extra]
 
 
+@pytest.mark.twin("paper", **FAULT)
 def test_a_secure_run_keeps_strangers_out_and_stays_byte_identical(tmp_path):
     steps = int(FAULT_RUN[1])  # its loopback twin is the fault tests' (zhelpers.FAULT_RUN)
     out = str(tmp_path / "run")

@@ -20,7 +20,7 @@ import pytest
 from runtime.config import load_config
 from runtime.keys import Keys
 from runtime.messages import VERSION, Action, Event, Gossip, Observation, Report, Tick, Weights
-from zhelpers import (FAULT_RUN, REPO, Launched, Watcher, kill_until_restarted, lambdas,
+from zhelpers import (FAULT, FAULT_RUN, REPO, Launched, Watcher, kill_until_restarted, lambdas,
                       loopback_metrics, metrics, rows)
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.run]
@@ -181,6 +181,7 @@ def _hostile_burst(t, keys: Keys, r: int, rng) -> int:
     return sent
 
 
+@pytest.mark.twin("paper", steps=1200, seed=5)
 def test_hostile_messages_leave_the_run_unharmed(tmp_path):
     steps, seed = 1200, 5
     run = Launched(str(tmp_path / "run"), "--steps", str(steps), "--seed", str(seed))
@@ -299,6 +300,7 @@ def _running(pid: int) -> bool:
         return False
 
 
+@pytest.mark.twin("paper", **FAULT)
 def test_a_killed_router_is_restarted_and_the_run_does_not_notice(tmp_path):
     """The roles are peers: they go on without their router, byte-identically, and the
     launcher starts it again on its endpoint, where a joiner then finds the run."""
@@ -342,6 +344,7 @@ def test_a_killed_router_is_restarted_and_the_run_does_not_notice(tmp_path):
     assert len(ours) == len(theirs) == steps // 10 + 2
 
 
+@pytest.mark.twin("paper", **FAULT)
 def test_a_killed_environment_and_topology_resume_and_the_run_is_unchanged(tmp_path):
     """Each resumes from its checkpoint: the environment sends its step again, the agents
     answer with the actions they had drawn, the topology draws the same matrices; with no
@@ -366,6 +369,7 @@ def test_a_killed_environment_and_topology_resume_and_the_run_is_unchanged(tmp_p
     assert metrics(out) == loopback_metrics(out, tmp_path / "loop")
 
 
+@pytest.mark.twin("paper", **FAULT)
 @pytest.mark.parametrize("routers", [1, 2], ids=["one-router", "two-meshed"])
 def test_a_client_mode_run_loses_its_router_and_the_run_is_unchanged(tmp_path, routers):
     """In client mode every message and every liveliness token goes through a router. Killed,

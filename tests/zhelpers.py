@@ -131,26 +131,45 @@ def kill_until_restarted(run: "Launched", watcher: "Watcher", role: str,
 
 # The fault tests that compare with loopback share one config where they can (FAULT_RUN), so
 # that this process computes its loopback twin once: the twins are in-process work in the runs'
-# lane, whose time is the session's.
-FAULT_RUN = ("--steps", "2000", "--seed", "5")
-_twins: dict[bytes, bytes] = {}
+# lane, whose time is the session's. A test marked ``twin(preset, key=value...)`` has its twin
+# computed ahead, while the lane waits for the image build (tests/conftest.py).
+FAULT = {"steps": 2000, "seed": 5}
+FAULT_RUN = tuple(a for k, v in FAULT.items() for a in (f"--{k}", str(v)))
+_twins: dict[str, bytes] = {}
+
+
+def _loopback_twin(cfg, out_dir: str) -> bytes:
+    """metrics.csv of the loopback run of ``cfg``, once per config in this process."""
+    from cmarl.loopback_run import run_loopback
+
+    key = cfg.as_toml()
+    if key not in _twins:
+        run_loopback(cfg, str(out_dir), quiet=True, figures=False)
+        _twins[key] = metrics(str(out_dir))
+    return _twins[key]
+
+
+def twin_config(preset: str, **overrides):
+    """The loopback config of a run started with ``--preset preset`` and these keys, as
+    `cmarl run` and `cmarl config` resolve it."""
+    from runtime.config import align_log_every, load_config
+
+    return load_config(preset, None, align_log_every(preset, {**overrides,
+                                                              "transport": "loopback"}))
+
+
+def prepare_twin(out_dir: str, preset: str, **overrides) -> None:
+    _loopback_twin(twin_config(preset, **overrides), out_dir)
 
 
 def loopback_metrics(run_dir: str, out_dir: str) -> bytes:
     """metrics.csv of the loopback run of ``run_dir``'s config.toml (in ``out_dir``, without
     figures; once per config in this process): what a fault-free run of any transport must
     write, byte for byte."""
-    from cmarl.loopback_run import run_loopback
     from runtime.config import load_config
 
-    path = os.path.join(run_dir, "config.toml")
-    with open(path, "rb") as fh:
-        key = fh.read()
-    if key not in _twins:
-        cfg = load_config(None, path, {"transport": "loopback"})
-        run_loopback(cfg, str(out_dir), quiet=True, figures=False)
-        _twins[key] = metrics(str(out_dir))
-    return _twins[key]
+    cfg = load_config(None, os.path.join(run_dir, "config.toml"), {"transport": "loopback"})
+    return _loopback_twin(cfg, out_dir)
 
 
 def metrics(run_dir: str) -> bytes:
