@@ -8,16 +8,17 @@
 # cmarl's own wheel come after it, so that a change of either rebuilds only the last two steps.
 ARG BASE=cmarl-base:bookworm
 FROM ${BASE}
-ENV PATH=/opt/cmarl/bin:$PATH \
-    PYTHONUNBUFFERED=1 \
-    CMARL_HEALTH_FILE=/tmp/cmarl-health
+# the role is the first argument (default: agent); the entrypoint sets PATH, PYTHONUNBUFFERED
+# and CMARL_HEALTH_FILE itself, which spares this builder two ENV/CMD steps of seconds each
 ENTRYPOINT ["/bin/sh", "/usr/local/bin/cmarl-entrypoint"]
-CMD ["agent"]
 COPY deploy/wheelhouse/deps/ /tmp/deps/
-# bytecode compiled after the install, on every core, rather than by pip one file at a time
+# the packages' own test suites removed (a third of scipy's files), then the bytecode compiled
+# on every core, rather than by pip one file at a time
 RUN python3 -m venv /opt/cmarl \
  && /opt/cmarl/bin/python -m pip install --no-index --find-links /tmp/deps --no-cache-dir \
       --no-compile -r /tmp/deps/requirements.txt \
+ && find /opt/cmarl/lib/python3.11/site-packages -depth -type d -name tests \
+      -exec rm -rf {} + \
  && /opt/cmarl/bin/python -m compileall -q -j 0 /opt/cmarl/lib >/dev/null \
  && rm -rf /tmp/deps \
  && mkdir -p /runs /config /var/lib/cmarl

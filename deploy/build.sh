@@ -11,18 +11,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 TAG="${CMARL_IMAGE:-cmarl:latest}"
 BASE="${BASE:-}"
-if [ -z "$BASE" ]; then
-  bash deploy/build-base.sh
-  BASE="${CMARL_BASE_TAG:-cmarl-base:bookworm}"
-fi
 wh=deploy/wheelhouse
-mkdir -p "$wh/deps" "$wh/cmarl"
-rm -f "$wh"/cmarl/*
-python3 -m pip wheel --quiet --no-deps --wheel-dir "$wh/cmarl" .
-cp deploy/entrypoint.sh deploy/health.sh "$wh/cmarl/"
-# the dependencies by name, from pyproject.toml: the image's first layer, cached while they hold
-python3 -c 'import tomllib; print("\n".join(tomllib.load(open("pyproject.toml", "rb"))["project"]["dependencies"]))' \
-  > "$wh/deps/requirements.txt"
 # the wheels a previous build left, where they still satisfy pyproject.toml; PyPI otherwise
 download() {
   python3 -m pip download --quiet --dest "$wh/deps" --find-links "$wh/deps" "$@" \
@@ -30,6 +19,40 @@ download() {
     --abi none --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
     --platform manylinux_2_28_x86_64 --platform any -r "$wh/deps/requirements.txt"
 }
-download --no-index >/dev/null 2>&1 || download
+wheelhouse() {
+  mkdir -p "$wh/deps" "$wh/cmarl"
+  rm -f "$wh"/cmarl/*
+  python3 -m pip wheel --quiet --no-deps --wheel-dir "$wh/cmarl" .
+  cp deploy/entrypoint.sh deploy/health.sh "$wh/cmarl/"
+  # the dependencies by name, from pyproject.toml: the image's first layer, cached while they
+  # hold
+  python3 -c 'import tomllib; print("\n".join(tomllib.load(open("pyproject.toml", "rb"))["project"]["dependencies"]))' \
+    > "$wh/deps/requirements.txt"
+  download --no-index >/dev/null 2>&1 || download
+}
+# the base image (network and dpkg) and the wheelhouse (pip) are made side by side; each job
+# runs under set -e, and both are waited for before either's failure ends the build
+base_pid=
+if [ -z "$BASE" ]; then
+  bash deploy/build-base.sh &
+  base_pid=$!
+  BASE="${CMARL_BASE_TAG:-cmarl-base:bookworm}"
+fi
+wheelhouse &
+wheels_pid=$!
+wheels=0
+wait "$wheels_pid" || wheels=$?
+base=0
+if [ -n "$base_pid" ]; then
+  wait "$base_pid" || base=$?
+fi
+if [ "$base" -ne 0 ]; then
+  echo "deploy/build.sh: the base image was not built (deploy/build-base.sh exited with $base)" >&2
+  exit 1
+fi
+if [ "$wheels" -ne 0 ]; then
+  echo "deploy/build.sh: the wheelhouse was not gathered (exit code $wheels)" >&2
+  exit 1
+fi
 docker build --quiet -f deploy/Dockerfile --build-arg BASE="$BASE" -t "$TAG" . >/dev/null
 echo "built $TAG from $BASE ($(ls "$wh"/deps/*.whl | wc -l) dependency wheels)"

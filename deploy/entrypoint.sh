@@ -9,6 +9,11 @@
 #                  (deploy/compose.secure.yaml); every role a client of the router over mutual
 #                  TLS with its own identity, the router enforcing the run's access control
 set -eu
+# the image's environment, set here rather than by Dockerfile ENV (each instruction of the
+# legacy builder is a container step of seconds): cmarl's venv first, unbuffered output, and
+# the file the health check reads
+export PATH="/opt/cmarl/bin:$PATH" PYTHONUNBUFFERED=1 \
+  CMARL_HEALTH_FILE="${CMARL_HEALTH_FILE:-/tmp/cmarl-health}"
 role="${1:-agent}"
 [ $# -gt 0 ] && shift
 RUN="${CMARL_RUN:-compose}"
