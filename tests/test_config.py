@@ -190,6 +190,17 @@ def test_file_errors(tmp_path):
         load_config("nope")
 
 
+def test_a_config_text_reads_as_its_file_does(tmp_path):
+    """An agent that joins by hand loads the run's config from the topology's document."""
+    cfg = load_config("paper", None, {"steps": 77, "seed": 3})
+    text = cfg.as_toml()
+    assert load_config(None, text=text) == load_config(None, write(tmp_path, text)) == cfg
+    with pytest.raises(ConfigError, match="^the config is not valid TOML"):
+        load_config(None, text="steps = = 3 [[\n")
+    with pytest.raises(ConfigError, match="^the config: tables"):
+        load_config(None, text="[run]\nsteps = 3\n")
+
+
 def test_binary_garbage_file_is_a_config_error(tmp_path):
     p = write(tmp_path, b"\xff\xfe\x00garbage = 1\n", mode="wb")
     with pytest.raises(ConfigError, match="TOML"):
