@@ -207,3 +207,25 @@ def test_tokens_follow_links_for_clients_and_peers_that_listen_nowhere():
     assert tokens_follow_links(make_config("peer", router, [], 2000))
     assert not tokens_follow_links(make_config("peer", router, ["tcp/127.0.0.1:0"], 2000))
     assert not tokens_follow_links(zenoh.Config())  # Zenoh's default: a peer that listens
+
+
+def test_a_login_is_refused_after_three_failures_at_a_listening_endpoint(monkeypatch):
+    """Three attempts that fail while the endpoint accepts TCP: the router is up and refuses
+    us. A probe with no answer (a loaded machine) neither counts nor clears them; an endpoint
+    that never answers is a timeout that says how many attempts there were."""
+    import runtime.zenoh_transport as zt
+
+    def fails(conf):
+        raise RuntimeError("Timeout!")
+
+    monkeypatch.setattr(zt.zenoh, "open", fails)
+    probes = iter([True, False, True, False, True])
+    monkeypatch.setattr(zt, "_accepts_tcp", lambda endpoint: next(probes))
+    with pytest.raises(TransportError, match="refused this session"):
+        zt.open_session(None, retry_for=60.0, endpoint="tls/127.0.0.1:1")
+    assert next(probes, "all probed") == "all probed"  # the fifth attempt was the third refusal
+
+    monkeypatch.setattr(zt, "_accepts_tcp", lambda endpoint: False)
+    with pytest.raises(TransportError, match=r"\(\d+ attempts in .* s, 0 of them at an "
+                                             r"endpoint that accepts TCP\): Timeout!"):
+        zt.open_session(None, retry_for=0.3, endpoint="tls/127.0.0.1:1")
