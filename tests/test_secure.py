@@ -57,21 +57,10 @@ def test_a_secure_run_keeps_strangers_out_and_stays_byte_identical(tmp_path):
     stranger = writer = None
     try:
         w.until_round(300)
-        # 1. no credentials: a plain peer, and a TLS client that trusts the run's CA
-        with pytest.raises(TransportError, match="refused this session"):
-            ZenohTransport.open(make_config("peer", [run.endpoint.replace("tls/", "tcp/")],
-                                            ["tcp/127.0.0.1:0"]), retry_for=10.0,
-                                endpoint=run.endpoint)
-        bare = make_config("client", [run.endpoint], [])
-        bare.insert_json5("transport/link/tls/root_ca_certificate",
-                          json.dumps(os.path.join(ids, "ca.pem")))
-        started = time.monotonic()
-        with pytest.raises(TransportError, match="refused this session"):
-            ZenohTransport.open(bare, retry_for=10.0, endpoint=run.endpoint)
-        assert time.monotonic() - started < 5.0
-
-        # 2. agent 3's identity, held by a stranger beside the real agent 3: one session reads,
-        # another writes (a session delivers its own puts to its own subscribers directly)
+        # agent 3's identity, held by a stranger beside the real agent 3: one session reads,
+        # another writes (a session delivers its own puts to its own subscribers directly).
+        # Strangers with no credentials at all: the test after this one, whose run does not
+        # end while its logins are refused (each takes three attempts of 1 s).
         stranger = zenoh_transport(run.endpoint, identity=os.path.join(agents, "agent-3"))
         writer = zenoh_transport(run.endpoint, identity=os.path.join(agents, "agent-3"))
         seen = {"agent0": [], "all": [], "own": []}
@@ -108,12 +97,25 @@ def test_a_secure_run_keeps_strangers_out_and_stays_byte_identical(tmp_path):
     assert s["secure"] is True and s["live_agents"] == [0, 1, 2, 3, 4] and s["events"] == []
 
 
-def test_a_wrong_password_or_an_untrusted_certificate_is_a_one_line_error(tmp_path):
+def test_no_credentials_a_wrong_password_or_an_untrusted_certificate_are_refused(tmp_path):
     out = str(tmp_path / "run")
     run = Launched(out, "--secure", "--steps", "100000")
     ids = os.path.join(out, "secure")
     agents = os.path.join(ids, "agents")
     try:
+        # no credentials: a plain peer, and a TLS client that trusts the run's CA
+        with pytest.raises(TransportError, match="refused this session"):
+            ZenohTransport.open(make_config("peer", [run.endpoint.replace("tls/", "tcp/")],
+                                            ["tcp/127.0.0.1:0"]), retry_for=10.0,
+                                endpoint=run.endpoint)
+        bare = make_config("client", [run.endpoint], [])
+        bare.insert_json5("transport/link/tls/root_ca_certificate",
+                          json.dumps(os.path.join(ids, "ca.pem")))
+        started = time.monotonic()
+        with pytest.raises(TransportError, match="refused this session"):
+            ZenohTransport.open(bare, retry_for=10.0, endpoint=run.endpoint)
+        assert time.monotonic() - started < 5.0
+        # a wrong password, a certificate of another CA: `cmarl agent` says so in one line
         wrong_password = copy_identity(os.path.join(agents, "agent-5"),
                                        str(tmp_path / "pw"), password="not-the-password")
         foreign = str(tmp_path / "foreign")
