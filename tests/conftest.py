@@ -188,6 +188,16 @@ def pytest_runtest_setup(item):
             _prepare_twins(item.session)
         if _build is not None:
             _build.wait()
+    import zhelpers
+
+    # a marked test's twin is computed already: a miss means its marker names another config
+    zhelpers.TWIN_AHEAD = _twins_ready and item.get_closest_marker("twin") is not None
+
+
+def pytest_runtest_teardown(item):
+    import zhelpers
+
+    zhelpers.TWIN_AHEAD = False
 
 
 def pytest_sessionfinish(session, exitstatus):

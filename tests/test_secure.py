@@ -47,7 +47,7 @@ def agent_cmd(run: Launched, identity: str, *extra: str) -> list[str]:
 
 @pytest.mark.twin("paper", **FAULT)
 def test_a_secure_run_keeps_strangers_out_and_stays_byte_identical(tmp_path):
-    steps = int(FAULT_RUN[1])  # its loopback twin is the fault tests' (zhelpers.FAULT_RUN)
+    steps = FAULT["steps"]  # its loopback twin is the fault tests' (zhelpers.FAULT)
     out = str(tmp_path / "run")
     run = Launched(out, "--secure", *FAULT_RUN)
     ids = os.path.join(out, "secure")

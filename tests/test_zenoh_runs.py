@@ -304,7 +304,7 @@ def _running(pid: int) -> bool:
 def test_a_killed_router_is_restarted_and_the_run_does_not_notice(tmp_path):
     """The roles are peers: they go on without their router, byte-identically, and the
     launcher starts it again on its endpoint, where a joiner then finds the run."""
-    steps = int(FAULT_RUN[1])
+    steps = FAULT["steps"]
     out = str(tmp_path / "run")
     run = Launched(out, *FAULT_RUN)
     w = Watcher(run)

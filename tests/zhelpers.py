@@ -136,6 +136,7 @@ def kill_until_restarted(run: "Launched", watcher: "Watcher", role: str,
 FAULT = {"steps": 2000, "seed": 5}
 FAULT_RUN = tuple(a for k, v in FAULT.items() for a in (f"--{k}", str(v)))
 _twins: dict[str, bytes] = {}
+TWIN_AHEAD = False  # set by tests/conftest.py while a test runs whose twin marker was computed
 
 
 def _loopback_twin(cfg, out_dir: str) -> bytes:
@@ -144,6 +145,9 @@ def _loopback_twin(cfg, out_dir: str) -> bytes:
 
     key = cfg.as_toml()
     if key not in _twins:
+        # the comparison never rests on the marker; a wrong one would only cost the runs lane
+        # this twin's time again, unseen: it fails the test instead, so that it is mended
+        assert not TWIN_AHEAD, f"the test's twin marker is not its run's config:\n{key}"
         run_loopback(cfg, str(out_dir), quiet=True, figures=False)
         _twins[key] = metrics(str(out_dir))
     return _twins[key]
