@@ -53,10 +53,13 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_router(endpoint: str, lease_ms: int = 2000) -> subprocess.Popen:
-    """A `cmarl router` child, returned once it has printed its ready line."""
+def start_router(endpoint: str, lease_ms: int = 2000,
+                 zenoh_config: str | None = None) -> subprocess.Popen:
+    """A `cmarl router` child, returned once it has printed its ready line; ``zenoh_config``:
+    a Zenoh config file of its own (the zenoh.json5 of a secure run's credentials)."""
+    extra = ["--zenoh-config", zenoh_config] if zenoh_config else []
     proc = subprocess.Popen([sys.executable, "-m", "cmarl.cli", "router", "--listen", endpoint,
-                             "--lease-ms", str(lease_ms)],
+                             "--lease-ms", str(lease_ms), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     line = proc.stdout.readline().decode()
     if "ready" not in line:

@@ -25,7 +25,7 @@ from runtime.zenoh_transport import ZenohTransport, make_config
 from zhelpers import (FAULT, FAULT_RUN, REPO, Launched, Watcher, kill_until_restarted, lambdas,
                       loopback_metrics, metrics, pump_until, rows, zenoh_transport)
 
-pytestmark = [pytest.mark.zenoh, pytest.mark.run]
+pytestmark = pytest.mark.zenoh
 
 
 def copy_identity(src: str, dst: str, **changes) -> str:
@@ -39,12 +39,14 @@ def copy_identity(src: str, dst: str, **changes) -> str:
     return dst
 
 
-def agent_cmd(run: Launched, identity: str, *extra: str) -> list[str]:
+def agent_cmd(run, identity: str, *extra: str) -> list[str]:
+    """`cmarl agent` on ``run`` (a Launched run or a SecureRouter) as ``identity``."""
     return [sys.executable, "-m", "cmarl.cli", "agent", "--connect", run.endpoint, "--run",
             run.run_id, "--identity", identity, "--config",
             os.path.join(run.out_dir, "config.toml"), *extra]
 
 
+@pytest.mark.run
 @pytest.mark.twin("paper", **FAULT)
 def test_a_secure_run_keeps_strangers_out_and_stays_byte_identical(tmp_path):
     steps = FAULT["steps"]  # its loopback twin is the fault tests' (zhelpers.FAULT)
@@ -97,10 +99,33 @@ def test_a_secure_run_keeps_strangers_out_and_stays_byte_identical(tmp_path):
     assert s["secure"] is True and s["live_agents"] == [0, 1, 2, 3, 4] and s["events"] == []
 
 
+class SecureRouter:
+    """A secure run's credentials and its router alone, as `cmarl run --secure` makes them: who
+    may log in is the router's to decide, so refusals need no run behind it. Ended by pid."""
+
+    def __init__(self, tmp_path):
+        from cmarl.launcher import free_port, start_router
+        from runtime.config import load_config
+
+        self.run_id = "refusals"
+        self.out_dir = str(tmp_path / "run")
+        self.endpoint = f"tls/127.0.0.1:{free_port()}"
+        os.makedirs(self.out_dir)
+        with open(os.path.join(self.out_dir, "config.toml"), "w") as fh:
+            fh.write(load_config("paper", None, {}).as_toml())
+        self.ids = os.path.join(self.out_dir, "secure")
+        zenoh_config = create(self.ids, self.run_id, 6, listen=[self.endpoint])
+        self.proc = start_router(self.endpoint, zenoh_config=zenoh_config)
+
+    def stop(self):
+        from cmarl.launcher import stop_process
+
+        stop_process(self.proc, grace=10.0)
+
+
 def test_no_credentials_a_wrong_password_or_an_untrusted_certificate_are_refused(tmp_path):
-    out = str(tmp_path / "run")
-    run = Launched(out, "--secure", "--steps", "100000")
-    ids = os.path.join(out, "secure")
+    run = SecureRouter(tmp_path)
+    ids = run.ids
     agents = os.path.join(ids, "agents")
     try:
         # no credentials: a plain peer, and a TLS client that trusts the run's CA
@@ -115,6 +140,8 @@ def test_no_credentials_a_wrong_password_or_an_untrusted_certificate_are_refused
         with pytest.raises(TransportError, match="refused this session"):
             ZenohTransport.open(bare, retry_for=10.0, endpoint=run.endpoint)
         assert time.monotonic() - started < 5.0
+        # the run's own observer identity gets in: the refusals above are the credentials'
+        zenoh_transport(run.endpoint, identity=os.path.join(ids, "observer")).close()
         # a wrong password, a certificate of another CA: `cmarl agent` says so in one line
         wrong_password = copy_identity(os.path.join(agents, "agent-5"),
                                        str(tmp_path / "pw"), password="not-the-password")
@@ -143,6 +170,7 @@ def test_no_credentials_a_wrong_password_or_an_untrusted_certificate_are_refused
         run.stop()
 
 
+@pytest.mark.run
 def test_kill_join_and_restart_work_in_a_secure_run(tmp_path):
     started: list[subprocess.Popen] = []
     try:
