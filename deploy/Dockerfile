@@ -12,11 +12,13 @@ FROM ${BASE}
 # and CMARL_HEALTH_FILE itself, which spares this builder two ENV/CMD steps of seconds each
 ENTRYPOINT ["/bin/sh", "/usr/local/bin/cmarl-entrypoint"]
 COPY deploy/wheelhouse/deps/ /tmp/deps/
-# the packages' own test suites removed (a third of scipy's files), then the bytecode compiled
-# on every core, rather than by pip one file at a time
-RUN python3 -m venv /opt/cmarl \
- && /opt/cmarl/bin/python -m pip install --no-index --find-links /tmp/deps --no-cache-dir \
-      --no-compile -r /tmp/deps/requirements.txt \
+# a venv without ensurepip's copy of pip (7 s of this step, compiled one file at a time): pip
+# runs from its wheel and installs itself beside the dependencies; their own test suites are
+# removed (a third of scipy's files), then the bytecode is compiled on every core
+RUN python3 -m venv --without-pip /opt/cmarl \
+ && pip_wheel=$(ls /tmp/deps/pip-*.whl | sort -V | tail -n 1) \
+ && /opt/cmarl/bin/python "$pip_wheel/pip" install --no-index \
+      --find-links /tmp/deps --no-cache-dir --no-compile -r /tmp/deps/requirements.txt pip \
  && find /opt/cmarl/lib/python3.11/site-packages -depth -type d -name tests \
       -exec rm -rf {} + \
  && /opt/cmarl/bin/python -m compileall -q -j 0 /opt/cmarl/lib >/dev/null \

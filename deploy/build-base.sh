@@ -3,7 +3,7 @@
 #
 #   deploy/build-base.sh            -> image cmarl-base:bookworm (cached: skipped if present)
 #
-# The base is a minimal Debian bookworm (python3 3.11, python3-venv, ca-certificates) made with
+# The base is a minimal Debian bookworm (python3 3.11, ca-certificates) made with
 # mmdebstrap from Debian's package mirror into a tarball, then `docker import`ed. mmdebstrap
 # fetches the packages in parallel and installs them with apt: 38 s here with the import,
 # against debootstrap's 50 s. Where a registry is reachable, skip this and build with
@@ -27,7 +27,7 @@ cleanup() { rm -rf "$work"; }
 trap cleanup EXIT
 echo "mmdebstrap $SUITE from $MIRROR"
 # no docs, man pages or locales (dpkg leaves them out); mmdebstrap removes apt's lists and cache
-mmdebstrap --variant=minbase --include=python3,python3-venv,ca-certificates \
+mmdebstrap --variant=minbase --include=python3,ca-certificates \
   --dpkgopt='path-exclude=/usr/share/doc/*' --dpkgopt='path-exclude=/usr/share/man/*' \
   --dpkgopt='path-exclude=/usr/share/locale/*' \
   "$SUITE" "$work/rootfs.tar" "$MIRROR" >"$work/mmdebstrap.log" 2>&1 || {

@@ -3,8 +3,8 @@
 #   1. the base image (deploy/build-base.sh: Debian bookworm via mmdebstrap; cached by tag),
 #      or BASE=python:3.11-slim deploy/build.sh where that image is present;
 #   2. the wheelhouse: cmarl's wheel and the image's two scripts (deploy/wheelhouse/cmarl),
-#      and its dependencies' wheels for CPython 3.11 on manylinux x86_64, downloaded on the
-#      host with pip (cached in deploy/wheelhouse/deps);
+#      and its dependencies' wheels for CPython 3.11 on manylinux x86_64 with pip's own,
+#      downloaded on the host with pip (cached in deploy/wheelhouse/deps);
 #   3. the image cmarl:latest (deploy/Dockerfile), installed from the wheelhouse alone: the
 #      dependencies one layer, cached while they hold, cmarl's wheel and the scripts the next.
 set -euo pipefail
@@ -17,7 +17,7 @@ download() {
   python3 -m pip download --quiet --dest "$wh/deps" --find-links "$wh/deps" "$@" \
     --only-binary=:all: --python-version 3.11 --implementation cp --abi cp311 --abi abi3 \
     --abi none --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
-    --platform manylinux_2_28_x86_64 --platform any -r "$wh/deps/requirements.txt"
+    --platform manylinux_2_28_x86_64 --platform any -r "$wh/deps/requirements.txt" pip
 }
 wheelhouse() {
   mkdir -p "$wh/deps" "$wh/cmarl"
