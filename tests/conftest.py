@@ -180,8 +180,47 @@ def _prepare_twins(session) -> None:
         shutil.rmtree(scratch, ignore_errors=True)
 
 
+_BUILD_NICE = 5  # a weight of 335 against 1024 at nice 0: a third of a contended core
+_yielding = False  # this process runs its tests at _BUILD_NICE until the build has ended
+
+
+def _can_renice() -> bool:
+    """Whether this process may return to nice 0 after raising its niceness (root, or an
+    RLIMIT_NICE that allows it): without that, it never yields, rather than stay niced."""
+    import resource
+
+    return os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_NICE)[0] >= 20
+
+
+def _yield_to_build(item) -> None:
+    """While the image build runs, the other lane's tests run at nice _BUILD_NICE: the runs
+    lane waits for the build, so the build is on the session's critical path, and the other lane
+    is not (it ends long before the runs lane). Once the build has ended they run at nice 0 again
+    (the whole session niced stretched the other lane into the Docker runs; docs/testing.md).
+    Niceness is per thread on Linux: this one, and the threads and children it starts."""
+    global _yielding
+    shared = os.environ.get(SHARED)
+    if shared is None or not os.path.exists(os.path.join(shared, "build.lock")):
+        return  # no build in this session
+    building = not os.path.exists(os.path.join(shared, "build.json"))
+    if building and not _yielding and _phase(item) == OTHER and _can_renice():
+        os.setpriority(os.PRIO_PROCESS, 0, _BUILD_NICE)
+        _yielding = True
+    elif _yielding and (not building or _phase(item) > OTHER):
+        # every thread of this process: those started meanwhile (Zenoh's runtime) took the
+        # niceness of the thread that started them
+        for tid in os.listdir("/proc/self/task"):
+            try:
+                if os.getpriority(os.PRIO_PROCESS, int(tid)) == _BUILD_NICE:
+                    os.setpriority(os.PRIO_PROCESS, int(tid), 0)
+            except ProcessLookupError:
+                pass  # a thread that has ended
+        _yielding = False
+
+
 def pytest_runtest_setup(item):
     global _twins_ready
+    _yield_to_build(item)
     if _phase(item) > OTHER:
         if not _twins_ready:
             _twins_ready = True
