@@ -272,16 +272,19 @@ def test_a_launcher_paused_near_the_end_still_completes_the_run(tmp_path):
     exit is not a failure (it was taken for one: exit 1, no summary). The launcher is paused,
     then resumed just before the last step with a backlog of rows to evaluate. (The original
     race needs the backlog to run dry at the wrong moment; this does not force it every time.)"""
-    steps = 1200
-    # a lease long enough that the pause below cuts no link: nothing is lost, only late
+    steps, lease_s = 1200, 30
+    # the pause below cuts no link: it ends before half the lease, at the latest (560 rounds
+    # took 2 s here on a fast day and 9 s on a slow one); nothing is lost, only late
     run = Launched(str(tmp_path / "run"), "--steps", str(steps), "--eval-every", "10",
-                   "--set", "lease_ms=8000")
+                   "--set", f"lease_ms={lease_s * 1000}")
     w = Watcher(run)
     try:
         w.until_round(steps - 600)
         os.kill(run.proc.pid, signal.SIGSTOP)  # the launcher: it reads nothing meanwhile
         try:
-            w.until_round(steps - 40)
+            resume_by = time.monotonic() + lease_s / 2
+            while w.round < steps - 40 and time.monotonic() < resume_by:
+                w.t.pump(0.05)
         finally:
             os.kill(run.proc.pid, signal.SIGCONT)
     finally:
