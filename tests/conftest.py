@@ -199,10 +199,9 @@ def _yield_to_build(item) -> None:
     (the whole session niced stretched the other lane into the Docker runs; docs/testing.md).
     Niceness is per thread on Linux: this one, and the threads and children it starts."""
     global _yielding
-    shared = os.environ.get(SHARED)
-    if shared is None or not os.path.exists(os.path.join(shared, "build.lock")):
+    if _build is None:
         return  # no build in this session
-    building = not os.path.exists(os.path.join(shared, "build.json"))
+    building = not os.path.exists(_build.result)  # written by the builder when it ends
     if building and not _yielding and _phase(item) == OTHER and _can_renice():
         os.setpriority(os.PRIO_PROCESS, 0, _BUILD_NICE)
         _yielding = True
