@@ -225,7 +225,13 @@ def cmd_bound(args) -> int:
     from environment.evaluation import lp_bound
 
     cfg = _load(args)
-    j_star, lam = lp_bound(game_from_config(cfg)).as_tuple()
+    bound = lp_bound(game_from_config(cfg))
+    if bound is None:
+        print(f"cmarl bound: game {cfg.game!r} has no tables to solve the LP on; its runs are "
+              "judged by Monte Carlo evaluation, with no bound", file=sys.stderr)
+        return EXIT_FAIL
+    j_star, lam = bound.as_tuple()
+    print(f"game              {cfg.game}")
     print(f"agents            {cfg.agents}")
     print(f"J* (LP bound)     {j_star:.10g}")
     print("lambda* (dual)    " + ", ".join(f"{x:.10g}" for x in lam))
@@ -267,11 +273,15 @@ def cmd_run(args) -> int:
         raise UsageError(f"cannot create run directory {out}: {exc.strerror}") from None
     rho = rho_of_config(cfg)
     if not args.quiet:
-        print(f"cmarl run: {cfg.agents} agents, {cfg.steps} rounds, seed {cfg.seed}, "
-              f"{cfg.features} features, {cfg.transport} transport -> {out}")
+        features = dict(cfg.game_params).get("features")
+        print(f"cmarl run: {cfg.game}, {cfg.agents} agents, {cfg.steps} rounds, seed "
+              f"{cfg.seed}, {f'{features} features, ' if features else ''}{cfg.transport} "
+              f"transport -> {out}")
+        judged = "no LP bound: judged by Monte Carlo evaluation" if bound is None else \
+            f"LP bound J* = {bound.j_star:.6g}, lambda* = " + \
+            ", ".join(f"{x:.6g}" for x in bound.lambda_star)
         print(f"consensus weights: {cfg.topology}, rho = {rho:.4f} (spectral norm of "
-              f"E[Xi^T (I - 11^T/N) Xi]); LP bound J* = {bound.j_star:.6g}, lambda* = "
-              + ", ".join(f"{x:.6g}" for x in bound.lambda_star))
+              f"E[Xi^T (I - 11^T/N) Xi]); {judged}")
     if args.secure and cfg.transport != "zenoh":
         raise UsageError("--secure guards the Zenoh transport; the loopback one never leaves "
                          "this process")

@@ -1,26 +1,31 @@
-"""Games for cmarl: the constrained Markov game interface and the Cournot game of the seed."""
+"""Games for cmarl: the constrained Markov game interface, the built-in games (Cournot, the
+seed's; wireless, two constraints) and whatever plug-ins registered under ``cmarl.games``."""
 
 from __future__ import annotations
 
-from .cournot import Cournot
-from .game import ConstrainedMarkovGame
+from runtime.config import ConfigError
+from runtime.games import GameLookupError, game_class, names
 
-__all__ = ["Cournot", "ConstrainedMarkovGame", "make_game", "game_from_config", "GAMES"]
+from .game import ConstrainedMarkovGame, JointModel
 
-GAMES = {"cournot": Cournot}
+__all__ = ["ConstrainedMarkovGame", "JointModel", "make_game", "game_from_config", "names"]
 
 
-def make_game(name: str, **kwargs) -> ConstrainedMarkovGame:
-    """Build the game called ``name`` with constructor keyword arguments ``kwargs``."""
+def make_game(name: str, n_agents: int = 5, **params) -> ConstrainedMarkovGame:
+    """The game called ``name`` for a market of ``n_agents``, with its parameters ``params``
+    (the rest its defaults); ValueError for an unknown game or parameters it refuses."""
     try:
-        cls = GAMES[name]
-    except (KeyError, TypeError):
-        raise ValueError(f"unknown game {name!r}; known games: {sorted(GAMES)}") from None
-    return cls(**kwargs)
+        cls = game_class(name)
+    except GameLookupError as exc:
+        raise ValueError(str(exc)) from None
+    return cls.from_params(n_agents, cls.Params(**params))
 
 
 def game_from_config(cfg) -> ConstrainedMarkovGame:
-    """The game a run's config describes (every process of a run builds the same one)."""
-    return make_game(cfg.game, n_agents=cfg.agents, m=list(cfg.m), m_default=cfg.m_default,
-                     b=cfg.b, h=cfg.h, features=cfg.features, feature_seed=cfg.feature_seed,
-                     noise=cfg.noise)
+    """The game a run's config describes (every process of a run builds the same one); a
+    ConfigError that says what to change where the game refuses its parameters."""
+    try:
+        cls = game_class(cfg.game)
+        return cls.from_params(cfg.agents, cls.Params(**dict(cfg.game_params)))
+    except (GameLookupError, TypeError, ValueError) as exc:
+        raise ConfigError(f"game {cfg.game!r}: {exc}") from None

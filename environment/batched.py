@@ -1,4 +1,5 @@
-"""Batched views of the Cournot game for the in-process fast path (lab/fast.py).
+"""Batched views of a game for the in-process fast path (lab/fast.py): Cournot's own, and one
+derived from any game's per-agent calls.
 
 The per-agent runtime asks the game one agent at a time; the fast path holds all N agents'
 states as arrays and asks once per round for all of them. Everything here computes the same
@@ -81,3 +82,34 @@ class BatchedCournot:
         sums = rest[:, None] + self.terms
         keys = _mix(self.state_keys[state] ^ sums)  # (N, A)
         return _to_unit(_mix(keys[:, :, None] + self.feat_offsets[None, None, :]))
+
+
+class BatchedGame:
+    """Any game over the fixed market ``ids``, every agent at once, derived from its per-agent
+    calls: the same numbers as the roles compute, by construction (and the same draws)."""
+
+    def __init__(self, game, ids):
+        self.game = game
+        self.ids = tuple(int(i) for i in ids)
+        self.n = len(self.ids)
+        self.n_states, self.n_actions = game.n_states, game.n_actions
+        self.critic_dim, self.actor_dim = game.critic_dim, game.actor_dim
+        self.rows = np.arange(self.n)
+        self.actor_table = np.stack([np.stack([game.actor_features(i, s)
+                                               for s in range(self.n_states)])
+                                     for i in self.ids])
+
+    def step(self, state: int, actions: np.ndarray, rng: np.random.Generator):
+        return self.game.step(state, self.ids, tuple(int(a) for a in actions), rng)
+
+    def critic_alternatives(self, state: int, actions: np.ndarray) -> np.ndarray:
+        acts = tuple(int(a) for a in actions)
+        return np.stack([self.game.critic_features_alternatives(state, self.ids, acts, i)
+                         for i in range(self.n)])
+
+
+def batched_view(game, ids):
+    """The fast path's view of ``game`` over ``ids``: the game's own batched form where it has
+    one (``game.batched(ids)``), else ``BatchedGame``."""
+    own = getattr(game, "batched", None)
+    return own(ids) if own is not None else BatchedGame(game, ids)

@@ -31,13 +31,17 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
+
+from .evaluation import stationary
+from .game import JointModel, joint_actions
 
 # scipy (the LP) is imported where it is used: agents and the environment server never need it,
 # and importing it takes most of a role's start-up.
 
-__all__ = ["Cournot", "SEED_M"]
+__all__ = ["Cournot", "CournotParams", "SEED_M"]
 
 N_STATES = 10
 N_ACTIONS = 10
@@ -110,6 +114,27 @@ def _finite_float(name: str, value) -> float:
     return v
 
 
+def _p(default, doc):
+    return field(default=default, metadata={"doc": doc})
+
+
+@dataclass(frozen=True)
+class CournotParams:
+    """The keys of the config table [game.cournot]."""
+
+    features: str = _p("paper", "paper (random features of SPEC 3) or structured")
+    feature_seed: int = _p(0, "seed of the paper features (same for every agent)")
+    m: tuple = _p(SEED_M, "constraint coefficients m_n of agents 0, 1, ...")
+    m_default: float = _p(0.1, "m of agents beyond the list m")
+    b: tuple = _p((0.75,), "constraint bound (K = 1): average m_n x must stay <= b")
+    h: float = _p(1.0, "unit production cost h")
+    noise: float = _p(0.0, "std of zero-mean Gaussian noise added to observed costs (0: off)")
+
+
+# the game's costs multiply these: beyond it they overflow before any learning starts
+_MAGNITUDE = 1e100
+
+
 class Cournot:
     """Constrained cooperative Cournot game (SPEC section 3).
 
@@ -137,9 +162,26 @@ class Cournot:
         (0 = off).
     """
 
+    name = "cournot"
+    Params = CournotParams
     n_states: int = N_STATES
     n_actions: int = N_ACTIONS
     n_constraints: int = 1
+
+    @classmethod
+    def from_params(cls, n_agents: int, params: CournotParams) -> "Cournot":
+        """The game of a run's config: ValueError, saying what to change, for parameters it
+        cannot run with."""
+        for name in ("m_default", "h", "noise"):
+            v = getattr(params, name)
+            if not (math.isfinite(v) and abs(v) <= _MAGNITUDE):
+                raise ValueError(f"{name} must be a finite number of magnitude at most 1e100")
+        for name in ("m", "b"):
+            if not all(math.isfinite(x) and abs(x) <= _MAGNITUDE for x in getattr(params, name)):
+                raise ValueError(f"{name} must hold finite numbers of magnitude at most 1e100")
+        return cls(n_agents, m=list(params.m), m_default=params.m_default, b=params.b,
+                   h=params.h, features=params.features, feature_seed=params.feature_seed,
+                   noise=params.noise)
 
     def __init__(
         self,
@@ -446,7 +488,7 @@ class Cournot:
         pq /= pq.sum(axis=1, keepdims=True)
 
         chain = pq @ p_next  # P(s' | s)
-        d = _stationary(chain)
+        d = stationary(chain)
         exp_c = np.sum(pq * cbar, axis=1)
         exp_g = np.einsum("sq,sqk->sk", pq, gbar)
         return float(d @ exp_c), d @ exp_g
@@ -501,27 +543,31 @@ class Cournot:
         gcost = gbar.reshape(N_STATES * n_q, 1).T
         return self._solve_lp(cbar.ravel(), gcost, flow_out, flow_next)
 
-    def lp_bound_joint(self, agent_ids=None) -> tuple[float, np.ndarray]:
-        """The same LP over mu(s, a_1..a_N), for markets of at most 3 agents (a check of
-        ``lp_bound``: the two values agree)."""
+    def batched(self, ids):
+        """The whole market ``ids`` at once, for the fast path (environment/batched.py)."""
+        from .batched import BatchedCournot
+
+        return BatchedCournot(self, ids)
+
+    def joint_model(self, agent_ids=None) -> JointModel:
+        """The game's tables over (state, joint action) for markets of at most 3 agents, for
+        environment/evaluation.py's generic evaluator and LP: a check of ``exact`` and
+        ``lp_bound``, which work on the aggregate (s, Q) grid and agree with it to 1e-9."""
         ids = self._check_ids(agent_ids, None)
         n = len(ids)
         if n > 3:
-            raise ValueError(f"lp_bound_joint enumerates 10^N joint actions; use N <= 3, got {n}")
-        joint = np.array(np.unravel_index(np.arange(N_ACTIONS**n), (N_ACTIONS,) * n)).T  # (A, n)
-        a = self.action_values[joint]  # (A, n)
+            raise ValueError(f"joint_model enumerates 10^N joint actions; use N <= 3, got {n}")
+        joint = joint_actions(n, N_ACTIONS)  # (A^N, n)
+        a = self.action_values[joint]  # (A^N, n)
         q = joint.sum(axis=1) / N_LEVELS
         s = self.state_values[:, None]
-        x = n - s * q[None, :]  # (S, A)
-        c = -(x[:, :, None] * a[None] - self.h * a[None])  # (S, A, n)
-        cost = c.mean(axis=2).ravel()
+        x = n - s * q[None, :]  # (S, A^N)
+        cost = (-(x[:, :, None] * a[None] - self.h * a[None])).mean(axis=2)
         m = np.array([self.m_of(i) for i in ids])
-        gcost = (x[:, :, None] * m[None, None, :]).mean(axis=2).reshape(1, -1)
-        p_next = _binom_pmf(N_LEVELS, transition_p(q, n))  # (A, S)
-        n_a = joint.shape[0]
-        flow_out = np.kron(np.eye(N_STATES), np.ones((1, n_a)))
-        flow_next = np.tile(p_next.T, (1, N_STATES))
-        return self._solve_lp(cost, gcost, flow_out, flow_next)
+        constraint = (x[:, :, None] * m[None, None, :]).mean(axis=2)[:, :, None]
+        p_next = _binom_pmf(N_LEVELS, transition_p(q, n))  # (A^N, S), whatever the state
+        transition = np.broadcast_to(p_next[None], (N_STATES, *p_next.shape))
+        return JointModel(ids, N_ACTIONS, cost, constraint, transition=transition)
 
 
 def _num_like(b) -> bool:
@@ -542,12 +588,4 @@ def _binom_pmf(n: int, p: np.ndarray) -> np.ndarray:
     return coef * p ** s * (1.0 - p) ** (n - s)
 
 
-def _stationary(chain: np.ndarray) -> np.ndarray:
-    """Stationary distribution of a row-stochastic matrix (irreducible chain)."""
-    k = chain.shape[0]
-    a = np.vstack([chain.T - np.eye(k), np.ones((1, k))])
-    rhs = np.zeros(k + 1)
-    rhs[-1] = 1.0
-    d, *_ = np.linalg.lstsq(a, rhs, rcond=None)
-    d = np.clip(d, 0.0, None)
-    return d / d.sum()
+

@@ -1,7 +1,13 @@
-"""The yardsticks of a run (SPEC 4 and 5): the LP bound J* and the optimal multiplier lambda*.
+"""Judging a run (SPEC 4 and 5): exact evaluation of a product policy, the LP bound J* and the
+optimal multipliers lambda*, for any game; Monte Carlo where a game is too large to enumerate.
 
-They judge runs and never feed them. ``bound`` is solved once per run, by whoever starts it, and
-handed to what needs it (the recorder's summary, the run's header line).
+They judge runs and never feed them. ``lp_bound`` is solved once per run, by whoever starts it,
+and handed to what needs it (the recorder's summary, the run's header line).
+
+A game with tables (``joint_model``, environment/game.py) is evaluated here by one generic
+evaluator and one occupancy-measure LP; a game with a faster evaluator of its own (``exact``,
+``lp_bound`` methods: Cournot's aggregate grid) uses that, and tests hold the two equal to 1e-9.
+numpy only at import: scipy (the LP) is imported where it is solved, never in a role process.
 """
 
 from __future__ import annotations
@@ -11,6 +17,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from runtime.config import Config, ConfigError, check_lambda_max
+
+from .game import JointModel, joint_actions
+
+__all__ = ["Bound", "EvaluationError", "exact_joint", "lp_joint", "stationary", "evaluator",
+           "lp_bound", "run_bound", "monte_carlo"]
+
+STATIONARY_TOL = 1e-9  # max |d P - d| accepted of a stationary distribution
+CHAIN_CHUNK_BYTES = 64 << 20  # a factored chain is built this many bytes of states at a time
+
+
+class EvaluationError(ValueError):
+    """A policy or model that has no well-defined long-run average (a reducible chain, tables
+    that are not distributions); the message says which."""
 
 
 @dataclass(frozen=True)
@@ -22,18 +41,272 @@ class Bound:
         return self.j_star, self.lambda_star
 
 
-def lp_bound(game) -> Bound:
-    """The LP bound of ``game``'s full market; a ConfigError that says what to change when the
-    game has none (infeasible, or data that overflow)."""
+@dataclass(frozen=True)
+class LPResult:
+    j_star: float
+    lambda_star: np.ndarray  # (K,), >= 0
+    G: np.ndarray  # (K,), the constraint values of the optimal occupancy measure
+    columns: int  # distinct (state, joint action) columns the LP had
+
+
+# -- the stationary distribution ------------------------------------------------------------------
+
+
+def stationary(chain: np.ndarray) -> np.ndarray:
+    """The stationary distribution d = d P of the row-stochastic ``chain``, checked: a chain
+    with more than one closed class (reducible: no unique d) or a solution that does not solve
+    d = d P to STATIONARY_TOL is an EvaluationError, never a number."""
+    k = chain.shape[0]
+    a = np.vstack([chain.T - np.eye(k), np.ones((1, k))])
+    rhs = np.zeros(k + 1)
+    rhs[-1] = 1.0
+    d, _res, rank, _sv = np.linalg.lstsq(a, rhs, rcond=None)
+    if rank < k:
+        raise EvaluationError(
+            f"the chain of this policy is reducible ({k - rank + 1} closed classes or more): "
+            "its long-run average depends on the initial state")
+    d = np.clip(d, 0.0, None)
+    d = d / d.sum()
+    residual = float(np.max(np.abs(d @ chain - d)))
+    if not residual <= STATIONARY_TOL:
+        raise EvaluationError(f"no stationary distribution found: |d P - d| = {residual:.3g}")
+    return d
+
+
+def check_tables(tables, n_states: int, n_actions: int) -> np.ndarray:
+    """Policy tables (N, S, A) as float64, each row a distribution; EvaluationError if not."""
+    pt = np.asarray(tables, dtype=np.float64)
+    if pt.ndim != 3 or pt.shape[0] < 1 or pt.shape[1:] != (n_states, n_actions):
+        raise EvaluationError(f"policy tables must have shape (N, {n_states}, {n_actions}) "
+                              f"with N >= 1, got {pt.shape}")
+    if not np.all(np.isfinite(pt)) or np.any(pt < -1e-12):
+        raise EvaluationError("policy tables must be finite and nonnegative")
+    sums = pt.sum(axis=2)
+    if np.max(np.abs(sums - 1.0)) > 1e-8:
+        raise EvaluationError("every policy_tables[n, s, :] must sum to 1 (worst row sums to "
+                              f"{sums.flat[np.argmax(np.abs(sums - 1.0))]!r})")
+    return np.clip(pt, 0.0, None)
+
+
+# -- the generic exact evaluator ------------------------------------------------------------------
+
+
+def joint_policy(tables: np.ndarray, n_actions: int) -> np.ndarray:
+    """pi(a | s) = prod_n pi_n(a_n | s) over joint actions, shape (S, A^N)."""
+    n = tables.shape[0]
+    acts = joint_actions(n, n_actions)
+    out = tables[0][:, acts[:, 0]]
+    for i in range(1, n):
+        out = out * tables[i][:, acts[:, i]]
+    return out
+
+
+def chain_of(model: JointModel, pi: np.ndarray) -> np.ndarray:
+    """P_pi(s' | s) = sum_a pi(a | s) P(s' | s, a), shape (S, S)."""
+    if model.transition is not None:
+        return np.einsum("sa,sat->st", pi, model.transition)
+    f = model.factors  # (S, A^N, N, L)
+    S, nj, n, _ = f.shape
+    chain = np.empty((S, S))
+    per_state = nj * S * 8
+    chunk = max(1, CHAIN_CHUNK_BYTES // per_state)
+    for lo in range(0, S, chunk):
+        hi = min(S, lo + chunk)
+        m = pi[lo:hi, :, None] * f[lo:hi, :, 0, :]
+        for i in range(1, n):
+            m = (m[:, :, :, None] * f[lo:hi, :, i, None, :]).reshape(hi - lo, nj, -1)
+        chain[lo:hi] = m.sum(axis=1)
+    return chain
+
+
+def exact_joint(model: JointModel, tables) -> tuple[float, np.ndarray]:
+    """Exact long-run average (J, G) of the product policy ``tables`` (N, S, A) in the game
+    of ``model`` (SPEC 4, for any game with tables)."""
+    pt = check_tables(tables, model.n_states, model.n_actions)
+    if pt.shape[0] != len(model.members):
+        raise EvaluationError(f"policy tables hold {pt.shape[0]} agents, the model "
+                              f"{len(model.members)}")
+    pi = joint_policy(pt, model.n_actions)
+    d = stationary(chain_of(model, pi))
+    exp_c = np.sum(pi * model.cost, axis=1)
+    exp_g = np.einsum("sa,sak->sk", pi, model.constraint)
+    return float(d @ exp_c), d @ exp_g
+
+
+# -- the generic LP -------------------------------------------------------------------------------
+
+
+def _columns(model: JointModel):
+    """The LP's columns, state by state: (state, P(. | s, a) rows, cost, constraint) with
+    the joint actions of a state that are the same column merged (actions that change
+    nothing, sends toward a missing access point): the optimum is unchanged."""
+    f, S = model.factors, model.n_states
+    for s in range(S):
+        if model.transition is not None:
+            p = model.transition[s]
+        else:
+            p = f[s, :, 0, :]
+            for i in range(1, f.shape[2]):
+                p = (p[:, :, None] * f[s, :, i, None, :]).reshape(p.shape[0], -1)
+        block = np.concatenate([p, model.cost[s][:, None], model.constraint[s]], axis=1)
+        yield s, np.unique(block, axis=0), S
+
+
+def lp_joint(model: JointModel, b) -> LPResult:
+    """min sum mu c s.t. flow balance, sum mu = 1, sum mu g_k <= b_k, mu >= 0 over occupancy
+    measures mu(s, a) of correlated policies (SPEC 5). RuntimeError with a reason if the LP is
+    infeasible or cannot be solved."""
+    from scipy.optimize import linprog
+    from scipy.sparse import coo_matrix, csc_matrix, vstack
+
+    b = np.atleast_1d(np.asarray(b, dtype=float))
+    K = b.size
+    rows, cols, vals, costs, gs = [], [], [], [], []
+    j = 0
+    S = model.n_states
+    for s, block, _ in _columns(model):
+        p, c, g = block[:, :S], block[:, S], block[:, S + 1:]
+        nz_r, nz_c = np.nonzero(p.T)  # (next state, column within block)
+        rows.append(nz_r)
+        cols.append(nz_c + j)
+        vals.append(p.T[nz_r, nz_c])
+        # minus the column's own state: outflow
+        rows.append(np.full(len(c), s))
+        cols.append(np.arange(j, j + len(c)))
+        vals.append(np.full(len(c), -1.0))
+        costs.append(c)
+        gs.append(g)
+        j += len(c)
+    cost, g = np.concatenate(costs), np.concatenate(gs)
+    if not (np.isfinite(cost).all() and np.isfinite(g).all()):
+        raise RuntimeError("the game's costs overflow (parameters too large to be numbers)")
+    flow = coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(S, j))
+    a_eq = vstack([csc_matrix(flow), csc_matrix(np.ones((1, j)))], format="csc")
+    b_eq = np.concatenate([np.zeros(S), [1.0]])
+    res = linprog(cost, A_ub=csc_matrix(g.T), b_ub=b, A_eq=a_eq, b_eq=b_eq, bounds=(0, None),
+                  method="highs")
+    if res.status == 2:
+        raise RuntimeError(f"the LP is infeasible: no policy meets G <= b = {b.tolist()}")
+    if res.status != 0:
+        raise RuntimeError(f"LP solver failed (status {res.status}): {res.message}")
+    lam = np.maximum(-np.asarray(res.ineqlin.marginals, dtype=np.float64), 0.0).reshape(K)
+    return LPResult(float(res.fun), lam, g.T @ res.x, j)
+
+
+# -- Monte Carlo ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MonteCarlo:
+    J: float
+    G: np.ndarray  # (K,)
+    J_half_width: float  # of a 95 % confidence interval, over independent rollouts
+    G_half_width: np.ndarray  # (K,)
+    rollouts: int
+    rounds: int  # per rollout, after the burn-in
+
+
+def monte_carlo(game, tables, members=None, rollouts: int = 16, rounds: int = 2000,
+                burn_in: int = 200, seed: int = 0) -> MonteCarlo:
+    """(J, G) of the frozen product policy ``tables`` (N, S, A) estimated from ``rollouts``
+    independent seeded rollouts of ``game.step``, each ``burn_in`` + ``rounds`` steps long, with
+    95 % confidence half-widths from the spread of the rollouts' averages (Student t)."""
+    members = tuple(range(tables.shape[0])) if members is None else tuple(members)
+    pt = check_tables(tables, game.n_states, game.n_actions)
+    cum = np.cumsum(pt, axis=2)
+    root = np.random.SeedSequence([int(seed), 0x4D43])
+    js, gs = [], []
+    for child in root.spawn(rollouts):
+        rng = np.random.default_rng(child)
+        s = game.initial_state(rng)
+        tot_c, tot_g = 0.0, np.zeros(game.n_constraints)
+        for t in range(burn_in + rounds):
+            u = rng.random(len(members))
+            acts = tuple(int(min(np.searchsorted(cum[i, s], u[i] * cum[i, s, -1], "right"),
+                                 game.n_actions - 1)) for i in range(len(members)))
+            s, c, g = game.step(s, members, acts, rng)
+            if t >= burn_in:
+                tot_c += float(np.mean(c))
+                tot_g += np.asarray(g, dtype=float).mean(axis=0)
+        js.append(tot_c / rounds)
+        gs.append(tot_g / rounds)
+    js, gs = np.array(js), np.array(gs)
+    t95 = _t95(rollouts - 1)
+    se = lambda x: x.std(axis=0, ddof=1) / np.sqrt(rollouts) if rollouts > 1 else np.inf * x[0]
+    return MonteCarlo(float(js.mean()), gs.mean(axis=0), float(t95 * se(js)), t95 * se(gs),
+                      rollouts, rounds)
+
+
+def _t95(dof: int) -> float:
+    """The 97.5 % quantile of Student's t with ``dof`` degrees of freedom (table; 1.96 beyond)."""
+    table = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,
+             9: 2.262, 10: 2.228, 11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145, 15: 2.131,
+             19: 2.093, 24: 2.064, 29: 2.045, 39: 2.023, 59: 2.001, 119: 1.980}
+    if dof < 1:
+        return float("inf")
+    best = min((k for k in table if k >= dof), default=None)
+    return table[best] if best is not None else 1.96
+
+
+# -- what a run uses ------------------------------------------------------------------------------
+
+
+def evaluation_kind(game) -> str:
+    """"exact" for a game with an evaluator of its own or tables, else "monte carlo"."""
+    if getattr(game, "exact", None) is not None or getattr(game, "joint_model", None) is not None:
+        return "exact"
+    return "monte carlo"
+
+
+def evaluator(game):
+    """``evaluate(tables, members) -> (J, G)`` for ``game``: its own exact evaluator, the
+    generic one over its joint model (built once per market), or, for a game with neither,
+    the means of ``monte_carlo`` (seeded alike every time: every engine writes the same
+    numbers)."""
+    own = getattr(game, "exact", None)
+    if own is not None:
+        return own
+    if getattr(game, "joint_model", None) is None:
+        def estimate(tables, members):
+            mc = monte_carlo(game, np.asarray(tables), members)
+            return mc.J, mc.G
+
+        return estimate
+    models: dict = {}
+
+    def evaluate(tables, members):
+        members = tuple(members)
+        if members not in models:
+            models.clear()  # one market at a time: a model can be large
+            models[members] = game.joint_model(members)
+        return exact_joint(models[members], tables)
+
+    return evaluate
+
+
+def lp_bound(game, members=None) -> Bound | None:
+    """The LP bound of ``game``'s market (default its full market), or None for a game
+    without tables; a ConfigError that says what to change when the game has none (infeasible,
+    or data that overflow)."""
+    members = tuple(range(game.n_agents)) if members is None else tuple(members)
     try:
-        j_star, lam_star = game.lp_bound()
+        own = getattr(game, "lp_bound", None)
+        if own is not None:
+            j_star, lam_star = own(members)
+        elif getattr(game, "joint_model", None) is not None:
+            res = lp_joint(game.joint_model(members), game.b)
+            j_star, lam_star = res.j_star, res.lambda_star
+        else:
+            return None
     except RuntimeError as exc:
         raise ConfigError(f"this game has no LP bound: {exc}") from None
     return Bound(float(j_star), np.atleast_1d(np.asarray(lam_star, dtype=float)))
 
 
-def run_bound(cfg: Config, game) -> Bound:
+def run_bound(cfg: Config, game) -> Bound | None:
     """The bound of a run about to start, refusing a lambda_max below what the game needs."""
     bound = lp_bound(game)
-    check_lambda_max(cfg, bound.lambda_star)
+    if bound is not None:
+        check_lambda_max(cfg, bound.lambda_star)
     return bound

@@ -1,17 +1,33 @@
-"""The interface every constrained Markov game offers to the agent and environment-server roles.
+"""The interface every constrained Markov game offers to cmarl's roles, engines and evaluators.
 
 A game is defined over the agents *in the market* at a step: ``members`` is the tuple of their ids
 in ascending order (N = len(members)), and ``actions[i]`` is the action index of ``members[i]``.
-States and actions are integer indices (0 .. n_states-1, 0 .. n_actions-1).
+States and actions are integer indices (0 .. n_states-1, 0 .. n_actions-1). Games are continuing
+tasks: there are no episodes, no terminations and no resets after the first state; every
+quantity is a long-run average (SPEC 1).
+
+What a game must offer (``ConstrainedMarkovGame``): its sizes, K and the bounds b, the initial
+state, one ``step`` and its features. What it may offer, for judging runs:
+
+- ``joint_model(members) -> JointModel``: its tables over (state, joint action), dense or in the
+  factored form below. environment/evaluation.py then evaluates any product policy exactly and
+  solves the occupancy-measure LP for J* and lambda*, for every game small enough to enumerate.
+- ``exact(tables, members)`` and ``lp_bound(members)``: a faster specialised evaluator of its
+  own (Cournot's aggregate (s, Q) grid); it must agree with the generic one to 1e-9.
+
+A game with neither is judged by Monte Carlo rollouts of the frozen joint policy, with no LP
+bound. A game module registers a class (``GameClass``) under a name: built in, or by a plug-in
+package through the entry-point group ``cmarl.games``.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["ConstrainedMarkovGame"]
+__all__ = ["ConstrainedMarkovGame", "GameClass", "JointModel", "joint_index", "joint_actions"]
 
 
 @runtime_checkable
@@ -20,16 +36,22 @@ class ConstrainedMarkovGame(Protocol):
 
     Attributes
     ----------
+    name:
+        The name it is registered under.
+    n_agents:
+        The size of the market the run starts with (ids 0 .. n_agents-1).
     n_states, n_actions:
         Sizes of the state set and of every agent's action set.
     n_constraints:
         K, the number of constraints.
     b:
-        Constraint bounds, float array of shape (K,).
+        Constraint bounds, read-only float array of shape (K,).
     critic_dim, actor_dim:
         Lengths of the critic features phi(s, a) and of the actor features psi_n(s, a_n).
     """
 
+    name: str
+    n_agents: int
     n_states: int
     n_actions: int
     n_constraints: int
@@ -48,10 +70,11 @@ class ConstrainedMarkovGame(Protocol):
         actions: tuple[int, ...],
         rng: np.random.Generator,
     ) -> tuple[int, np.ndarray, np.ndarray]:
-        """One transition.
+        """One transition, its random draws all from ``rng``.
 
         Returns ``(next_state, costs, constraint_costs)`` with ``costs`` of shape (N,) and
-        ``constraint_costs`` of shape (N, K); row i belongs to ``members[i]``.
+        ``constraint_costs`` of shape (N, K), float64; row i belongs to ``members[i]`` and only
+        that agent is ever shown it.
         """
         ...
 
@@ -71,3 +94,71 @@ class ConstrainedMarkovGame(Protocol):
     def actor_features(self, agent_id: int, state: int) -> np.ndarray:
         """psi_n(s, a) for every action a, shape (n_actions, actor_dim)."""
         ...
+
+
+class GameClass(Protocol):
+    """What the registry holds under a game's name (and a ``cmarl.games`` entry point names):
+    a class with its parameters as a frozen dataclass, built from them for a run's market.
+
+    ``Params``' fields are the keys of the config table ``[game.<name>]``, each with a ``doc``
+    in its metadata, their defaults the game's defaults; ``b`` among them is the tuple of the K
+    bounds. ``from_params`` raises ValueError, with a message that says what to change, for
+    parameters the game cannot run with.
+    """
+
+    Params: type
+
+    @classmethod
+    def from_params(cls, n_agents: int, params) -> ConstrainedMarkovGame:
+        ...
+
+
+@dataclass(frozen=True)
+class JointModel:
+    """A game's tables for the fixed market ``members`` over (state, joint action).
+
+    Joint actions are numbered in row-major order of the members' actions (``members[0]``
+    slowest): ``joint_index`` and ``joint_actions`` convert. ``cost[s, a]`` is
+    E[(1/N) sum_n c_n | s, a] and ``constraint[s, a, k]`` is E[(1/N) sum_n g_{n,k} | s, a].
+
+    The transition is given in one of two forms:
+
+    - ``transition``, dense, shape (S, A^N, S): P(s' | s, a);
+    - ``factors``, shape (S, A^N, M, S_local), for a state that is a tuple of M local states
+      of S_local values each, s = sum_m s_m S_local^(M-1-m) (the first most significant),
+      whose local states move independently given (s, a):
+      P(s' | s, a) = prod_m factors[s, a, m, s'_m]. M need not be N: a game of places may keep
+      an empty place for an agent that left.
+    """
+
+    members: tuple[int, ...]
+    n_actions: int
+    cost: np.ndarray  # (S, A^N)
+    constraint: np.ndarray  # (S, A^N, K)
+    transition: np.ndarray | None = None  # (S, A^N, S)
+    factors: np.ndarray | None = None  # (S, A^N, M, S_local)
+
+    def __post_init__(self):
+        if (self.transition is None) == (self.factors is None):
+            raise ValueError("a JointModel has exactly one of transition and factors")
+
+    @property
+    def n_states(self) -> int:
+        return self.cost.shape[0]
+
+    @property
+    def n_joint(self) -> int:
+        return self.cost.shape[1]
+
+
+def joint_index(actions, n_actions: int) -> int:
+    """The joint action number of ``actions`` (one per member, ``members[0]`` slowest)."""
+    k = 0
+    for a in actions:
+        k = k * n_actions + int(a)
+    return k
+
+
+def joint_actions(n: int, n_actions: int) -> np.ndarray:
+    """Every joint action of n members, shape (A^n, n), row k the actions of joint action k."""
+    return np.array(np.unravel_index(np.arange(n_actions**n), (n_actions,) * n)).T.reshape(-1, n)

@@ -107,12 +107,13 @@ def feasible_b(n: int, m=None, m_default: float = 0.1) -> float:
 def bench_config(preset: str, n: int, steps: int, extra: dict | None = None):
     """The bench's config for N agents: b from ``feasible_b``, lambda_max at least 2 lambda*."""
     base = load_config(preset, None, {"agents": n, **(extra or {})})
-    b = feasible_b(n, list(base.m), base.m_default)
-    cfg = load_config(preset, None, {"agents": n, "b": b, "steps": steps,
+    b = feasible_b(n, list(base.param("m")), base.param("m_default"))
+    cfg = load_config(preset, None, {"agents": n, "game.cournot.b": b, "steps": steps,
                                      "eval_every": steps, "log_every": steps, **(extra or {})})
     j_star, lam = lp_bound(game_from_config(cfg)).as_tuple()
     lam_max = max(cfg.lambda_max, 2.0 * float(max(lam)))
-    cfg = load_config(preset, None, {"agents": n, "b": b, "steps": steps, "eval_every": steps,
+    cfg = load_config(preset, None, {"agents": n, "game.cournot.b": b, "steps": steps,
+                                     "eval_every": steps,
                                      "log_every": steps, "lambda_max": lam_max,
                                      **(extra or {})})
     return cfg, j_star, float(max(lam))
@@ -122,19 +123,17 @@ def _bench_child(conn, engine: str, cfg_dict: dict, out_dir: str):
     """In a fresh spawned process: one run, its loop time and this process's peak RSS."""
     import resource
 
-    from runtime.config import Config
-
-    cfg = Config(**{**cfg_dict, "m": tuple(cfg_dict["m"])})
+    cfg = load_config(None, None, cfg_dict)
     try:
         if engine == "fast":
-            from environment.batched import BatchedCournot
+            from environment.batched import batched_view
             from recorder.metrics import MetricsFile
             from runtime.config import max_agents
 
             from . import fast
 
             game = game_from_config(cfg)
-            bg = BatchedCournot(game, range(cfg.agents))
+            bg = batched_view(game, range(cfg.agents))
             writer = MetricsFile(out_dir, max_agents(cfg), game.n_constraints)
             t0, c0 = time.perf_counter(), time.process_time()
             fast._loop(cfg, bg, writer, "distributed", None)
@@ -215,7 +214,7 @@ def run_bench(sizes, steps: int, loopback_steps: int, preset: str, out_dir: str,
                                           "log_every": loopback_steps})
         fast = measure_child("fast", cfg, os.path.join(out_dir, f"fast-{n}"))
         loop = measure_child("loopback", lcfg, os.path.join(out_dir, f"loopback-{n}"))
-        row = {"agents": n, "b": cfg.b, "J_star": j_star, "lambda_star": lam_star,
+        row = {"agents": n, "b": cfg.param("b")[0], "J_star": j_star, "lambda_star": lam_star,
                "lambda_max": cfg.lambda_max, "fast": fast, "loopback": loop,
                "fast_steps": steps, "loopback_steps": loopback_steps,
                "exact_s": exact_time(n)}
@@ -252,7 +251,8 @@ def _bench_zenoh(sizes, steps: int, say, preset: str = "paper") -> dict:
     for n in sizes:
         try:
             cfg, _j, _lam = bench_config(preset, n, steps)
-            res = measure_zenoh(n, steps, preset=preset, b=cfg.b, lambda_max=cfg.lambda_max)
+            res = measure_zenoh(n, steps, preset=preset, lambda_max=cfg.lambda_max,
+                                **{"game.cournot.b": cfg.param("b")[0]})
         except Exception as exc:  # noqa: BLE001
             res = {"error": f"{type(exc).__name__}: {exc}"}
         out["runs"].append({"agents": n, **res})

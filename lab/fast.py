@@ -36,8 +36,8 @@ import numpy as np
 from agent.dual import DualRule, tracking_step
 from agent.learner import StepSizes
 from environment import game_from_config
-from environment.batched import BatchedCournot
-from environment.evaluation import run_bound
+from environment.batched import batched_view
+from environment.evaluation import evaluator, run_bound
 from recorder.metrics import MetricsFile
 from recorder.summary import finish_run
 from runtime.config import Config, ConfigError, max_agents
@@ -230,7 +230,7 @@ def run_fast(cfg: Config, out_dir: str, mode: str = "distributed", progress=None
     game = game_from_config(cfg)
     bound = run_bound(cfg, game) if bound is None else bound
     ids = list(range(cfg.agents))
-    bg = BatchedCournot(game, ids)
+    bg = batched_view(game, ids)
     writer = MetricsFile(out_dir, max_agents(cfg), game.n_constraints)
     started = time.perf_counter()
     try:
@@ -243,7 +243,7 @@ def run_fast(cfg: Config, out_dir: str, mode: str = "distributed", progress=None
                       events=[], dropped=0, extra=extra, figures=figures)
 
 
-def _loop(cfg: Config, bg: BatchedCournot, writer: MetricsFile, mode: str, progress) -> None:
+def _loop(cfg: Config, bg, writer: MetricsFile, mode: str, progress) -> None:
     n, T = bg.n, cfg.steps
     steps = StepSizes.from_config(cfg)
     b = np.asarray(bg.game.b, dtype=float)
@@ -265,7 +265,7 @@ def _loop(cfg: Config, bg: BatchedCournot, writer: MetricsFile, mode: str, progr
 
     s0 = bg.game.initial_state(env_rng)
     a0 = act(s0)
-    exact, ids = bg.game.exact, bg.ids
+    exact, ids = evaluator(bg.game), bg.ids
 
     def row(r, tables):
         writer.write(r, ids, state.multiplier, state.critic, tables, exact)

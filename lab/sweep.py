@@ -120,13 +120,15 @@ def plan_sweep(preset, config_path, overrides: dict, seeds, steps, grid, modes, 
                 if steps is not None:
                     values["steps"] = steps
                 cfg = load_config(preset, config_path, values)
-                game_key = (cfg.agents, cfg.m, cfg.m_default, cfg.b, cfg.h)
+                # the LP depends on the game and every one of its parameters
+                game_key = (cfg.agents, cfg.game, cfg.game_params)
                 if game_key not in lp_cache:
                     try:
                         lp_cache[game_key] = lp_bound(game_from_config(cfg))
                     except ConfigError as exc:
                         raise ConfigError(f"{point_name(point)}: {exc}") from None
-                check_lambda_max(cfg, lp_cache[game_key].lambda_star)
+                if lp_cache[game_key] is not None:
+                    check_lambda_max(cfg, lp_cache[game_key].lambda_star)
                 runs.append({"point": point, "name": point_name(point), "seed": seed,
                              "mode": mode, "cfg": cfg, "engine": engine,
                              "bound": lp_cache[game_key]})
@@ -143,9 +145,7 @@ def _init_worker(queue):
 
 def _run_one(task: dict) -> dict:
     """Worker: one run into its directory; progress goes to the parent through the queue."""
-    from runtime.config import Config
-
-    cfg = Config(**{**task["cfg"], "m": tuple(task["cfg"]["m"])})
+    cfg = load_config(None, None, task["cfg"])
     bound = task["bound"]
     index, last = task["index"], [0.0]
 

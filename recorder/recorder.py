@@ -27,6 +27,7 @@ from runtime.files import StateFileError, StateLog, fields_of
 from runtime.keys import Keys
 from runtime.messages import TICK_SLACK, Document, Event, Report, Restart, Tick
 from runtime.role import Role, TokenGrace
+from environment.evaluation import evaluator
 from runtime.transport import Transport
 
 from .metrics import MetricsFile, multiplier_spread
@@ -47,7 +48,7 @@ class Recorder(Role):
         """The run's recorder, writing ``out_dir``/metrics.csv; when ``checkpoint`` names a
         saved one of this run, continuing it."""
         rec = cls(transport, keys, out_dir, max_agents(cfg), game.n_constraints, game.b,
-                  cfg.steps, cfg.log_every, game.exact, range(cfg.agents),
+                  cfg.steps, cfg.log_every, evaluator(game), range(cfg.agents),
                   (game.n_states, game.n_actions, game.critic_dim), log=log,
                   checkpoint=checkpoint)
         rec.grace = TokenGrace.of(cfg, transport)

@@ -21,6 +21,8 @@ def finish_run(cfg: Config, out_dir: str, game, bound: Bound, metrics, wall: flo
     """config.toml, summary.json, policy.npy and (unless ``figures`` is off) the two figures,
     from the final row of ``metrics`` (a MetricsFile, or the recorder that holds one).
     ``events`` are (round, agent, event, reason) tuples."""
+    from environment.evaluation import evaluation_kind
+
     final = metrics.final
     lams = final["multipliers"]
     J, G = final["J"], final["G"]
@@ -29,15 +31,19 @@ def finish_run(cfg: Config, out_dir: str, game, bound: Bound, metrics, wall: flo
         "agents": cfg.agents,
         "seed": cfg.seed,
         "transport": transport,
-        "features": cfg.features,
+        "game": cfg.game,
+        "evaluation": evaluation_kind(game),
+        "features": dict(cfg.game_params).get("features"),
         "J": J,
         "G": None if G is None else [float(g) for g in G],
         "b": [float(x) for x in np.atleast_1d(game.b)],
         "G_minus_b": None if G is None else [float(g - bb) for g, bb in zip(G, np.atleast_1d(game.b))],
         "lambda_mean": [float(x) for x in lams.mean(axis=0)],
         "lambda_spread": multiplier_spread(lams),
-        "lp_bound": {"J_star": bound.j_star, "lambda_star": [float(x) for x in bound.lambda_star]},
-        "J_over_J_star": None if J is None or bound.j_star == 0 else J / bound.j_star,
+        "lp_bound": None if bound is None else
+        {"J_star": bound.j_star, "lambda_star": [float(x) for x in bound.lambda_star]},
+        "J_over_J_star": None if J is None or bound is None or bound.j_star == 0
+        else J / bound.j_star,
         "steps_per_s": cfg.steps / wall if wall > 0 else None,
         "wall_s": wall,
         "live_agents": sorted(int(x) for x in live),
@@ -73,18 +79,21 @@ def print_summary(s: dict, out: str, figures: bool = True) -> None:
     def f(x, spec=".6g"):
         return "-" if x is None else format(x, spec)
 
-    g = s["G"][0] if s.get("G") else None
-    gb = s["G_minus_b"][0] if s.get("G_minus_b") else None
+    def each(xs, spec=".6g"):
+        return "-" if not xs else ", ".join(f(x, spec) for x in xs)
+
+    lp = s.get("lp_bound")
+    kind = s.get("evaluation", "exact")
     rows = [
         ("rounds", f(s["steps"], "d")),
         ("agents live at the end", ", ".join(map(str, s["live_agents"]))),
-        ("exact J (final joint policy)", f(s["J"])),
-        ("LP bound J*", f(s["lp_bound"]["J_star"])),
+        (f"{kind} J (final joint policy)", f(s["J"])),
+        ("LP bound J*", f(lp["J_star"]) if lp else "none (no tables to solve it on)"),
         ("J / J*", f(s.get("J_over_J_star"), ".4f")),
-        ("exact G", f(g)),
-        ("G - b", f(gb, "+.5f")),
-        ("mean multiplier", ", ".join(f(x) for x in s["lambda_mean"])),
-        ("LP multiplier lambda*", ", ".join(f(x) for x in s["lp_bound"]["lambda_star"])),
+        (f"{kind} G", each(s.get("G"))),
+        ("G - b", each(s.get("G_minus_b"), "+.5f")),
+        ("mean multiplier", each(s["lambda_mean"])),
+        ("LP multiplier lambda*", each(lp["lambda_star"]) if lp else "-"),
         ("multiplier spread", f(s["lambda_spread"], ".3e")),
         ("rounds per second", f(s["steps_per_s"], ".1f")),
         ("wall time (s)", f(s["wall_s"], ".2f")),

@@ -1,8 +1,13 @@
-"""Run configuration: one typed dataclass, one flat TOML format, validated once at start-up.
+"""Run configuration: one typed dataclass, one TOML format, validated once at start-up.
 
 Every field has a docstring (``doc`` metadata) that the README's config reference is made from.
 ``load_config`` merges, in order: the preset, a TOML file, command-line overrides; then
 ``validate`` refuses anything that cannot run, with a message that says what to change.
+
+The keys are flat but for the game's: ``[game]`` holds ``name``, and ``[game.<name>]`` the
+game's own parameters, checked against the game's ``Params`` dataclass (runtime/games.py). On
+the command line they are ``game=NAME`` (or ``game.name=NAME``), ``game.<name>.<key>=V``, and
+``game.<key>=V`` for a parameter of whichever game is chosen.
 """
 
 from __future__ import annotations
@@ -20,7 +25,6 @@ if TYPE_CHECKING:  # only a type here: a role process need not import pathlib
 GENERATORS = ("erdos_renyi", "ring", "complete", "pairwise")
 FEATURES = ("paper", "structured")
 TRANSPORTS = ("loopback", "zenoh")
-GAMES = ("cournot",)
 DUALS = ("paper", "pid")  # agent/dual.py
 CONSENSUS = ("mean", "trimmed")  # agent/learner.py
 FAULTY_GOSSIP = ("lambda_max", "bias")  # agent/role.py
@@ -43,15 +47,11 @@ class Config:
     transport: str = _f("zenoh", "zenoh (one process per role) or loopback (all in one process)")
     log_every: int = _f(10, "rounds between metric rows (lambda of every agent, spreads)")
     eval_every: int = _f(500, "rounds between exact evaluations of the joint policy (J, G)")
-    # -- the game
-    game: str = _f("cournot", "the constrained Markov game")
-    features: str = _f("paper", "paper (random features of SPEC 3) or structured")
-    feature_seed: int = _f(0, "seed of the paper features (same for every agent)")
-    m: tuple = _f((0.1, 0.3, 0.5, 0.1, 0.0), "constraint coefficients m_n of agents 0, 1, ...")
-    m_default: float = _f(0.1, "m of agents beyond the list m")
-    b: float = _f(0.75, "constraint bound: average m_n x must stay <= b")
-    h: float = _f(1.0, "unit production cost h")
-    noise: float = _f(0.0, "std of zero-mean Gaussian noise added to observed costs (0: off)")
+    # -- the game: its name here, its own parameters in the table [game.<name>] (runtime/games.py)
+    game: str = _f("cournot", "the constrained Markov game: cournot, wireless, or a plug-in's "
+                   "name (table [game], key name)")
+    game_params: tuple = _f((), "the game's parameters, (key, value) pairs in its Params' "
+                            "order (table [game.<name>])")
     # -- step sizes: alpha_t = alpha0 (t + alpha_t0)^-alpha_exp, and so on (SPEC 2)
     alpha0: float = _f(1.0, "critic and running-average step-size scale")
     alpha_exp: float = _f(0.6, "critic step-size exponent")
@@ -94,16 +94,38 @@ class Config:
                             "(a router restarted or failed over) before its role counts as gone")
     checkpoint_every: int = _f(1000, "rounds between agent checkpoints (0: only on clean exit)")
 
+    def __post_init__(self):
+        if not self.game_params:  # the game's defaults, as load_config would resolve them
+            object.__setattr__(self, "game_params", resolve_game_params(self.game, {}))
+
     def as_toml(self) -> str:
         lines = []
         for f in fields(self):
+            if f.name in ("game", "game_params"):
+                continue
             lines.append(f"# {f.metadata['doc']}")
             lines.append(f"{f.name} = {_toml_value(getattr(self, f.name))}")
+        lines += ["", "[game]", f"# {_FIELDS['game'].metadata['doc']}",
+                  f"name = {_toml_value(self.game)}", "", f"[game.{self.game}]"]
+        docs = _param_docs(self.game)
+        for key, value in self.game_params:
+            lines.append(f"# {docs.get(key, '')}")
+            lines.append(f"{key} = {_toml_value(value)}")
         return "\n".join(lines) + "\n"
 
+    def param(self, key: str):
+        """The game parameter ``key`` (KeyError if the game has none of that name)."""
+        for k, v in self.game_params:
+            if k == key:
+                return v
+        raise KeyError(key)
+
     def to_dict(self) -> dict:
+        """Every key as load_config takes it (game parameters as game.<name>.<key>)."""
         d = asdict(self)
-        d["m"] = list(self.m)
+        del d["game_params"]
+        for k, v in self.game_params:
+            d[f"game.{self.game}.{k}"] = list(v) if isinstance(v, tuple) else v
         return d
 
 
@@ -124,7 +146,7 @@ def _toml_value(v) -> str:
 
 
 _STRUCTURED = {  # structured features and step sizes chosen for the Cournot game
-    "features": "structured",
+    "game.cournot.features": "structured",
     "alpha0": 1.0,
     "alpha_exp": 0.55,
     "alpha_t0": 100.0,
@@ -163,13 +185,27 @@ PRESETS: dict[str, dict] = {
 _FIELDS = {f.name: f for f in fields(Config)}
 
 
+# Keys that belong to the Cournot game's table now: a file or --set that still has them flat
+# gets a one-line hint
+_GAME_KEYS_MOVED = ("features", "feature_seed", "m", "m_default", "b", "h", "noise")
+
+
 def _coerce(name: str, value):
     """Check one raw value against the field's type; return it in the field's type."""
     f = _FIELDS.get(name)
-    if f is None:
-        known = ", ".join(sorted(_FIELDS))
-        raise ConfigError(f"unknown config key {name!r}; known keys: {known}")
-    default = f.default
+    if f is None or name == "game_params":
+        if name in _GAME_KEYS_MOVED:
+            raise ConfigError(f"{name} is a parameter of the game: set game.cournot.{name} "
+                              f"(in a file, {name} under [game.cournot])")
+        known = ", ".join(sorted(k for k in _FIELDS if k != "game_params"))
+        raise ConfigError(f"unknown config key {name!r}; known keys: {known}, and the "
+                          "game's as game.<name>.<key>")
+    return _coerce_value(name, f.default, value)
+
+
+def _coerce_value(name: str, default, value):
+    """``value`` in the type of ``default`` (bool, int, float, str, tuple of numbers; a lone
+    number for a tuple), or a ConfigError naming ``name``."""
     what = None
     if isinstance(default, bool):
         ok = isinstance(value, bool)
@@ -186,6 +222,8 @@ def _coerce(name: str, value):
         ok = isinstance(value, str)
         what = "a string"
     elif isinstance(default, tuple):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            value = (value,)
         ok = isinstance(value, (list, tuple)) and all(
             isinstance(x, (int, float)) and not isinstance(x, bool) for x in value
         )
@@ -211,6 +249,77 @@ def parse_override(text: str) -> tuple[str, object]:
     return key, value
 
 
+_ANY_GAME = "*"  # game.<key>: a parameter of whichever game the config ends up choosing
+
+
+def _put(values: dict, params: dict, key: str, value, where: str) -> None:
+    """One key of a source into ``values`` (flat keys, ``game``: the name) or ``params``
+    ((game, key) -> value); the game's keys in every spelling a source may use."""
+    if isinstance(value, dict):
+        if key == "game":
+            for k, v in value.items():
+                if isinstance(v, dict):
+                    for pk, pv in v.items():
+                        if isinstance(pv, dict):
+                            raise ConfigError(f"{where}: [game.{k}.{pk}] is not a table of "
+                                              "the config")
+                        params[(k, pk)] = pv
+                else:
+                    _put(values, params, f"game.{k}", v, where)
+            return
+        raise ConfigError(f"{where}: [{key}] is not a table of the config; only [game] and "
+                          "[game.<name>] are")
+    if key == "game" or key == "game.name":
+        values["game"] = value
+    elif key.startswith("game."):
+        parts = key.split(".")
+        if len(parts) == 2:
+            params[(_ANY_GAME, parts[1])] = value
+        elif len(parts) == 3 and all(parts):
+            params[(parts[1], parts[2])] = value
+        else:
+            raise ConfigError(f"{key!r}: game keys are game.<name>.<key> or game.<key>")
+    else:
+        values[key] = value
+
+
+def resolve_game_params(name, raw: dict, n_agents: int | None = None) -> tuple:
+    """The (key, value) pairs of game ``name``'s parameters: every field of its Params, each
+    given value coerced to the field's type; ConfigError for an unknown game or key, a value of
+    the wrong type, or one its Params refuses. With ``n_agents``, the game is built once for
+    that market, so that a value it refuses is said now (``from_params`` is cheap: a game
+    builds its tables when they are asked for)."""
+    from runtime.games import GameLookupError, game_class
+
+    try:
+        cls = game_class(name)
+    except GameLookupError as exc:
+        raise ConfigError(str(exc)) from None
+    known = {f.name: f for f in fields(cls.Params)}
+    out = {}
+    for key, value in raw.items():
+        if key not in known:
+            raise ConfigError(f"game {name!r} has no parameter {key!r}; its parameters: "
+                              f"{', '.join(known)}")
+        out[key] = _coerce_value(f"game.{name}.{key}", known[key].default, value)
+    try:
+        params = cls.Params(**out)
+        if n_agents is not None:
+            cls.from_params(n_agents, params)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"game {name!r}: {exc}") from None
+    return tuple((f.name, getattr(params, f.name)) for f in fields(params))
+
+
+def _param_docs(name: str) -> dict:
+    from runtime.games import GameLookupError, game_class
+
+    try:
+        return {f.name: f.metadata.get("doc", "") for f in fields(game_class(name).Params)}
+    except GameLookupError:
+        return {}
+
+
 def load_config(
     preset: str | None = "paper", path: str | Path | None = None, overrides: dict | None = None,
     text: str | None = None,
@@ -218,10 +327,12 @@ def load_config(
     """Preset, then TOML file (or ``text``, a config file's contents), then overrides;
     validated. Raises ConfigError."""
     values: dict = {}
+    params: dict = {}
     if preset is not None:
         if preset not in PRESETS:
             raise ConfigError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}")
-        values.update(PRESETS[preset])
+        for key, value in PRESETS[preset].items():
+            _put(values, params, key, value, f"preset {preset}")
     if path is not None or text is not None:
         where = f"config file {path}" if path is not None else "the config"
         try:
@@ -239,13 +350,22 @@ def load_config(
         except UnicodeDecodeError as exc:
             raise ConfigError(f"{where} is not valid TOML (not UTF-8: {exc.reason})") from None
         for key, value in data.items():
-            if isinstance(value, dict):
-                raise ConfigError(f"{where}: tables ([{key}]) are not used; keys are flat")
-            values[key] = value
-    values.update(overrides or {})
+            _put(values, params, key, value, where)
+    for key, value in (overrides or {}).items():
+        _put(values, params, key, value, "--set")
     typed = {k: _coerce(k, v) for k, v in values.items()}
     cfg = replace(Config(), **typed)
-    validate(cfg)
+    from runtime.games import GameLookupError, game_class
+
+    for g in {g for g, _ in params} - {_ANY_GAME, cfg.game}:
+        try:  # another game's table is not used, but a misspelt name is said
+            game_class(g)
+        except GameLookupError as exc:
+            raise ConfigError(f"[game.{g}]: {exc}") from None
+    raw = {k: v for (g, k), v in params.items() if g == cfg.game}
+    raw.update({k: v for (g, k), v in params.items() if g == _ANY_GAME})
+    validate(cfg)  # agents first: the game is built for that market
+    cfg = replace(cfg, game_params=resolve_game_params(cfg.game, raw, cfg.agents))
     return cfg
 
 
@@ -265,16 +385,6 @@ def validate(cfg: Config) -> Config:
         f"eval_every ({cfg.eval_every}) must be a multiple of log_every ({cfg.log_every})",
     )
     need(cfg.transport in TRANSPORTS, f"transport must be one of {', '.join(TRANSPORTS)}")
-    need(cfg.game in GAMES, f"game must be one of {', '.join(GAMES)}, got {cfg.game!r}")
-    need(cfg.features in FEATURES, f"features must be one of {', '.join(FEATURES)}")
-    need(0 <= cfg.feature_seed < 2**64, f"feature_seed must lie in [0, 2**64), got {cfg.feature_seed}")
-    # the game's costs multiply these: beyond 1e100 they overflow before any learning starts
-    need(all(math.isfinite(x) and abs(x) <= 1e100 for x in cfg.m),
-         "m must hold finite numbers of magnitude at most 1e100")
-    for name in ("m_default", "b", "h", "noise"):
-        need(math.isfinite(getattr(cfg, name)) and abs(getattr(cfg, name)) <= 1e100,
-             f"{name} must be a finite number of magnitude at most 1e100")
-    need(cfg.noise >= 0, f"noise must be >= 0, got {cfg.noise}")
     for s in ("alpha", "beta", "gamma"):
         scale, exp, t0 = getattr(cfg, s + "0"), getattr(cfg, s + "_exp"), getattr(cfg, s + "_t0")
         need(math.isfinite(scale) and scale > 0, f"{s}0 must be a positive number, got {scale}")

@@ -48,10 +48,12 @@ def assert_usage_error(proc, *needles):
     (["run", "--set", "steps"], ["key=value"]),
     (["run", "--eval-every", "15", "--set", "log_every=10"], ["eval_every"]),
     (["run", "--set", "weights_ahead=30000"], ["weights_ahead must be at most 4096"]),
-    (["run", "--set", "feature_seed=18446744073709551616"], ["feature_seed"]),
-    (["run", "--set", "m=[1e308,1e308]"], ["m must hold finite numbers"]),
-    (["run", "--set", "h=1e308"], ["h must be a finite number"]),
-    (["bound", "--set", "b=0.01"], ["no LP bound", "raise b"]),
+    (["run", "--set", "game.feature_seed=18446744073709551616"], ["feature_seed"]),
+    (["run", "--set", "game.cournot.m=[1e308,1e308]"], ["m must hold finite numbers"]),
+    (["run", "--set", "game.h=1e308"], ["h must be a finite number"]),
+    (["run", "--set", "b=0.8"], ["b is a parameter of the game", "game.cournot.b"]),
+    (["run", "--set", "game=bertrand"], ["no game named 'bertrand'", "cournot, wireless"]),
+    (["bound", "--set", "game.b=0.01"], ["no LP bound", "raise b"]),
     (["agent", "--connect-timeout", "nan"], ["--connect-timeout", "nan"]),
     (["status", "--connect-timeout", "-1"], ["--connect-timeout"]),
     (["agent", "--id", "-3"], ["--id"]),
@@ -131,7 +133,7 @@ def test_bound_prints_lp_value_and_multiplier(tmp_path):
     assert len(lam) == 1
     assert lam[0] == pytest.approx(LAMBDA_STAR_5, abs=1e-6)
     # another game gives other numbers: a looser bound b lowers the multiplier
-    proc = cmarl("bound", "--set", "b=0.9", cwd=tmp_path)
+    proc = cmarl("bound", "--set", "game.cournot.b=0.9", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("lambda*")][0]
     assert float(line.split()[-1]) < LAMBDA_STAR_5

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 
 import numpy as np
@@ -28,20 +29,22 @@ def write(tmp_path, text, name="cfg.toml", mode="w"):
 def test_paper_preset_is_the_spec():
     cfg = load_config("paper")
     assert cfg == Config()
-    assert cfg.agents == 5 and cfg.features == "paper"
+    assert cfg.agents == 5 and cfg.game == "cournot" and cfg.param("features") == "paper"
     assert (cfg.alpha0, cfg.beta0, cfg.gamma0) == (1.0, 1.0, 1.0)
     assert (cfg.alpha_exp, cfg.beta_exp, cfg.gamma_exp) == (0.6, 0.75, 0.9)
     assert (cfg.alpha_t0, cfg.beta_t0, cfg.gamma_t0) == (1.0, 1.0, 1.0)
-    assert cfg.m == (0.1, 0.3, 0.5, 0.1, 0.0) and cfg.b == 0.75 and cfg.h == 1.0
+    assert cfg.param("m") == (0.1, 0.3, 0.5, 0.1, 0.0) and cfg.param("b") == (0.75,)
+    assert cfg.param("h") == 1.0
     assert math.isinf(cfg.theta_max) and cfg.lambda_init == 0.0
 
 
 def test_tuned_preset_loads():
     cfg = load_config("tuned")
-    assert cfg.features == "structured"
+    assert cfg.param("features") == "structured"
     assert cfg.alpha_exp < cfg.beta_exp < cfg.gamma_exp  # three timescales, critic fastest
     for key, value in PRESETS["tuned"].items():  # exactly the preset's values, nothing else
-        assert getattr(cfg, key) == (tuple(value) if isinstance(value, list) else value)
+        got = cfg.param(key.split(".")[-1]) if key.startswith("game.") else getattr(cfg, key)
+        assert got == (tuple(value) if isinstance(value, list) else value)
     check_lambda_max(cfg, [12.332183])  # well above the LP multiplier of the seed game
     assert cfg.agents == 5  # untouched keys keep their defaults
     for name in PRESETS:
@@ -60,7 +63,7 @@ def test_overrides_apply_over_preset_and_file(tmp_path):
     assert cfg.agents == 7
     assert cfg.topology == "ring"
     assert cfg.beta0 == 3.0 and isinstance(cfg.beta0, float)  # file beats preset; int -> float
-    assert cfg.features == "structured"  # the preset is still there
+    assert cfg.param("features") == "structured"  # the preset is still there
 
 
 def test_toml_file_loads_every_type(tmp_path):
@@ -68,18 +71,22 @@ def test_toml_file_loads_every_type(tmp_path):
         "# a comment",
         "agents = 3",
         "steps = 50",
-        'features = "structured"',
-        "m = [0.2, 1, 0.0]",
         "theta_max = inf",
         "lambda_max = 40.5",
+        "[game]",
+        'name = "cournot"',
+        "[game.cournot]",
+        'features = "structured"',
+        "m = [0.2, 1, 0.0]",
         "b = 1",
         "",
     ]))
     cfg = load_config(None, str(p))
-    assert cfg.agents == 3 and cfg.steps == 50 and cfg.features == "structured"
-    assert cfg.m == (0.2, 1.0, 0.0) and all(isinstance(x, float) for x in cfg.m)
+    assert cfg.agents == 3 and cfg.steps == 50 and cfg.param("features") == "structured"
+    m = cfg.param("m")
+    assert m == (0.2, 1.0, 0.0) and all(isinstance(x, float) for x in m)
     assert math.isinf(cfg.theta_max) and cfg.lambda_max == 40.5
-    assert cfg.b == 1.0 and isinstance(cfg.b, float)
+    assert cfg.param("b") == (1.0,)  # a lone number is the one bound of K = 1
 
 
 def test_parse_override():
@@ -112,11 +119,39 @@ def test_unknown_key_refused(tmp_path):
 @pytest.mark.parametrize("key,value", [
     ("agents", "5"), ("agents", 2.5), ("agents", True), ("steps", 1.0), ("seed", [1]),
     ("beta_exp", "0.8"), ("lambda_max", True), ("theta_max", None), ("topology", 3),
-    ("features", ["paper"]), ("m", 0.1), ("m", ["a"]), ("m", [True]), ("b", "0.75"),
+    ("game.cournot.features", ["paper"]), ("game.cournot.m", ["a"]),
+    ("game.cournot.m", [True]), ("game.cournot.b", "0.75"), ("game.cournot.h", "1"),
 ])
 def test_wrong_type_refused_naming_the_key(key, value):
-    with pytest.raises(ConfigError, match=rf"^{key} must be"):
+    with pytest.raises(ConfigError, match=rf"^{re.escape(key)} must be"):
         load_config("paper", None, {key: value})
+
+
+@pytest.mark.parametrize("key", ["m", "b", "h", "features", "feature_seed", "m_default",
+                                 "noise"])
+def test_flat_game_keys_are_refused_with_a_hint(key, tmp_path):
+    with pytest.raises(ConfigError, match=rf"^{key} is a parameter of the game: set "
+                                          rf"game.cournot.{key}"):
+        load_config("paper", None, {key: 1.0})
+    with pytest.raises(ConfigError, match=rf"under \[game.cournot\]"):
+        load_config("paper", write(tmp_path, f"{key} = 1.0\n"))
+
+
+def test_game_keys_in_every_spelling(tmp_path):
+    """[game] name and [game.<name>] in a file; game=, game.name=, game.<name>.<key>= and
+    game.<key>= (the chosen game's) on the command line; later sources win."""
+    p = write(tmp_path, '[game]\nname = "cournot"\n[game.cournot]\nh = 2.0\nnoise = 0.5\n')
+    cfg = load_config("paper", p, dict([parse_override("game.cournot.noise=0.25")]))
+    assert (cfg.param("h"), cfg.param("noise")) == (2.0, 0.25)
+    assert load_config(None, None, {"game.h": 3}).param("h") == 3.0
+    assert load_config(None, None, {"game.name": "cournot"}).game == "cournot"
+    assert load_config(None, None, dict([parse_override("game=cournot")])).game == "cournot"
+    with pytest.raises(ConfigError, match="game 'cournot' has no parameter 'hh'"):
+        load_config(None, None, {"game.cournot.hh": 1.0})
+    with pytest.raises(ConfigError, match=r"\[game.cournt\]: no game named 'cournt'"):
+        load_config(None, None, {"game.cournt.h": 1.0})
+    with pytest.raises(ConfigError, match="game keys are"):
+        load_config(None, None, {"game.a.b.c": 1.0})
 
 
 def test_wrong_type_in_file_refused(tmp_path):
@@ -155,7 +190,7 @@ def test_step_size_parameters_validated(key, value):
     ("eval_every", 0), ("eval_every", -10), ("weights_ahead", 1), ("lease_ms", 0),
     ("checkpoint_every", -1), ("seed", -1), ("round_deadline", 0.0), ("theta_max", 0.0),
     ("lambda_max", 0.0), ("lambda_max", -5.0), ("lambda_max", math.inf), ("edge_prob", 0.0),
-    ("edge_prob", 1.5), ("noise", -0.1), ("agents", 1001), ("faulty_agent", -2),
+    ("edge_prob", 1.5), ("agents", 1001), ("faulty_agent", -2),
     ("faulty_agent", 10),  # max_agents of 5 agents: ids 0..9
 ])
 def test_nonpositive_and_out_of_range_sizes_refused(key, value):
@@ -165,16 +200,16 @@ def test_nonpositive_and_out_of_range_sizes_refused(key, value):
 def test_other_validation():
     refused("eval_every", eval_every=15)  # not a multiple of log_every = 10
     refused("topology", topology="star")
-    refused("features", features="deep")
+    refused("features must be one of", **{"game.cournot.features": "deep"})
     refused("transport", transport="carrier-pigeon")
-    refused("game", game="bertrand")
+    refused("no game named 'bertrand'", game="bertrand")
     refused("lambda_init", lambda_init=31.0)  # above lambda_max = 30
     refused("lambda_init", lambda_init=-0.5)
-    refused("m must hold finite", m=[0.1, math.nan])
-    refused("b must be a finite number", b=math.inf)
-    refused("b must be a finite number of magnitude at most 1e100", b=1e101)
+    refused("m must hold finite", **{"game.cournot.m": [0.1, math.nan]})
+    refused("b must hold finite numbers", **{"game.b": math.inf})
+    refused("b must hold finite numbers of magnitude at most 1e100", **{"game.b": 1e101})
     refused("weights_ahead must be at most", weights_ahead=4097)
-    refused("feature_seed must lie in", feature_seed=2**64)
+    refused("feature_seed must be an integer in", **{"game.cournot.feature_seed": 2**64})
     for topo in ("erdos_renyi", "ring", "complete", "pairwise"):
         assert load_config("paper", None, {"topology": topo}).topology == topo
 
@@ -197,7 +232,7 @@ def test_a_config_text_reads_as_its_file_does(tmp_path):
     assert load_config(None, text=text) == load_config(None, write(tmp_path, text)) == cfg
     with pytest.raises(ConfigError, match="^the config is not valid TOML"):
         load_config(None, text="steps = = 3 [[\n")
-    with pytest.raises(ConfigError, match="^the config: tables"):
+    with pytest.raises(ConfigError, match=r"^the config: \[run\] is not a table"):
         load_config(None, text="[run]\nsteps = 3\n")
 
 
@@ -230,23 +265,24 @@ def reload(cfg: Config) -> Config:
 
 def test_as_toml_reloads_to_an_equal_config(tmp_path):
     for cfg in (Config(), load_config("tuned"),
-                load_config("paper", None, {"m": [0.25], "theta_max": 7.5, "seed": 2**40,
-                                            "alpha0": 1e-5, "b": 1e16, "topology": "ring",
-                                            "lambda_init": 1 / 3})):
+                load_config("paper", None, {"game.cournot.m": [0.25], "theta_max": 7.5,
+                                            "seed": 2**40, "alpha0": 1e-5, "game.b": 1e16,
+                                            "topology": "ring", "lambda_init": 1 / 3})):
         out = reload(cfg)
         assert out == cfg
-        assert tuple(out.m) == tuple(cfg.m)
+        assert out.param("m") == cfg.param("m")
         p = write(tmp_path, cfg.as_toml())
         assert load_config(None, p) == cfg
     text = Config().as_toml()
     assert "theta_max = inf" in text
     assert "m = [0.1, 0.3, 0.5, 0.1, 0.0]" in text
     assert 'transport = "zenoh"' in text
-    # one documented line per field
-    names = [f.name for f in dataclasses.fields(Config)]
+    # one documented line per field, then the game's table, a documented line per parameter
+    names = [f.name for f in dataclasses.fields(Config) if not f.name.startswith("game")]
+    names += ["[game]", "name", "[game.cournot]", *(k for k, _ in Config().game_params)]
     keys = [ln.split(" = ")[0] for ln in text.splitlines() if ln and not ln.startswith("#")]
     assert keys == names
-    assert text.count("\n# ") + 1 == len(names)
+    assert text.count("\n# ") + 1 == len(names) - 2
 
 
 def test_as_toml_round_trip_random_configs():
@@ -263,8 +299,9 @@ def test_as_toml_round_trip_random_configs():
             "alpha_exp": a, "beta_exp": b, "gamma_exp": g,
             "alpha0": float(rng.lognormal()), "beta_t0": float(rng.uniform(1, 1e4)),
             "theta_max": float(rng.choice([math.inf, rng.uniform(0.1, 100)])),
-            "lambda_max": float(rng.uniform(1, 1e3)), "m": list(rng.random(int(rng.integers(6)))),
-            "b": float(rng.normal()), "noise": float(rng.random() / 7),
+            "lambda_max": float(rng.uniform(1, 1e3)),
+            "game.cournot.m": list(rng.random(int(rng.integers(6)))),
+            "game.b": float(rng.normal()), "game.noise": float(rng.random() / 7),
             "topology": str(rng.choice(["erdos_renyi", "ring", "complete", "pairwise"])),
             "edge_prob": float(rng.uniform(1e-3, 1.0)),
         }
@@ -274,5 +311,7 @@ def test_as_toml_round_trip_random_configs():
 
 def test_to_dict():
     d = Config().to_dict()
-    assert d["m"] == [0.1, 0.3, 0.5, 0.1, 0.0] and d["agents"] == 5
-    assert set(d) == {f.name for f in dataclasses.fields(Config)}
+    assert d["game.cournot.m"] == [0.1, 0.3, 0.5, 0.1, 0.0] and d["agents"] == 5
+    assert set(d) == {f.name for f in dataclasses.fields(Config)} - {"game_params"} | {
+        f"game.cournot.{k}" for k, _ in Config().game_params}
+    assert load_config(None, None, d) == Config()

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 from scipy.stats import binom, chisquare
 
-from environment import ConstrainedMarkovGame, Cournot, make_game
+from environment import ConstrainedMarkovGame, make_game
+from environment.cournot import Cournot
+from environment.evaluation import EvaluationError, exact_joint, lp_joint, stationary
 
 
 def random_policy(rng, n, concentration=1.0):
@@ -350,20 +352,48 @@ def test_lp_bound_constraint_active_seed_game():
 
 
 @pytest.mark.parametrize("b", [0.75, 0.3, 0.25])
-def test_lp_bound_equals_joint_lp_n2(b):
+def test_lp_bound_equals_the_generic_lp_over_joint_actions_n2(b):
+    """Cournot's LP on its aggregate (s, Q) grid is the generic occupancy-measure LP of
+    environment/evaluation.py over (s, a_1, a_2)."""
     g = Cournot(n_agents=2, b=b)
     J1, l1 = g.lp_bound()
-    J2, l2 = g.lp_bound_joint()
-    assert abs(J1 - J2) < 1e-7
-    assert abs(l1[0] - l2[0]) < 1e-6
+    res = lp_joint(g.joint_model(), g.b)
+    assert abs(J1 - res.j_star) < 1e-7
+    assert abs(l1[0] - res.lambda_star[0]) < 1e-6
     assert l1[0] >= 0
+    assert res.G[0] <= b + 1e-9
+
+
+@pytest.mark.parametrize("n,features", [(1, "paper"), (2, "structured"), (3, "paper")])
+def test_exact_equals_the_generic_evaluator_to_1e9(n, features):
+    """The specialised evaluator (a convolution over Q) and the generic one (every joint
+    action, the dense transition tables) give the same J and G."""
+    g = Cournot(n_agents=n, features=features)
+    model = g.joint_model()
+    rng = np.random.default_rng(n)
+    for pt in (random_policy(rng, n), random_policy(rng, n, 0.2), np.full((n, 10, 10), 0.1)):
+        J1, G1 = g.exact(pt)
+        J2, G2 = exact_joint(model, pt)
+        assert abs(J1 - J2) < 1e-9 and np.max(np.abs(G1 - G2)) < 1e-9
+    assert model.transition.shape == (10, 10**n, 10)
 
 
 def test_lp_bound_infeasible_and_joint_limit():
     with pytest.raises(RuntimeError, match="infeasible"):
         Cournot(n_agents=5, b=0.0).lp_bound()
+    with pytest.raises(RuntimeError, match="infeasible"):
+        lp_joint(Cournot(n_agents=2).joint_model(), [0.0])
     with pytest.raises(ValueError):
-        Cournot(n_agents=4).lp_bound_joint()
+        Cournot(n_agents=4).joint_model()
+
+
+def test_a_reducible_chain_is_an_error_not_a_number():
+    """Two closed classes: no unique stationary distribution, so no long-run average."""
+    chain = np.array([[1.0, 0.0, 0.0], [0.0, 0.5, 0.5], [0.0, 0.5, 0.5]])
+    with pytest.raises(EvaluationError, match="reducible"):
+        stationary(chain)
+    d = stationary(np.array([[0.9, 0.1], [0.5, 0.5]]))
+    np.testing.assert_allclose(d, [5 / 6, 1 / 6], atol=1e-12)
 
 
 # --------------------------------------------------------------------------- bad inputs

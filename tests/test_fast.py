@@ -29,7 +29,7 @@ FEATURES = ("paper", "structured")
 
 
 def game_of(features: str, n: int = N):
-    return game_from_config(load_config("paper", None, {"features": features, "agents": n}))
+    return game_from_config(load_config("paper", None, {"game.features": features, "agents": n}))
 
 
 # -- the batched game -----------------------------------------------------------------------------
@@ -211,7 +211,7 @@ def assert_same_metrics(dir_a, dir_b, tol=1e-9):
 @pytest.mark.parametrize("preset,overrides", [
     ("paper", {}),  # random features
     ("tuned", {}),  # structured features, projections, offsets, the PID dual
-    ("tuned", {"topology": "pairwise", "lambda_init": 5.0, "noise": 0.1, "agents": 3,
+    ("tuned", {"topology": "pairwise", "lambda_init": 5.0, "game.noise": 0.1, "agents": 3,
                "pid_kd": 500.0, "pid_i_margin": 0.002}),
     ("oracle", {}),  # the paper's dual on structured features
 ])

@@ -36,8 +36,19 @@ def read(path, mode="rb"):
         return fh.read()
 
 
+# Keys the summary gained after the files were recorded: checked by value, then left out of the
+# comparison with the recording
+ADDED = {"game": "cournot", "evaluation": "exact"}
+
+
 def summary_of(path):
+    path = str(path)
     s = json.loads(read(os.path.join(path, "summary.json"), "r"))
+    for k, v in ADDED.items():
+        if path.startswith(GOLDEN):
+            assert k not in s
+        else:
+            assert s.pop(k) == v, k
     return {k: v for k, v in s.items() if k not in UNTIMED}
 
 

@@ -99,7 +99,7 @@ def test_other_seed_gives_other_metrics(seeded_runs):
 
 def test_tuned_preset_runs(tmp_path_factory):
     cfg, out, summary, rows = run(tmp_path_factory, "tuned", preset="tuned", steps=500)
-    assert cfg.features == "structured"
+    assert cfg.param("features") == "structured"
     assert len(rows) == 51 and int(rows[-1]["round"]) == 500
     assert math.isfinite(summary["J"]) and summary["J"] == float(rows[-1]["J"])
     assert summary["J"] >= summary["lp_bound"]["J_star"] - 1e-9
