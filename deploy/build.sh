@@ -23,6 +23,8 @@ wheelhouse() {
   mkdir -p "$wh/deps" "$wh/cmarl"
   rm -f "$wh"/cmarl/*
   python3 -m pip wheel --quiet --no-deps --wheel-dir "$wh/cmarl" .
+  # plug-in games (CMARL_PLUGINS: source folders or wheels, space-separated) beside cmarl's
+  for p in ${CMARL_PLUGINS:-}; do python3 -m pip wheel --quiet --no-deps --wheel-dir "$wh/cmarl" "$p"; done
   cp deploy/entrypoint.sh deploy/health.sh "$wh/cmarl/"
   # the dependencies by name, from pyproject.toml: the image's first layer, cached while they
   # hold

@@ -9,7 +9,7 @@ x-cmarl: &cmarl
   init: true
   environment:
     CMARL_RUN: ${CMARL_RUN:-compose}
-    CMARL_PRESET: ${CMARL_PRESET:-tuned}
+    CMARL_PRESET: ${CMARL_PRESET:-}
     CMARL_AGENTS: ${CMARL_AGENTS:-5}
     CMARL_STEPS: ${CMARL_STEPS:-}
     CMARL_SEED: ${CMARL_SEED:-0}

@@ -2,7 +2,7 @@
 # Entry point of the cmarl image: `ROLE [extra cmarl flags]`, configured by environment:
 #   CMARL_RUN      run id (key prefix cmarl/<run>/, and the folder /runs/<run>)   [compose]
 #   CMARL_CONNECT  the router's endpoint                                          [tcp/router:7447]
-#   CMARL_PRESET, CMARL_AGENTS, CMARL_STEPS, CMARL_SEED   the experiment  [tuned, 5, preset's, 0]
+#   CMARL_PRESET, CMARL_AGENTS, CMARL_STEPS, CMARL_SEED   the experiment  [the game's, 5, preset's, 0]
 #   CMARL_SET      extra "key=value key=value" config overrides
 #   /config/cmarl.toml   optional config file (mounted); /config/zenoh.json5 optional Zenoh config
 #   CMARL_SECURE=1 a secure run: credentials from `cmarl secure init` mounted at /secure
@@ -31,7 +31,9 @@ if [ -z "${CMARL_ZENOH_CONFIG:-}" ] && [ -f /config/zenoh.json5 ]; then
   export CMARL_ZENOH_CONFIG=/config/zenoh.json5
 fi
 config() {
-  set -- --preset "${CMARL_PRESET:-tuned}" --agents "${CMARL_AGENTS:-5}" --seed "${CMARL_SEED:-0}"
+  set -- --agents "${CMARL_AGENTS:-5}" --seed "${CMARL_SEED:-0}"
+  # no preset named: the game's own (tuned for cournot, wireless-tuned for wireless)
+  [ -n "${CMARL_PRESET:-}" ] && set -- "$@" --preset "$CMARL_PRESET"
   [ -n "${CMARL_STEPS:-}" ] && set -- "$@" --steps "$CMARL_STEPS"
   [ -f /config/cmarl.toml ] && set -- "$@" --config /config/cmarl.toml
   for kv in ${CMARL_SET:-}; do set -- "$@" --set "$kv"; done
