@@ -20,6 +20,7 @@ ENTRY_POINT_GROUP = "cmarl.games"
 BUILTIN = {
     "cournot": "environment.cournot:Cournot",
     "wireless": "environment.wireless:Wireless",
+    "pettingzoo": "environment.pettingzoo:PettingZooGame",  # a hosted ParallelEnv (an extra)
 }
 
 _loaded: dict[str, type] = {}
