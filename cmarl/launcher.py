@@ -256,6 +256,11 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         while not recorder.complete:
             transport.pump(POLL)
             recorder.poll(time.monotonic())
+            # one line a script or test can wait on (no sleeps); also for a run over before
+            # every token was seen: all were up
+            if not ready and (wanted <= seen_roles or recorder.complete):
+                ready = True
+                print(f"cmarl: ready endpoint={endpoint} run={run_id} dir={out_dir}", flush=True)
             if recorder.complete:
                 break  # the last row is in: whoever exits now has finished, not failed
             if recorder.last_row != last_row:
@@ -265,9 +270,6 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
                                    f"row waits for reports that did not come (was this process "
                                    f"paused or cut off for longer than the lease?) "
                                    f"(see {out_dir}/logs/)")
-            if not ready and wanted <= seen_roles:
-                ready = True  # one line a script or test can wait on (no sleeps)
-                print(f"cmarl: ready endpoint={endpoint} run={run_id} dir={out_dir}", flush=True)
             if started is None and recorder.last_row >= 0:
                 started = time.perf_counter()  # the clock starts with the first round
             if progress is not None:
