@@ -21,10 +21,9 @@ from runtime.config import Config, ConfigError, check_lambda_max
 from .game import JointModel, joint_actions
 
 __all__ = ["Bound", "EvaluationError", "exact_joint", "lp_joint", "stationary", "evaluator",
-           "lp_bound", "run_bound", "monte_carlo"]
+           "lp_bound", "bound_key", "run_bound", "monte_carlo"]
 
 STATIONARY_TOL = 1e-9  # max |d P - d| accepted of a stationary distribution
-CHAIN_CHUNK_BYTES = 64 << 20  # a factored chain is built this many bytes of states at a time
 
 
 class EvaluationError(ValueError):
@@ -55,12 +54,36 @@ class LPResult:
 def stationary(chain: np.ndarray) -> np.ndarray:
     """The stationary distribution d = d P of the row-stochastic ``chain``, checked: a chain
     with more than one closed class (reducible: no unique d) or a solution that does not solve
-    d = d P to STATIONARY_TOL is an EvaluationError, never a number."""
+    d = d P to STATIONARY_TOL is an EvaluationError, never a number.
+
+    One LU solve of d (P - I) = 0 with its last equation (implied by the others) replaced by
+    sum d = 1; where that system is singular or its answer fails the checks, a least-squares
+    solve with the rank says why."""
     k = chain.shape[0]
-    a = np.vstack([chain.T - np.eye(k), np.ones((1, k))])
+    rows = chain.sum(axis=1)
+    worst = int(np.argmax(np.abs(rows - 1.0)))
+    if not (np.all(np.isfinite(chain)) and np.all(chain >= -1e-12)
+            and abs(rows[worst] - 1.0) <= 1e-9):
+        raise EvaluationError(f"the transition tables are not distributions: row {worst} of "
+                              f"the chain sums to {rows[worst]!r} (or holds a negative or "
+                              "non-finite number)")
+    a = chain.T - np.eye(k)
+    a[-1, :] = 1.0
+    rhs = np.zeros(k)
+    rhs[-1] = 1.0
+    try:
+        d = np.linalg.solve(a, rhs)
+    except np.linalg.LinAlgError:
+        d = None
+    if d is not None and np.all(np.isfinite(d)) and d.min() >= -1e-9:
+        d = np.clip(d, 0.0, None)
+        d = d / d.sum()
+        if float(np.max(np.abs(d @ chain - d))) <= STATIONARY_TOL:
+            return d
+    full = np.vstack([chain.T - np.eye(k), np.ones((1, k))])
     rhs = np.zeros(k + 1)
     rhs[-1] = 1.0
-    d, _res, rank, _sv = np.linalg.lstsq(a, rhs, rcond=None)
+    d, _res, rank, _sv = np.linalg.lstsq(full, rhs, rcond=None)
     if rank < k:
         raise EvaluationError(
             f"the chain of this policy is reducible ({k - rank + 1} closed classes or more): "
@@ -101,22 +124,69 @@ def joint_policy(tables: np.ndarray, n_actions: int) -> np.ndarray:
     return out
 
 
+class CompiledChain:
+    """A model's transition, compiled once for many evaluations: the joint actions of a state
+    that move the state alike (the same factors, or the same dense row) share one group, and
+    each group's next-state distribution is kept as its nonzeros. P_pi is then one weighted
+    bincount over those nonzeros: for wireless at N = 5, 0.1 s instead of 6 s a policy."""
+
+    def __init__(self, model: JointModel):
+        S, nj = model.n_states, model.n_joint
+        self.S = S
+        group = np.empty(S * nj, dtype=np.int64)
+        targets, groups, values = [], [], []
+        offset = 0
+        for s in range(S):
+            if model.transition is not None:
+                keys = model.transition[s]
+            else:
+                keys = model.factors[s].reshape(nj, -1)
+            uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
+            group[s * nj:(s + 1) * nj] = offset + inverse.reshape(-1)
+            if model.transition is not None:
+                rows = uniq
+            else:
+                f = uniq.reshape(len(uniq), *model.factors.shape[2:])
+                rows = f[:, 0, :]
+                for i in range(1, f.shape[1]):
+                    rows = (rows[:, :, None] * f[:, i, None, :]).reshape(len(uniq), -1)
+            nz_g, nz_t = np.nonzero(rows)
+            groups.append(offset + nz_g)
+            targets.append(s * S + nz_t)
+            values.append(rows[nz_g, nz_t])
+            offset += len(uniq)
+        self.group, self.n_groups = group, offset
+        self.nz_group = np.concatenate(groups)
+        self.nz_target = np.concatenate(targets)
+        self.nz_value = np.concatenate(values)
+
+    def chain(self, pi: np.ndarray) -> np.ndarray:
+        """P_pi(s' | s) = sum_a pi(a | s) P(s' | s, a), shape (S, S), for pi (S, A^N)."""
+        weight = np.bincount(self.group, weights=pi.reshape(-1), minlength=self.n_groups)
+        flat = np.bincount(self.nz_target, weights=weight[self.nz_group] * self.nz_value,
+                           minlength=self.S * self.S)
+        return flat.reshape(self.S, self.S)
+
+
 def chain_of(model: JointModel, pi: np.ndarray) -> np.ndarray:
-    """P_pi(s' | s) = sum_a pi(a | s) P(s' | s, a), shape (S, S)."""
-    if model.transition is not None:
-        return np.einsum("sa,sat->st", pi, model.transition)
-    f = model.factors  # (S, A^N, N, L)
-    S, nj, n, _ = f.shape
-    chain = np.empty((S, S))
-    per_state = nj * S * 8
-    chunk = max(1, CHAIN_CHUNK_BYTES // per_state)
-    for lo in range(0, S, chunk):
-        hi = min(S, lo + chunk)
-        m = pi[lo:hi, :, None] * f[lo:hi, :, 0, :]
-        for i in range(1, n):
-            m = (m[:, :, :, None] * f[lo:hi, :, i, None, :]).reshape(hi - lo, nj, -1)
-        chain[lo:hi] = m.sum(axis=1)
-    return chain
+    """P_pi(s' | s) = sum_a pi(a | s) P(s' | s, a), shape (S, S); for one policy (many:
+    ``CompiledChain``)."""
+    return compiled(model).chain(pi)
+
+
+_compiled: dict = {}
+
+
+def compiled(model: JointModel) -> CompiledChain:
+    """The model's CompiledChain, built on first use and kept while the model is (the last
+    few models only)."""
+    key = id(model)
+    hit = _compiled.get(key)
+    if hit is None or hit[0] is not model:
+        if len(_compiled) >= 4:
+            _compiled.pop(next(iter(_compiled)))
+        hit = _compiled[key] = (model, CompiledChain(model))
+    return hit[1]
 
 
 def exact_joint(model: JointModel, tables) -> tuple[float, np.ndarray]:
@@ -139,17 +209,21 @@ def exact_joint(model: JointModel, tables) -> tuple[float, np.ndarray]:
 def _columns(model: JointModel):
     """The LP's columns, state by state: (state, P(. | s, a) rows, cost, constraint) with
     the joint actions of a state that are the same column merged (actions that change
-    nothing, sends toward a missing access point): the optimum is unchanged."""
-    f, S = model.factors, model.n_states
+    nothing, such as a send from an empty buffer): the optimum is unchanged. A factored model
+    is compared on its factors, and only the distinct columns are expanded."""
+    f, S, nj = model.factors, model.n_states, model.n_joint
     for s in range(S):
-        if model.transition is not None:
-            p = model.transition[s]
+        moves = model.transition[s] if f is None else f[s].reshape(nj, -1)
+        block = np.unique(np.concatenate([moves, model.cost[s][:, None], model.constraint[s]],
+                                         axis=1), axis=0)
+        if f is None:
+            p = block[:, :S]
         else:
-            p = f[s, :, 0, :]
-            for i in range(1, f.shape[2]):
-                p = (p[:, :, None] * f[s, :, i, None, :]).reshape(p.shape[0], -1)
-        block = np.concatenate([p, model.cost[s][:, None], model.constraint[s]], axis=1)
-        yield s, np.unique(block, axis=0), S
+            u = block[:, :moves.shape[1]].reshape(len(block), *f.shape[2:])
+            p = u[:, 0, :]
+            for i in range(1, u.shape[1]):
+                p = (p[:, :, None] * u[:, i, None, :]).reshape(len(block), -1)
+        yield s, p, block[:, moves.shape[1]], block[:, moves.shape[1] + 1:]
 
 
 def lp_joint(model: JointModel, b) -> LPResult:
@@ -164,8 +238,11 @@ def lp_joint(model: JointModel, b) -> LPResult:
     rows, cols, vals, costs, gs = [], [], [], [], []
     j = 0
     S = model.n_states
-    for s, block, _ in _columns(model):
-        p, c, g = block[:, :S], block[:, S], block[:, S + 1:]
+    for s, p, c, g in _columns(model):
+        sums = p.sum(axis=1)
+        if not (np.all(p >= -1e-12) and np.all(np.abs(sums - 1.0) <= 1e-9)):
+            raise RuntimeError(f"the transition tables are not distributions: a row of state "
+                               f"{s} sums to {sums[np.argmax(np.abs(sums - 1.0))]!r}")
         nz_r, nz_c = np.nonzero(p.T)  # (next state, column within block)
         rows.append(nz_r)
         cols.append(nz_c + j)
@@ -184,8 +261,13 @@ def lp_joint(model: JointModel, b) -> LPResult:
                       shape=(S, j))
     a_eq = vstack([csc_matrix(flow), csc_matrix(np.ones((1, j)))], format="csc")
     b_eq = np.concatenate([np.zeros(S), [1.0]])
-    res = linprog(cost, A_ub=csc_matrix(g.T), b_ub=b, A_eq=a_eq, b_eq=b_eq, bounds=(0, None),
-                  method="highs")
+    try:
+        # interior point: 1.2-2.7 times faster than HiGHS's default on wireless (52,055
+        # columns at N = 5: 67-185 s against 179-258 s, docs/wireless.md), the same optimum
+        res = linprog(cost, A_ub=csc_matrix(g.T), b_ub=b, A_eq=a_eq, b_eq=b_eq,
+                      bounds=(0, None), method="highs-ipm")
+    except ValueError as exc:  # scipy's own check of the LP's data
+        raise RuntimeError(f"the LP of this game cannot be set up: {exc}") from None
     if res.status == 2:
         raise RuntimeError(f"the LP is infeasible: no policy meets G <= b = {b.tolist()}")
     if res.status != 0:
@@ -211,9 +293,13 @@ def monte_carlo(game, tables, members=None, rollouts: int = 16, rounds: int = 20
                 burn_in: int = 200, seed: int = 0) -> MonteCarlo:
     """(J, G) of the frozen product policy ``tables`` (N, S, A) estimated from ``rollouts``
     independent seeded rollouts of ``game.step``, each ``burn_in`` + ``rounds`` steps long, with
-    95 % confidence half-widths from the spread of the rollouts' averages (Student t)."""
-    members = tuple(range(tables.shape[0])) if members is None else tuple(members)
+    95 % confidence half-widths from the spread of the rollouts' averages (Student t). Actions
+    are drawn as agents draw them (one uniform each, learner.sample_action's rule)."""
     pt = check_tables(tables, game.n_states, game.n_actions)
+    members = tuple(range(pt.shape[0])) if members is None else tuple(members)
+    # a game that keeps a simulator inside (a hosted PettingZoo env) hands out an independent
+    # copy, so that judging a run never moves the run's own game
+    game = game.fork() if callable(getattr(game, "fork", None)) else game
     cum = np.cumsum(pt, axis=2)
     root = np.random.SeedSequence([int(seed), 0x4D43])
     js, gs = [], []
@@ -239,14 +325,16 @@ def monte_carlo(game, tables, members=None, rollouts: int = 16, rounds: int = 20
 
 
 def _t95(dof: int) -> float:
-    """The 97.5 % quantile of Student's t with ``dof`` degrees of freedom (table; 1.96 beyond)."""
+    """The 97.5 % quantile of Student's t with ``dof`` degrees of freedom, from a table: between
+    its entries the one of fewer degrees (a wider interval, never a narrower one)."""
     table = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,
              9: 2.262, 10: 2.228, 11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145, 15: 2.131,
              19: 2.093, 24: 2.064, 29: 2.045, 39: 2.023, 59: 2.001, 119: 1.980}
     if dof < 1:
         return float("inf")
-    best = min((k for k in table if k >= dof), default=None)
-    return table[best] if best is not None else 1.96
+    if dof > 119:
+        return 1.96
+    return table[max(k for k in table if k <= dof)]
 
 
 # -- what a run uses ------------------------------------------------------------------------------
@@ -279,19 +367,31 @@ def evaluator(game):
         members = tuple(members)
         if members not in models:
             models.clear()  # one market at a time: a model can be large
-            models[members] = game.joint_model(members)
+            try:
+                models[members] = game.joint_model(members)
+            except ValueError:  # a market too large for its tables: judged by simulation
+                models[members] = None
+        if models[members] is None:
+            mc = monte_carlo(game, np.asarray(tables), members)
+            return mc.J, mc.G
         return exact_joint(models[members], tables)
 
     return evaluate
 
 
-def lp_bound(game, members=None) -> Bound | None:
+def lp_bound(game, members=None, key=None) -> Bound | None:
     """The LP bound of ``game``'s market (default its full market), or None for a game
     without tables; a ConfigError that says what to change when the game has none (infeasible,
-    or data that overflow)."""
+    or data that overflow). ``key``, what names the game whole (its name and every parameter),
+    keeps a generic LP's solution in the bound cache (``bound_cache_path``)."""
     members = tuple(range(game.n_agents)) if members is None else tuple(members)
+    own = getattr(game, "lp_bound", None)
+    cache = None if own is not None or key is None else bound_cache_path(game, members, key)
+    if cache is not None:
+        cached = _read_bound(cache)
+        if cached is not None:
+            return cached
     try:
-        own = getattr(game, "lp_bound", None)
         if own is not None:
             j_star, lam_star = own(members)
         elif getattr(game, "joint_model", None) is not None:
@@ -299,14 +399,62 @@ def lp_bound(game, members=None) -> Bound | None:
             j_star, lam_star = res.j_star, res.lambda_star
         else:
             return None
-    except RuntimeError as exc:
+    except (RuntimeError, ValueError) as exc:  # infeasible, or a market with no tables
         raise ConfigError(f"this game has no LP bound: {exc}") from None
-    return Bound(float(j_star), np.atleast_1d(np.asarray(lam_star, dtype=float)))
+    bound = Bound(float(j_star), np.atleast_1d(np.asarray(lam_star, dtype=float)))
+    if cache is not None:
+        from runtime.files import write_json
+
+        try:
+            write_json(cache, {"key": repr(key), "members": list(members),
+                               "J_star": bound.j_star, "lambda_star": bound.lambda_star})
+        except OSError:  # a cache that cannot be written costs the next run the solve, no more
+            pass
+    return bound
+
+
+def bound_cache_path(game, members, key) -> str | None:
+    """Where the LP bound of this game's market is kept: ``$CMARL_CACHE_DIR`` (default
+    ~/.cache/cmarl; "off": nowhere)/bounds/<digest>.json, the digest over ``key``, the market,
+    and the source of the game's module and of this one, so that a change of rules or of the
+    LP is never served an old answer. A generic LP can take minutes (wireless: 1-4)."""
+    import hashlib
+    import inspect
+    import os
+
+    root = os.environ.get("CMARL_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache",
+                                                             "cmarl")
+    if root == "off":
+        return None
+    h = hashlib.sha256(repr((key, tuple(members))).encode())
+    try:
+        for source in (inspect.getsourcefile(type(game)), __file__):
+            with open(source, "rb") as fh:
+                h.update(fh.read())
+    except (OSError, TypeError):  # no source to vouch for the rules: no cache
+        return None
+    return os.path.join(root, "bounds", h.hexdigest()[:32] + ".json")
+
+
+def _read_bound(path: str) -> Bound | None:
+    import json
+
+    try:
+        with open(path) as fh:
+            d = json.load(fh)
+        return Bound(float(d["J_star"]), np.asarray(d["lambda_star"], dtype=float).reshape(-1))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def bound_key(cfg: Config) -> tuple:
+    """What a run's LP bound depends on: the game, every one of its parameters, the market."""
+    return cfg.game, cfg.game_params, cfg.agents
 
 
 def run_bound(cfg: Config, game) -> Bound | None:
     """The bound of a run about to start, refusing a lambda_max below what the game needs."""
-    bound = lp_bound(game)
+    bound = lp_bound(game, key=bound_key(cfg))
     if bound is not None:
         check_lambda_max(cfg, bound.lambda_star)
     return bound

@@ -501,3 +501,40 @@ def test_a_step_held_for_the_recorder_survives_a_change_of_market():
     assert env.k == 1 and not env.held
     act(1)
     assert env.k == 2
+
+
+def test_a_generic_lp_bound_is_kept_in_the_cache_by_game_and_parameters(tmp_path, monkeypatch):
+    """The second run of the same game and parameters reads its bound; another parameter, or
+    no key, solves again; "off" keeps nothing."""
+    import environment.evaluation as ev
+    from environment.features import OneHotFeatures
+    from environment.game import JointModel
+
+    class Two(OneHotFeatures):  # one agent, two states: stay or move; cost 1 in state 1
+        name, n_agents, n_states, n_actions, n_constraints = "two", 1, 2, 2, 1
+
+        def __init__(self, b):
+            self.b = np.array([b])
+            self.init_features()
+
+        def joint_model(self, members):
+            p = np.array([[[0.9, 0.1], [0.1, 0.9]], [[0.1, 0.9], [0.9, 0.1]]])  # (s, a, s')
+            cost = np.array([[0.0, 0.0], [1.0, 1.0]])
+            g = np.array([[[0.0], [1.0]], [[0.0], [1.0]]])  # moving costs 1
+            return JointModel(tuple(members), 2, cost, g, transition=p)
+
+    monkeypatch.setenv("CMARL_CACHE_DIR", str(tmp_path))
+    solved = []
+    real = ev.lp_joint
+    monkeypatch.setattr(ev, "lp_joint", lambda *a: solved.append(1) or real(*a))
+    first = ev.lp_bound(Two(0.05), key=("two", (("b", (0.05,)),), 1))
+    again = ev.lp_bound(Two(0.05), key=("two", (("b", (0.05,)),), 1))
+    assert len(solved) == 1 and again.j_star == first.j_star
+    np.testing.assert_array_equal(again.lambda_star, first.lambda_star)
+    assert first.lambda_star[0] > 0  # the budget binds
+    ev.lp_bound(Two(0.06), key=("two", (("b", (0.06,)),), 1))
+    ev.lp_bound(Two(0.05))
+    assert len(solved) == 3 and len(list((tmp_path / "bounds").iterdir())) == 2
+    monkeypatch.setenv("CMARL_CACHE_DIR", "off")
+    ev.lp_bound(Two(0.05), key=("two", (("b", (0.05,)),), 1))
+    assert len(solved) == 4
