@@ -10,7 +10,8 @@ import argparse
 import os
 import sys
 
-from runtime.config import ConfigError, align_log_every, load_config, parse_override
+from runtime.config import (ConfigError, align_log_every, default_preset, load_config,
+                            parse_override)
 from runtime.files import StateFileError
 from runtime.transport import TransportError
 
@@ -55,10 +56,11 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _config_args(p: argparse.ArgumentParser, run: bool = True) -> None:
-    p.add_argument("--preset", default="tuned",
-                   help="tuned (the default: the method with a PID dual), paper (the seed's "
-                        "settings exactly) or oracle (told the LP multiplier; a reference)")
-    p.add_argument("--config", metavar="FILE", help="TOML file of config keys (flat)")
+    p.add_argument("--preset", default=None,
+                   help="tuned (the default for cournot: the method with a PID dual), paper "
+                        "(the seed's settings exactly), oracle (told the LP multiplier; a "
+                        "reference), wireless-tuned (the default for wireless), wireless-paper")
+    p.add_argument("--config", metavar="FILE", help="TOML file of config keys")
     p.add_argument("--agents", type=int, metavar="N", help="number of agents")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config key (repeatable)")
@@ -75,7 +77,11 @@ def _load(args):
         value = getattr(args, name, None)
         if value is not None:
             overrides[name] = value
-    return load_config(args.preset, args.config, align_log_every(args.preset, overrides))
+    preset = args.preset
+    if preset is None:  # the chosen game's own default preset
+        game = load_config("tuned", args.config, dict(overrides)).game
+        preset = default_preset(game)
+    return load_config(preset, args.config, align_log_every(preset, overrides))
 
 
 def build_parser(lab: bool = True) -> argparse.ArgumentParser:
@@ -114,6 +120,17 @@ def build_parser(lab: bool = True) -> argparse.ArgumentParser:
 
     p = sub.add_parser("bound", help="print the LP bound J* and the optimal multiplier")
     _config_args(p, run=False)
+
+    p = sub.add_parser("check-game", help="check that a game meets cmarl's game interface "
+                                          "(shapes, determinism, tables, ergodicity, the "
+                                          "exact evaluator against simulation, the LP)")
+    p.add_argument("name", metavar="NAME", help="the game's name (built in or a plug-in's)")
+    p.add_argument("--agents", type=_number_in(1, 1000, int), metavar="N",
+                   help="market size to check (default: the game's config default)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a parameter of the game (game.<key>=V) or any config key")
+    p.add_argument("--seed", type=_number_in(0, 2**32 - 1, int), default=0, metavar="S")
+    p.add_argument("--quick", action="store_true", help="fewer rollouts and steps")
 
     p = sub.add_parser("plot", help="redraw the figures of a run directory from metrics.csv")
     p.add_argument("dir", metavar="DIR")
@@ -222,10 +239,10 @@ def cmd_config(args) -> int:
 
 def cmd_bound(args) -> int:
     from environment import game_from_config
-    from environment.evaluation import lp_bound
+    from environment.evaluation import bound_key, lp_bound
 
     cfg = _load(args)
-    bound = lp_bound(game_from_config(cfg))
+    bound = lp_bound(game_from_config(cfg), key=bound_key(cfg))
     if bound is None:
         print(f"cmarl bound: game {cfg.game!r} has no tables to solve the LP on; its runs are "
               "judged by Monte Carlo evaluation, with no bound", file=sys.stderr)
@@ -236,6 +253,17 @@ def cmd_bound(args) -> int:
     print(f"J* (LP bound)     {j_star:.10g}")
     print("lambda* (dual)    " + ", ".join(f"{x:.10g}" for x in lam))
     return 0
+
+
+def cmd_check_game(args) -> int:
+    from environment.check import main as check_main
+
+    argv = [args.name, "--seed", str(args.seed)]
+    if args.agents is not None:
+        argv += ["--agents", str(args.agents)]
+    for kv in args.set:
+        argv += ["--set", kv]
+    return check_main(argv + (["--quick"] if args.quick else []))
 
 
 def cmd_plot(args) -> int:
@@ -365,6 +393,7 @@ def _role(name):
 
 
 COMMANDS = {"run": cmd_run, "bound": cmd_bound, "plot": cmd_plot, "config": cmd_config,
+            "check-game": cmd_check_game,
             "secure": cmd_secure,
             **{n: _role(n) for n in ROLES}}
 

@@ -13,8 +13,9 @@ def add_commands(sub) -> dict:
     code}. The commands' modules are imported when one runs, not here."""
     p = sub.add_parser("sweep", help="seeds x grid of config keys in parallel workers, "
                                      "with an aggregate over seeds")
-    p.add_argument("--preset", default="tuned", help="tuned, paper or oracle")
-    p.add_argument("--config", metavar="FILE", help="TOML file of config keys (flat)")
+    p.add_argument("--preset", default=None,
+                   help="a preset of cmarl run (default: the game's tuned one)")
+    p.add_argument("--config", metavar="FILE", help="TOML file of config keys")
     p.add_argument("--agents", type=int, metavar="N")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key in every run (repeatable)")

@@ -17,10 +17,10 @@ import numpy as np
 
 from cmarl.progress import Progress
 from environment import game_from_config
-from environment.evaluation import lp_bound
+from environment.evaluation import bound_key, lp_bound
 from lab.targets import LEVELS, TOL, times_to_target
-from runtime.config import (ConfigError, align_log_every, check_lambda_max, load_config,
-                            parse_override)
+from runtime.config import (ConfigError, align_log_every, check_lambda_max, default_preset,
+                            load_config, parse_override)
 
 ENGINES = ("fast", "loopback")
 
@@ -120,11 +120,10 @@ def plan_sweep(preset, config_path, overrides: dict, seeds, steps, grid, modes, 
                 if steps is not None:
                     values["steps"] = steps
                 cfg = load_config(preset, config_path, values)
-                # the LP depends on the game and every one of its parameters
-                game_key = (cfg.agents, cfg.game, cfg.game_params)
+                game_key = bound_key(cfg)  # the game, every one of its parameters, N
                 if game_key not in lp_cache:
                     try:
-                        lp_cache[game_key] = lp_bound(game_from_config(cfg))
+                        lp_cache[game_key] = lp_bound(game_from_config(cfg), key=game_key)
                     except ConfigError as exc:
                         raise ConfigError(f"{point_name(point)}: {exc}") from None
                 if lp_cache[game_key] is not None:
@@ -267,14 +266,16 @@ def write_aggregate(runs: list[dict], out: str) -> dict:
         finals = {"J": [], "J_over_J_star": [], "G_minus_b": [], "lambda_spread": [],
                   "lambda_mean": [], "steps_per_s": []}
         per_run_curves = []
+        each = []  # G_k - b_k of every run, every constraint
         for r in rs:
             with open(os.path.join(r["dir"], "summary.json")) as fh:
                 s = json.load(fh)
             finals["J"].append(s["J"])
             finals["J_over_J_star"].append(s["J_over_J_star"])
-            finals["G_minus_b"].append(max(s["G_minus_b"]))
+            finals["G_minus_b"].append(max(s["G_minus_b"]))  # the worst constraint's
             finals["lambda_spread"].append(s["lambda_spread"])
             finals["lambda_mean"].append(s["lambda_mean"][0])
+            each.append(s["G_minus_b"])
             finals["steps_per_s"].append(s["steps_per_s"])
             cols = read_metrics(os.path.join(r["dir"], "metrics.csv"))
             ev = ~np.isnan(cols["J"])
@@ -290,6 +291,9 @@ def write_aggregate(runs: list[dict], out: str) -> dict:
             lo, med, hi = _quartiles(vals)
             row[f"{key}_median"], row[f"{key}_q25"], row[f"{key}_q75"] = med, lo, hi
         row["G_minus_b_max"] = float(np.max(finals["G_minus_b"]))
+        if len(each[0]) > 1:  # several constraints: each one's median too
+            for k, med in enumerate(np.median(np.array(each), axis=0)):
+                row[f"G{k + 1}_minus_b{k + 1}_median"] = float(med)
         targets = [times_to_target(r["dir"]) for r in rs]
         for level in LEVELS:  # time to target: a run that never gets there counts as inf
             reached = [t[level]["reached"] for t in targets]
@@ -338,17 +342,24 @@ def aggregate_markdown(table) -> str:
         got = r.get(f"to_{level}_runs", 0)
         return f"{med:,.0f} ({got}/{r['seeds']})" if math.isfinite(med) else f"- ({got}/{r['seeds']})"
 
+    several = [k for k in (table[0] if table else {}) if k.startswith("G") and
+               k.endswith("_median") and k[1].isdigit()]
+    if several:  # one column more: the median of every constraint's G_k - b_k
+        head = head.replace(" | G-b max |", " | G-b max | G_k-b_k medians |", 1).replace(
+            "|---|---|---|---|---|---|---|", "|---|---|---|---|---|---|---|---|", 1)
     lines = []
     for r in table:
+        extra = (" | " + ", ".join(f"{r[k]:+.4f}" for k in several)) if several else ""
         lines.append(
             f"| {r['point']} | {r['seeds']} | {r['steps']} | {r['J_median']:.4f} "
             f"[{r['J_q25']:.4f}, {r['J_q75']:.4f}] | {r['J_over_J_star_median']:.4f} | "
             f"{r['G_minus_b_median']:+.4f} [{r['G_minus_b_q25']:+.4f}, {r['G_minus_b_q75']:+.4f}]"
-            f" | {r['G_minus_b_max']:+.4f} | {r['lambda_spread_median']:.2e} | "
+            f" | {r['G_minus_b_max']:+.4f}{extra} | {r['lambda_spread_median']:.2e} | "
             f"{r['steps_per_s_median']:,.0f} | {to(r, 0.95)} | {to(r, 0.98)} |")
     j_star = table[0]["J_star"] if table else math.nan
     return (f"LP bound J* = {j_star:.6g}; final values of each run, median and interquartile "
-            f"range over seeds; rounds to J/J* >= 0.95 (0.98) with |G - b| <= {TOL} at an "
+            f"range over seeds (G - b: the worst constraint's); rounds to J within 5 % (2 %) "
+            f"of J* (lab/targets.py) with every |G_k - b_k| <= {TOL} at an "
             f"evaluation: median over seeds, a run that never got there counting as never "
             f"(in brackets: how many got there).\n\n" + head + "\n".join(lines) + "\n")
 
@@ -403,6 +414,8 @@ def cmd_sweep(args) -> int:
         value = getattr(args, name)
         if value is not None:
             overrides[name] = value
+    if args.preset is None:  # the chosen game's own default preset, as `cmarl run` takes
+        args.preset = default_preset(load_config("tuned", args.config, dict(overrides)).game)
     align_log_every(args.preset, overrides)
     seeds = parse_seeds(args.seeds)
     grid = parse_grid(args.grid)

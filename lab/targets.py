@@ -1,5 +1,7 @@
 """Time to target: the rounds (and, at the run's own rate, the wall time) a run needs to reach
-J/J* >= level with |G - b| <= tol at an exact evaluation, and the round from which it holds
+J within (1 - level) |J*| of the LP bound (J - J* <= (1 - level) |J*|: J/J* >= level where
+J* < 0, as in Cournot; J <= (2 - level) J* where J* > 0, a cost such as wireless's) with
+|G_k - b_k| <= tol for every constraint k at an evaluation, and the round from which it holds
 there to the end of the run. Read from a run directory's metrics.csv and summary.json, so it
 judges any engine's run; `cmarl sweep` reports it per grid point.
 
@@ -31,11 +33,12 @@ def times_to_target(run_dir: str, levels=LEVELS, tol: float = TOL) -> dict:
     b = np.asarray(s["b"], dtype=float)
     g_cols = [c for c in cols if c == "G" or c.startswith("G_")]
     gb = np.max(np.abs(np.stack([cols[c][ev] - b[k] for k, c in enumerate(g_cols)])), axis=0)
-    ratio = cols["J"][ev] / s["lp_bound"]["J_star"]
+    j_star = s["lp_bound"]["J_star"]
+    gap = cols["J"][ev] - j_star
     rounds = cols["round"][ev].astype(int)
     out = {}
     for level in levels:
-        ok = (ratio >= level) & (gb <= tol)
+        ok = (gap <= (1 - level) * abs(j_star)) & (gb <= tol)
         reached = int(rounds[np.argmax(ok)]) if ok.any() else None
         held = None
         if ok.size and ok[-1]:

@@ -39,24 +39,27 @@ def draw_figures(run_dir: str) -> list[str]:
     t = cols["round"]
     written = []
 
-    fig, (ax, axs) = plt.subplots(2, 1, figsize=(7, 6), sharex=True,
-                                  gridspec_kw={"height_ratios": [3, 2]})
     lam_cols = [c for c in cols if c.startswith("lambda_") and c[7:].replace("_", "").isdigit()]
-    for c in lam_cols:
-        if np.all(np.isnan(cols[c])):
-            continue
-        ax.plot(t, cols[c], lw=1.0, label=f"agent {c[7:]}")
+    # lambda_<n> with one constraint, lambda_<n>_<k> with several: a panel per constraint
+    K = max([int(c.split("_")[2]) + 1 for c in lam_cols if c.count("_") == 2], default=1)
     lam_star = (lp or {}).get("lambda_star")
-    if lam_star is not None:
-        lo, hi = ax.get_ylim()
-        if lo <= lam_star[0] <= hi + 0.25 * (hi - lo):
-            ax.axhline(lam_star[0], color="k", ls="--", lw=0.8, label=r"LP $\lambda^*$")
-        else:  # far off the curves: say it rather than squash them
-            ax.set_title(rf"(LP multiplier $\lambda^*$ = {lam_star[0]:.4g}, off this scale)",
-                         fontsize=9)
-    ax.set_ylabel(r"local multiplier $\lambda_n^t$")
-    ax.legend(fontsize=8, ncol=3)
-    ax.grid(alpha=0.3)
+    fig, axes = plt.subplots(K + 1, 1, figsize=(7, 3 + 3 * K), sharex=True,
+                             gridspec_kw={"height_ratios": [3] * K + [2]})
+    for k, ax in enumerate(axes[:K]):
+        for c in lam_cols:
+            parts = c.split("_")
+            if (K > 1 and (len(parts) != 3 or int(parts[2]) != k)) or np.all(np.isnan(cols[c])):
+                continue
+            ax.plot(t, cols[c], lw=1.0, label=f"agent {parts[1]}")
+        if lam_star is not None:
+            # the LP multiplier on the scale, whether or not the curves come near it
+            ax.axhline(lam_star[k], color="k", ls="--", lw=0.8,
+                       label=rf"LP $\lambda^*$ = {lam_star[k]:.4g}")
+        ax.set_ylabel(r"local multiplier $\lambda_n^t$" + (f" (constraint {k + 1})" if K > 1
+                                                          else ""))
+        ax.legend(fontsize=8, ncol=3)
+        ax.grid(alpha=0.3)
+    axs = axes[-1]
     spread = cols["lambda_spread"]
     axs.semilogy(t, np.where(spread > 0, spread, np.nan), lw=1.0, color="C3")
     axs.set_ylabel(r"spread $\max_n \lambda_n - \min_n \lambda_n$")
@@ -73,23 +76,25 @@ def draw_figures(run_dir: str) -> list[str]:
     written.append(path)
     plt.close(fig)
 
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    g_cols = [c for c in cols if c == "G" or c.startswith("G_")]
+    fig, axes = plt.subplots(1 + len(g_cols), 1, figsize=(7, 3 + 3 * len(g_cols)), sharex=True)
+    ax1 = axes[0]
     ev = ~np.isnan(cols["J"])
-    ax1.plot(t[ev], cols["J"][ev], marker=".", lw=1.2, label="exact J of the joint policy")
+    ax1.plot(t[ev], cols["J"][ev], marker=".", lw=1.2, label="J of the joint policy")
     if lp and lp.get("J_star") is not None:
         ax1.axhline(lp["J_star"], color="k", ls="--", lw=0.8, label="LP bound J*")
     ax1.set_ylabel("global objective cost J")
     ax1.legend(fontsize=8)
     ax1.grid(alpha=0.3)
-    g_cols = [c for c in cols if c == "G" or c.startswith("G_")]
-    for k, c in enumerate(g_cols):
+    for k, (c, ax2) in enumerate(zip(g_cols, axes[1:])):
         bk = b[k] if isinstance(b, list) else (b if b is not None else 0.0)
-        ax2.plot(t[ev], cols[c][ev] - bk, marker=".", lw=1.2, label=f"G{'' if len(g_cols) == 1 else k} - b")
-    ax2.axhline(0.0, color="k", ls="--", lw=0.8)
-    ax2.set_xlabel("round t")
-    ax2.set_ylabel("constraint violation G - b")
-    ax2.legend(fontsize=8)
-    ax2.grid(alpha=0.3)
+        name = "G - b" if len(g_cols) == 1 else f"G{k + 1} - b{k + 1}"
+        ax2.plot(t[ev], cols[c][ev] - bk, marker=".", lw=1.2, color=f"C{k + 1}", label=name)
+        ax2.axhline(0.0, color="k", ls="--", lw=0.8)
+        ax2.set_ylabel(f"constraint violation {name}")
+        ax2.legend(fontsize=8)
+        ax2.grid(alpha=0.3)
+    axes[-1].set_xlabel("round t")
     fig.suptitle("Global objective and constraint during training")
     fig.tight_layout()
     path = os.path.join(run_dir, "objective.png")

@@ -48,8 +48,8 @@ class Config:
     log_every: int = _f(10, "rounds between metric rows (lambda of every agent, spreads)")
     eval_every: int = _f(500, "rounds between exact evaluations of the joint policy (J, G)")
     # -- the game: its name here, its own parameters in the table [game.<name>] (runtime/games.py)
-    game: str = _f("cournot", "the constrained Markov game: cournot, wireless, or a plug-in's "
-                   "name (table [game], key name)")
+    game: str = _f("cournot", "the constrained Markov game: cournot, wireless, pettingzoo (a "
+                   "hosted ParallelEnv) or a plug-in's name (table [game], key name)")
     game_params: tuple = _f((), "the game's parameters, (key, value) pairs in its Params' "
                             "order (table [game.<name>])")
     # -- step sizes: alpha_t = alpha0 (t + alpha_t0)^-alpha_exp, and so on (SPEC 2)
@@ -180,7 +180,33 @@ PRESETS: dict[str, dict] = {
     # A reference that is told the answer: the paper's dual started at lambda_init = 13.4, just
     # above the LP multiplier lambda* = 12.33. Kept to compare against; no learner knows it.
     "oracle": {**_STRUCTURED, "lambda_init": 13.4},
+    # The wireless game (K = 2) with the seed's step sizes and the paper's dual.
+    "wireless-paper": {"game": "wireless"},
+    # What `cmarl run --set game=wireless` does: step sizes chosen for that game, from
+    # lambda = 0, nothing taken from the LP (docs/results.md).
+    "wireless-tuned": {
+        "game": "wireless",
+        "steps": 100000,
+        "alpha0": 1.0,
+        "alpha_exp": 0.55,
+        "alpha_t0": 100.0,
+        "beta0": 4.0,
+        "beta_exp": 0.65,
+        "beta_t0": 1000.0,
+        "gamma0": 1.0,
+        "gamma_exp": 0.75,
+        "gamma_t0": 1000.0,
+        "theta_max": 5.0,
+        "lambda_max": 10.0,
+    },
 }
+_GAME_PRESETS = {"cournot": "tuned", "wireless": "wireless-tuned"}
+
+
+def default_preset(game: str) -> str | None:
+    """The preset `cmarl run` takes for ``game`` when none is named: the game's tuned one; a
+    plug-in's game runs on the defaults (the paper's step sizes)."""
+    return _GAME_PRESETS.get(game)
 
 _FIELDS = {f.name: f for f in fields(Config)}
 

@@ -7,6 +7,7 @@ import re
 from dataclasses import fields
 
 from runtime.config import Config, _toml_value
+from runtime.games import BUILTIN, game_class
 
 README = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "README.md")
 
@@ -29,5 +30,16 @@ def test_config_reference_lists_every_key_with_its_default():
     text = _text()
     default = Config()
     for f in fields(Config):
+        if f.name == "game_params":  # the games' tables, below
+            continue
         row = f"| `{f.name}` | `{_toml_value(getattr(default, f.name))}` | {f.metadata['doc']} |"
         assert row in text, f"README config reference is missing or stale for {f.name}"
+
+
+def test_config_reference_lists_every_parameter_of_every_built_in_game():
+    text = _text()
+    for name in BUILTIN:
+        for f in fields(game_class(name).Params):
+            row = (f"| `game.{name}.{f.name}` | `{_toml_value(f.default)}` | "
+                   f"{f.metadata['doc']} |")
+            assert row in text, f"README game reference is missing or stale for {name}.{f.name}"
