@@ -214,6 +214,11 @@ def assert_same_metrics(dir_a, dir_b, tol=1e-9):
     ("tuned", {"topology": "pairwise", "lambda_init": 5.0, "game.noise": 0.1, "agents": 3,
                "pid_kd": 500.0, "pid_i_margin": 0.002}),
     ("oracle", {}),  # the paper's dual on structured features
+    # the wireless game (K = 2) through the view derived from its per-agent calls
+    ("wireless-tuned", {"agents": 3, "game.q": [0.4, 0.9], "game.b": [0.5, 0.12],
+                        "dual": "paper", "eval_every": 500}),
+    ("wireless-tuned", {"agents": 3, "game.q": [0.4, 0.9], "game.b": [0.5, 0.12],
+                        "dual": "pid", "pid_kp": 20.0, "eval_every": 500}),
 ])
 def test_fast_path_equals_the_per_agent_runtime(tmp_path, preset, overrides):
     cfg = load_config(preset, None, {"steps": 2000, "seed": 11, **overrides})

@@ -115,6 +115,15 @@ def test_the_plugins_lp_bound(venv):
     assert abs(j_star - 0.35625) < 1e-9 and abs(lam_star - 0.6875) < 1e-9, text
 
 
+def test_the_plugins_game_passes_the_conformance_checker(venv):
+    out = _run([venv.python, "-m", "cmarl", "check-game", "tiny", "--agents", "3", "--quick"],
+               timeout=180, cwd=venv.root)
+    assert out.returncode == 0, out.stdout + out.stderr
+    lines = out.stdout.splitlines()
+    assert len(lines) == 10 and all(line.startswith("ok   ") for line in lines), out.stdout
+    assert any(line.startswith("ok   lp-bound: J* = 0.356") for line in lines), out.stdout
+
+
 class VenvLaunched(Launched):
     """zhelpers.Launched with another interpreter: the launcher, and so every role it starts
     (``sys.executable -m cmarl.cli``), runs in the venv. Waited on and ended by pid as there."""

@@ -394,3 +394,35 @@ def test_a_client_mode_run_loses_its_router_and_the_run_is_unchanged(tmp_path, r
     assert [(r["role"], r["reason"]) for r in s["restarts"]] == [(name, "exited with code -9")]
     assert s["events"] == []  # the tokens came back within the grace: nobody left
     assert metrics(out) == loopback_metrics(out, tmp_path / "loop")
+
+
+# a wireless market small enough for a quick LP: 3 users, the inner AP strong, both bounds bind
+WIRELESS_3 = {"agents": 3, "steps": 800, "seed": 4, "game.q": [0.4, 0.9], "game.b": [0.5, 0.12]}
+
+
+@pytest.mark.twin("wireless-tuned", **WIRELESS_3)
+def test_a_wireless_run_with_two_constraints_is_the_same_on_every_engine(tmp_path):
+    """`--set game=wireless` over Zenoh, every role its own process: the loopback run's bytes,
+    a multiplier per agent and constraint, both constraints' G, the LP's two multipliers; and
+    the fast path the same numbers to 1e-9."""
+    from lab.fast import run_fast
+
+    run = Launched(str(tmp_path / "run"), "--set", "game=wireless", "--agents", "3", "--steps",
+                   "800", "--seed", "4", "--set", "game.q=[0.4, 0.9]", "--set",
+                   "game.b=[0.5, 0.12]", "--preset", "wireless-tuned")
+    assert run.wait() == 0, run.stderr_text[-2000:]
+    s = run.summary()
+    assert s["game"] == "wireless" and s["evaluation"] == "exact"
+    assert s["live_agents"] == [0, 1, 2] and s["dropped_messages"] == 0
+    assert len(s["G"]) == len(s["b"]) == len(s["lambda_mean"]) == 2
+    np.testing.assert_allclose(s["lp_bound"]["lambda_star"], [0.9, 1.25], atol=1e-6)
+    header = set(rows(run.out_dir)[0])
+    assert {"lambda_0_0", "lambda_0_1", "lambda_2_1", "G_0", "G_1"} <= header
+    assert metrics(run.out_dir) == loopback_metrics(run.out_dir, tmp_path / "loop")
+    cfg = load_config(None, os.path.join(run.out_dir, "config.toml"), {})
+    run_fast(cfg, str(tmp_path / "fast"), figures=False)
+    fast, loop = rows(str(tmp_path / "fast")), rows(run.out_dir)
+    assert len(fast) == len(loop) == 800 // cfg.log_every + 1
+    for f, z in zip(fast, loop):
+        assert f.keys() == z.keys()
+        assert all(f[k] == z[k] == "" or abs(float(f[k]) - float(z[k])) <= 1e-9 for k in f)
