@@ -283,7 +283,7 @@ def cmd_plot(args) -> int:
 
 def cmd_run(args) -> int:
     from environment import game_from_config
-    from environment.evaluation import run_bound
+    from environment.evaluation import run_bound, slow_bound
     from recorder.summary import print_summary
     from topology.weights import rho_of_config
 
@@ -294,7 +294,11 @@ def cmd_run(args) -> int:
         raise UsageError("--routers meshes the routers of an open Zenoh run; a secure run has "
                          "one router (restarted, and the roles reconnect: docs/restarts.md)")
     out = args.out or default_out_dir()
-    bound = run_bound(cfg, game_from_config(cfg))  # solved once for the whole run
+    game = game_from_config(cfg)
+    if not args.quiet and slow_bound(cfg, game):
+        print(f"cmarl run: solving the LP bound of {cfg.game} over every (state, joint action) "
+              "(minutes for the largest; kept in the bound cache for the next run)", flush=True)
+    bound = run_bound(cfg, game)  # solved once for the whole run
     try:  # only now: a refused config leaves no empty run directory behind
         os.makedirs(out, exist_ok=True)
     except OSError as exc:

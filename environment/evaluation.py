@@ -452,6 +452,15 @@ def bound_key(cfg: Config) -> tuple:
     return cfg.game, cfg.game_params, cfg.agents
 
 
+def slow_bound(cfg: Config, game) -> bool:
+    """Whether ``run_bound`` will solve a generic LP of a game with many states (wireless at
+    N = 5: minutes), rather than read it from the cache or solve a small one."""
+    if getattr(game, "lp_bound", None) is not None or getattr(game, "joint_model", None) is None:
+        return False
+    path = bound_cache_path(game, tuple(range(game.n_agents)), bound_key(cfg))
+    return game.n_states >= 256 and (path is None or _read_bound(path) is None)
+
+
 def run_bound(cfg: Config, game) -> Bound | None:
     """The bound of a run about to start, refusing a lambda_max below what the game needs."""
     bound = lp_bound(game, key=bound_key(cfg))

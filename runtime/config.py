@@ -182,22 +182,26 @@ PRESETS: dict[str, dict] = {
     "oracle": {**_STRUCTURED, "lambda_init": 13.4},
     # The wireless game (K = 2) with the seed's step sizes and the paper's dual.
     "wireless-paper": {"game": "wireless"},
-    # What `cmarl run --set game=wireless` does: step sizes chosen for that game, from
-    # lambda = 0, nothing taken from the LP (docs/results.md).
+    # What `cmarl run --set game=wireless` does: step sizes chosen for that game and the PID
+    # dual, from lambda = 0, nothing taken from the LP (docs/results.md section 6: 4 of 5 seeds
+    # within 5 % of J* with both constraints met at 2 x 10^5 rounds).
     "wireless-tuned": {
         "game": "wireless",
-        "steps": 100000,
+        "steps": 200000,
+        "eval_every": 5000,
         "alpha0": 1.0,
         "alpha_exp": 0.55,
         "alpha_t0": 100.0,
-        "beta0": 4.0,
+        "beta0": 256.0,
         "beta_exp": 0.65,
         "beta_t0": 1000.0,
-        "gamma0": 1.0,
+        "gamma0": 5.0,
         "gamma_exp": 0.75,
         "gamma_t0": 1000.0,
         "theta_max": 5.0,
         "lambda_max": 10.0,
+        "dual": "pid",
+        "pid_kp": 20.0,
     },
 }
 _GAME_PRESETS = {"cournot": "tuned", "wireless": "wireless-tuned"}
