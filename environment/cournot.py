@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .evaluation import stationary
-from .game import JointModel, joint_actions
+from .game import JointModel, check_joint, is_index, joint_actions
 
 # scipy (the LP) is imported where it is used: agents and the environment server never need it,
 # and importing it takes most of a role's start-up.
@@ -100,8 +100,7 @@ def _to_unit(z: np.ndarray) -> np.ndarray:
     return (z >> _S11).astype(np.float64) * _TWO_M53
 
 
-def _is_int(x) -> bool:
-    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+_is_int = is_index
 
 
 def _finite_float(name: str, value) -> float:
@@ -280,27 +279,7 @@ class Cournot:
 
     def _check_joint(self, state, members, actions) -> tuple[list[int], list[int]]:
         """Validate (state, members, actions); return the ids and action indices as int lists."""
-        if not _is_int(state) or not 0 <= state < N_STATES:
-            raise ValueError(f"state must be an integer index in [0, {N_STATES}), got {state!r}")
-        try:
-            ids = [int(i) for i in members if type(i) is int or _is_int(i)]
-            acts = [int(a) for a in actions if type(a) is int or _is_int(a)]
-            n_members, n_actions = len(members), len(actions)
-        except TypeError:
-            raise ValueError(
-                f"members and actions must be sequences of integers, got {members!r}, {actions!r}"
-            ) from None
-        if not ids or len(ids) != n_members:
-            raise ValueError(f"members must be a non-empty sequence of integer ids, got {members!r}")
-        if len(acts) != n_actions or n_actions != n_members:
-            raise ValueError(
-                f"actions must be integer indices, one per member ({n_members}), got {actions!r}"
-            )
-        if ids[0] < 0 or any(b <= a for a, b in zip(ids, ids[1:])):
-            raise ValueError(f"members must be distinct ids >= 0 in ascending order, got {members!r}")
-        if min(acts) < 0 or max(acts) >= N_ACTIONS:
-            raise ValueError(f"actions must be in [0, {N_ACTIONS}), got {actions!r}")
-        return ids, acts
+        return check_joint(state, members, actions, N_STATES, N_ACTIONS)[1:]
 
     # ---------------------------------------------------------------- dynamics
 

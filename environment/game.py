@@ -27,7 +27,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["ConstrainedMarkovGame", "GameClass", "JointModel", "joint_index", "joint_actions"]
+__all__ = ["ConstrainedMarkovGame", "GameClass", "JointModel", "joint_index", "joint_actions",
+           "is_index", "check_members", "check_joint"]
 
 
 @runtime_checkable
@@ -162,3 +163,50 @@ def joint_index(actions, n_actions: int) -> int:
 def joint_actions(n: int, n_actions: int) -> np.ndarray:
     """Every joint action of n members, shape (A^n, n), row k the actions of joint action k."""
     return np.array(np.unravel_index(np.arange(n_actions**n), (n_actions,) * n)).T.reshape(-1, n)
+
+
+def is_index(x) -> bool:
+    """An integer (Python's or numpy's), not a bool."""
+    return type(x) is int or (isinstance(x, (int, np.integer))
+                              and not isinstance(x, (bool, np.bool_)))
+
+
+def check_members(members, places: int | None = None) -> list[int]:
+    """``members`` as the interface defines them: a non-empty sequence of distinct ids >= 0 in
+    ascending order (below ``places``, for a game of fixed places); as ints, or a ValueError
+    that says what is wrong."""
+    try:
+        ids = [int(i) for i in members if is_index(i)]
+        n_members = len(members)
+    except TypeError:
+        raise ValueError(f"members must be a sequence of integer ids, got {members!r}") from None
+    if not ids or len(ids) != n_members:
+        raise ValueError(f"members must be a non-empty sequence of integer ids, got {members!r}")
+    if ids[0] < 0 or any(b <= a for a, b in zip(ids, ids[1:])):
+        raise ValueError(f"members must be distinct ids >= 0 in ascending order, got {members!r}")
+    if places is not None and ids[-1] >= places:
+        raise ValueError(f"member id {ids[-1]} is not a place of this game: ids must be below "
+                         f"n_agents = {places}")
+    return ids
+
+
+def check_joint(state, members, actions, n_states: int, n_actions: int,
+                places: int | None = None, actions_hint: str = ""
+                ) -> tuple[int, list[int], list[int]]:
+    """The inputs of ``step`` and the features: ``state`` an index in [0, n_states), the
+    ``members`` of ``check_members`` and one action in [0, n_actions) per member. Returns them
+    as ints; a ValueError that says what is wrong otherwise."""
+    if not is_index(state) or not 0 <= state < n_states:
+        raise ValueError(f"state must be an integer index in [0, {n_states}), got {state!r}")
+    ids = check_members(members, places)
+    try:
+        acts = [int(a) for a in actions if is_index(a)]
+        n_acts = len(actions)
+    except TypeError:
+        raise ValueError(f"actions must be a sequence of integers, got {actions!r}") from None
+    if len(acts) != n_acts or n_acts != len(ids):
+        raise ValueError(
+            f"actions must be integer indices, one per member ({len(ids)}), got {actions!r}")
+    if min(acts) < 0 or max(acts) >= n_actions:
+        raise ValueError(f"actions must be in [0, {n_actions}){actions_hint}, got {actions!r}")
+    return int(state), ids, acts

@@ -70,6 +70,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .features import OneHotFeatures
+from .game import check_joint, is_index
 
 __all__ = ["PettingZooGame", "PettingZooParams", "MAX_STATE_ACTIONS", "load_callable"]
 
@@ -105,8 +106,7 @@ class PettingZooParams:
                             "a >= 0: the action index played in the env for an absent agent")
 
 
-def _is_int(x) -> bool:
-    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+_is_int = is_index
 
 
 def load_callable(spec: str, what: str):
@@ -370,22 +370,7 @@ class PettingZooGame(OneHotFeatures):
     # -- the step ---------------------------------------------------------------------------------
 
     def _check_step(self, state, members, actions) -> tuple[list[int], list[int]]:
-        if not _is_int(state) or not 0 <= state < self.n_states:
-            raise ValueError(f"state must be an integer index in [0, {self.n_states}), "
-                             f"got {state!r}")
-        try:
-            ids = [int(i) for i in members if _is_int(i)]
-            acts = [int(a) for a in actions if _is_int(a)]
-            n_members, n_acts = len(members), len(actions)
-        except TypeError:
-            raise ValueError(f"members and actions must be sequences of integers, got "
-                             f"{members!r}, {actions!r}") from None
-        if not ids or len(ids) != n_members or n_acts != n_members or len(acts) != n_acts:
-            raise ValueError(f"members and actions must be integers, one action per member, "
-                             f"got {members!r}, {actions!r}")
-        if ids[0] < 0 or any(b <= a for a, b in zip(ids, ids[1:])):
-            raise ValueError(f"members must be distinct ids >= 0 in ascending order, "
-                             f"got {members!r}")
+        _, ids, acts = check_joint(state, members, actions, self.n_states, self.n_actions)
         if ids[-1] >= self.n_agents:
             raise ValueError(f"member id {ids[-1]} is not an agent of the env (ids 0.."
                              f"{self.n_agents - 1}): a hosted PettingZoo env has a fixed set of "
@@ -395,8 +380,6 @@ class PettingZooGame(OneHotFeatures):
             raise ValueError(f"agents {absent} are missing from the market: a hosted PettingZoo "
                              "env has a fixed set of agents, so agents cannot leave; set "
                              "absent_action to an action the env plays for an absent agent")
-        if min(acts) < 0 or max(acts) >= self.n_actions:
-            raise ValueError(f"actions must be in [0, {self.n_actions}), got {actions!r}")
         return ids, acts
 
     def _cost_source(self, agent, info):

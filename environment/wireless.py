@@ -66,7 +66,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from .game import JointModel, joint_actions
+from .game import JointModel, check_joint, check_members, is_index, joint_actions
 
 __all__ = ["Wireless", "WirelessParams", "MAX_AGENTS"]
 
@@ -102,8 +102,7 @@ class WirelessParams:
         "doc": "feature family: 'local' (one-hot blocks per user; see environment/wireless.py)"})
 
 
-def _is_int(x) -> bool:
-    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+_is_int = is_index
 
 
 def _probability(name: str, value) -> float:
@@ -239,40 +238,12 @@ class Wireless:
         return int(state)
 
     def _check_members(self, members) -> list[int]:
-        try:
-            ids = [int(i) for i in members if _is_int(i)]
-            n_members = len(members)
-        except TypeError:
-            raise ValueError(f"members must be a sequence of integer ids, got {members!r}") \
-                from None
-        if not ids or len(ids) != n_members:
-            raise ValueError(f"members must be a non-empty sequence of integer ids, "
-                             f"got {members!r}")
-        if ids[0] < 0 or any(b <= a for a, b in zip(ids, ids[1:])):
-            raise ValueError(f"members must be distinct ids >= 0 in ascending order, "
-                             f"got {members!r}")
-        if ids[-1] >= self.n_agents:
-            raise ValueError(f"member id {ids[-1]} is not a place of this line: ids must be "
-                             f"below n_agents = {self.n_agents}")
-        return ids
+        return check_members(members, self.n_agents)
 
     def _check_joint(self, state, members, actions) -> tuple[int, list[int], list[int]]:
         """Validate (state, members, actions); the state, ids and actions as ints."""
-        state = self._check_state(state)
-        ids = self._check_members(members)
-        try:
-            acts = [int(a) for a in actions if _is_int(a)]
-            n_actions = len(actions)
-        except TypeError:
-            raise ValueError(f"actions must be a sequence of integers, got {actions!r}") \
-                from None
-        if len(acts) != n_actions or n_actions != len(ids):
-            raise ValueError(f"actions must be integer indices, one per member ({len(ids)}), "
-                             f"got {actions!r}")
-        if min(acts) < 0 or max(acts) >= N_ACTIONS:
-            raise ValueError(f"actions must be in [0, {N_ACTIONS}) (0 idle, 1 send left, "
-                             f"2 send right), got {actions!r}")
-        return state, ids, acts
+        return check_joint(state, members, actions, self.n_states, N_ACTIONS, self.n_agents,
+                           " (0 idle, 1 send left, 2 send right)")
 
     def _aim(self, n: int, a: int) -> int:
         """The AP place n aims at with action a; -1 for idle or a missing AP."""

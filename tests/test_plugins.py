@@ -124,32 +124,12 @@ def test_the_plugins_game_passes_the_conformance_checker(venv):
     assert any(line.startswith("ok   lp-bound: J* = 0.356") for line in lines), out.stdout
 
 
-class VenvLaunched(Launched):
-    """zhelpers.Launched with another interpreter: the launcher, and so every role it starts
-    (``sys.executable -m cmarl.cli``), runs in the venv. Waited on and ended by pid as there."""
-
-    def __init__(self, python: str, cwd, out_dir: str, *args: str, timeout: float = 240.0):
-        self.out_dir = out_dir
-        self.proc = subprocess.Popen(
-            [python, "-m", "cmarl", "run", "--transport", "zenoh", "--out", out_dir, *args],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=cwd)
-        self.timeout = timeout
-        self.endpoint = self.run_id = "\0"  # until the ready line names them
-        line = self.proc.stdout.readline().decode()
-        if not line.startswith("cmarl: ready"):
-            err = self.proc.stderr.read().decode()[-2000:] if self.proc.poll() is not None else ""
-            self.stop()
-            raise AssertionError(f"run did not get ready: {line!r} {err}")
-        fields = dict(part.split("=", 1) for part in line.split()[2:])
-        self.endpoint, self.run_id = fields["endpoint"], fields["run"]
-
-
 @pytest.fixture(scope="module")
 def zenoh_run(venv):
     """The plug-in's game over Zenoh (the launcher is the recorder); its run directory, the
     launcher's pid, its exit code and the command line of every child while it ran."""
     out = str(venv.root / "zenoh")
-    run = VenvLaunched(venv.python, venv.root, out, *RUN)
+    run = Launched(out, *RUN, python=venv.python, cwd=venv.root)
     try:
         # every child is up once the ready line is out, and lives until the run's Stop
         cmdlines = {}

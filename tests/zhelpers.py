@@ -40,13 +40,16 @@ class Launched:
     preset unless ``args`` name another: these runs test the runtime, whose figures (spreads,
     rounds) the paper's dual makes simple to state. No figures drawn: test_cli checks them."""
 
-    def __init__(self, out_dir: str, *args: str, timeout: float = 240.0, env: dict | None = None):
+    def __init__(self, out_dir: str, *args: str, timeout: float = 240.0, env: dict | None = None,
+                 python: str = sys.executable, cwd=REPO):
+        """``python``: the interpreter of the launcher, and so of every role it starts (a
+        venv's); ``cwd``: where it runs."""
         self.out_dir = out_dir
         preset = [] if "--preset" in args else ["--preset", "paper"]
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "cmarl.cli", "run", "--transport", "zenoh", "--quiet",
+            [python, "-m", "cmarl.cli", "run", "--transport", "zenoh", "--quiet",
              "--no-figures", "--out", out_dir, *preset, *args],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO,
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=cwd,
             env=dict(os.environ, **(env or {})))
         self.timeout = timeout
         self.endpoint = self.run_id = "\0"  # until the ready line names them
