@@ -251,3 +251,24 @@ def test_killed_router_env_topology_and_recorder_restart_and_the_run_is_unchange
         assert metrics(run_dir) == loopback_metrics(run_dir, tmp_path / "loop")
     finally:
         c.down()
+
+
+WIRELESS_3 = {"steps": 1500, "agents": 3, "seed": 4, "game.q": [0.4, 0.9], "game.b": [0.5, 0.12]}
+
+
+@pytest.mark.twin("wireless-tuned", **WIRELESS_3)
+def test_a_compose_run_of_the_wireless_game_is_its_loopback_run(images, tmp_path):
+    """`CMARL_SET=game=wireless ...`: the stack takes the game's own preset (none named), its
+    parameters reach every container through the run's config, and the recorder writes the
+    loopback run's bytes: two constraints, a multiplier per agent and constraint."""
+    c = Compose(tmp_path, steps=1500, agents=3)
+    del c.env["CMARL_PRESET"]  # the game's own: wireless-tuned
+    c.env.update(CMARL_SEED="4", CMARL_SET="game=wireless game.q=[0.4,0.9] game.b=[0.5,0.12]")
+    try:
+        c("up", "-d", "--scale", "agent=3", timeout=600)
+        s = c.recorder_done()
+        out = os.path.join(c.runs, c.run_id)
+        assert s["game"] == "wireless" and len(s["G"]) == 2 and s["live_agents"] == [0, 1, 2]
+        assert metrics(out) == loopback_metrics(out, tmp_path / "loop")
+    finally:
+        c.down()
