@@ -52,6 +52,14 @@ def finish_run(cfg: Config, out_dir: str, game, bound: Bound, metrics, wall: flo
         "dropped_messages": dropped,
         "metrics_rows": metrics.rows_written,
     }
+    if summary["evaluation"] == "monte carlo" and final.get("policy") is not None:
+        # the final J and G were estimated: the same rollouts again, for their intervals
+        from environment.evaluation import monte_carlo
+
+        mc = monte_carlo(game, np.asarray(final["policy"]), tuple(final["ids"]))
+        summary["monte_carlo"] = {"rollouts": mc.rollouts, "rounds": mc.rounds,
+                                  "J_ci95": float(mc.J_half_width),
+                                  "G_ci95": [float(x) for x in mc.G_half_width]}
     if extra:
         summary.update(extra)
     atomic_write(os.path.join(out_dir, "config.toml"), cfg.as_toml().encode())
@@ -83,14 +91,17 @@ def print_summary(s: dict, out: str, figures: bool = True) -> None:
         return "-" if not xs else ", ".join(f(x, spec) for x in xs)
 
     lp = s.get("lp_bound")
-    kind = s.get("evaluation", "exact")
+    kind = {"monte carlo": "Monte Carlo"}.get(s.get("evaluation"), "exact")
+    mc = s.get("monte_carlo")  # estimated: each with its 95 % interval
+    ci = f" (95 %: {mc['rollouts']} rollouts x {mc['rounds']} rounds)" if mc else ""
     rows = [
         ("rounds", f(s["steps"], "d")),
         ("agents live at the end", ", ".join(map(str, s["live_agents"]))),
-        (f"{kind} J (final joint policy)", f(s["J"])),
+        (f"{kind} J (final joint policy)", f(s["J"]) + (f" +- {mc['J_ci95']:.2g}{ci}" if mc
+                                                        else "")),
         ("LP bound J*", f(lp["J_star"]) if lp else "none (no tables to solve it on)"),
         ("J / J*", f(s.get("J_over_J_star"), ".4f")),
-        (f"{kind} G", each(s.get("G"))),
+        (f"{kind} G", each(s.get("G")) + (" +- " + each(mc["G_ci95"], ".2g") if mc else "")),
         ("G - b", each(s.get("G_minus_b"), "+.5f")),
         ("mean multiplier", each(s["lambda_mean"])),
         ("LP multiplier lambda*", each(lp["lambda_star"]) if lp else "-"),

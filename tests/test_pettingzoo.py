@@ -359,7 +359,7 @@ def test_a_config_names_the_env_and_its_kwargs(registered):
         load_config("paper", None, {"game": "pettingzoo", "agents": 2, "game.b": 0.5})
 
 
-def test_a_loopback_run(registered, tmp_path, monkeypatch):
+def test_a_loopback_run(registered, tmp_path, monkeypatch, capsys):
     from cmarl.loopback_run import run_loopback
     from runtime.config import load_config
 
@@ -375,6 +375,16 @@ def test_a_loopback_run(registered, tmp_path, monkeypatch):
     assert summary["steps"] == 300 and summary["live_agents"] == [0, 1]
     assert summary["lp_bound"] is None and len(summary["G"]) == 2
     assert 0 < summary["J"] < 1 and all(0 < x < 1 for x in summary["G"])
+    # estimated, so the summary gives the estimate's 95 % intervals, and the table prints them
+    mc = summary["monte_carlo"]
+    assert (mc["rollouts"], mc["rounds"]) == (4, 200) and len(mc["G_ci95"]) == 2
+    assert 0 < mc["J_ci95"] < 1 and all(0 <= x < 1 for x in mc["G_ci95"])
+    from recorder.summary import print_summary
+
+    print_summary({**summary, "steps_per_s": 1.0}, str(tmp_path), figures=False)
+    out = capsys.readouterr().out
+    assert "Monte Carlo J (final joint policy)" in out and "+- " in out
+    assert "LP bound J*" in out and "none" in out
 
 
 # -- a whole run over Zenoh ------------------------------------------------------------------------
