@@ -23,7 +23,6 @@ if TYPE_CHECKING:  # only a type here: a role process need not import pathlib
     from pathlib import Path
 
 GENERATORS = ("erdos_renyi", "ring", "complete", "pairwise")
-FEATURES = ("paper", "structured")
 TRANSPORTS = ("loopback", "zenoh")
 DUALS = ("paper", "pid")  # agent/dual.py
 CONSENSUS = ("mean", "trimmed")  # agent/learner.py
@@ -212,11 +211,12 @@ def default_preset(game: str) -> str | None:
     plug-in's game runs on the defaults (the paper's step sizes)."""
     return _GAME_PRESETS.get(game)
 
+
 _FIELDS = {f.name: f for f in fields(Config)}
 
 
-# Keys that belong to the Cournot game's table now: a file or --set that still has them flat
-# gets a one-line hint
+# Cournot's parameters, which live in its table [game.cournot]: given flat, they get a one-line
+# hint
 _GAME_KEYS_MOVED = ("features", "feature_seed", "m", "m_default", "b", "h", "noise")
 
 
