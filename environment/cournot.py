@@ -35,7 +35,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .evaluation import stationary
 from .game import JointModel, check_joint, is_index, joint_actions
 
 # scipy (the LP) is imported where it is used: agents and the environment server never need it,
@@ -465,6 +464,8 @@ class Cournot:
                 dist = np.convolve(dist, pt[k, s])
             pq[s] = dist
         pq /= pq.sum(axis=1, keepdims=True)
+
+        from .evaluation import stationary  # only the evaluating process needs it
 
         chain = pq @ p_next  # P(s' | s)
         d = stationary(chain)
