@@ -90,8 +90,9 @@ class _Context:
     """The game under check, the seed, and what more than one check needs (the joint model of
     the full market, built once; the results so far)."""
 
-    def __init__(self, game, seed: int, quick: bool):
+    def __init__(self, game, seed: int, quick: bool, bound_key=None):
         self.game, self.seed, self.quick = game, int(seed), bool(quick)
+        self.bound_key = bound_key  # names the game whole: its LP bound may come from the cache
         self.steps = QUICK_STEPS if quick else STEPS
         self.results: dict[str, Result] = {}
         self._model = None
@@ -574,7 +575,7 @@ def check_lp_bound(ctx: _Context) -> str:
         if ctx.failed("tables"):
             raise _Skip("the LP's tables are not distributions (see tables)")
     try:
-        bound = lp_bound(g)
+        bound = lp_bound(g, key=ctx.bound_key)
     except ConfigError as exc:
         raise _Fail(_one_line(exc)) from None
     if bound is None:
@@ -664,10 +665,12 @@ CHECKS = (
 )
 
 
-def check_game(game, seed: int = 0, quick: bool = False) -> list[Result]:
+def check_game(game, seed: int = 0, quick: bool = False, bound_key=None) -> list[Result]:
     """Every check on ``game`` (a built ConstrainedMarkovGame), one Result each, in CHECKS'
-    order. Never raises for what the game does: an exception inside a check is its failure."""
-    ctx = _Context(game, seed, quick)
+    order. Never raises for what the game does: an exception inside a check is its failure.
+    ``bound_key`` (evaluation.bound_key of the config the game was built from) lets a generic
+    LP's bound come from, and go to, the bound cache: minutes saved on the largest games."""
+    ctx = _Context(game, seed, quick, bound_key)
     out = []
     for name, check in CHECKS:
         with warnings.catch_warnings(), np.errstate(all="ignore"):
@@ -726,7 +729,9 @@ def main(argv: list[str] | None = None) -> int:
     except (_UsageError, ConfigError) as exc:
         print(f"cmarl check-game: {_one_line(exc)}", file=sys.stderr)
         return 2
-    results = check_game(game, seed=args.seed, quick=args.quick)
+    from .evaluation import bound_key
+
+    results = check_game(game, seed=args.seed, quick=args.quick, bound_key=bound_key(cfg))
     for r in results:
         print(r.line(), flush=True)
     return 0 if all(r.ok for r in results) else 1
