@@ -225,8 +225,9 @@ def _coerce(name: str, value):
     f = _FIELDS.get(name)
     if f is None or name == "game_params":
         if name in _GAME_KEYS_MOVED:
-            raise ConfigError(f"{name} is a parameter of the game: set game.cournot.{name} "
-                              f"(in a file, {name} under [game.cournot])")
+            raise ConfigError(f"{name} is a parameter of the game: set game.{name} (the chosen "
+                              f"game's) or game.cournot.{name} (in a file, {name} under "
+                              "[game.cournot])")
         known = ", ".join(sorted(k for k in _FIELDS if k != "game_params"))
         raise ConfigError(f"unknown config key {name!r}; known keys: {known}, and the "
                           "game's as game.<name>.<key>")
@@ -381,17 +382,24 @@ def load_config(
             raise ConfigError(f"{where} is not valid TOML (not UTF-8: {exc.reason})") from None
         for key, value in data.items():
             _put(values, params, key, value, where)
+    given: dict = {}  # the overrides' own game keys: another game's is a mistake, not a table
     for key, value in (overrides or {}).items():
-        _put(values, params, key, value, "--set")
+        _put(values, given, key, value, "--set")
+    params.update(given)
     typed = {k: _coerce(k, v) for k, v in values.items()}
     cfg = replace(Config(), **typed)
     from runtime.games import GameLookupError, game_class
 
-    for g in {g for g, _ in params} - {_ANY_GAME, cfg.game}:
+    for g in sorted({g for g, _ in params} - {_ANY_GAME, cfg.game}):
         try:  # another game's table is not used, but a misspelt name is said
             game_class(g)
         except GameLookupError as exc:
             raise ConfigError(f"[game.{g}]: {exc}") from None
+    for g, k in given:
+        if g not in (_ANY_GAME, cfg.game):
+            raise ConfigError(f"game.{g}.{k} is a parameter of {g}, but the game is "
+                              f"{cfg.game}: choose it with game={g}, or set game.{k} for "
+                              f"{cfg.game}'s")
     raw = {k: v for (g, k), v in params.items() if g == cfg.game}
     raw.update({k: v for (g, k), v in params.items() if g == _ANY_GAME})
     validate(cfg)  # agents first: the game is built for that market

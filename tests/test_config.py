@@ -131,6 +131,7 @@ def test_wrong_type_refused_naming_the_key(key, value):
                                  "noise"])
 def test_flat_game_keys_are_refused_with_a_hint(key, tmp_path):
     with pytest.raises(ConfigError, match=rf"^{key} is a parameter of the game: set "
+                                          rf"game.{key} \(the chosen game's\) or "
                                           rf"game.cournot.{key}"):
         load_config("paper", None, {key: 1.0})
     with pytest.raises(ConfigError, match=rf"under \[game.cournot\]"):
@@ -152,6 +153,15 @@ def test_game_keys_in_every_spelling(tmp_path):
         load_config(None, None, {"game.cournt.h": 1.0})
     with pytest.raises(ConfigError, match="game keys are"):
         load_config(None, None, {"game.a.b.c": 1.0})
+    # another game's parameter on the command line is a mistake (a file may hold several
+    # games' tables, and a preset its own game's: those are not used)
+    with pytest.raises(ConfigError, match="game.wireless.p is a parameter of wireless, but the "
+                                          "game is cournot: choose it with game=wireless"):
+        load_config(None, None, {"game.wireless.p": 0.5})
+    assert load_config(None, None, {"game.wireless.p": 0.5, "game": "wireless"}).param("p") == 0.5
+    two = write(tmp_path, '[game.wireless]\np = 0.5\n[game.cournot]\nh = 2.0\n')
+    assert load_config(None, two).param("h") == 2.0
+    assert load_config("tuned", two, {"game": "wireless"}).param("p") == 0.5
 
 
 def test_wrong_type_in_file_refused(tmp_path):
