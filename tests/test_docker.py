@@ -105,8 +105,19 @@ def test_compose_run_survives_a_kill_an_add_and_a_restart(images, tmp_path):
             return [e for e in state["events"] if e.what == what]
 
         def agent_id(container):
-            return int(subprocess.run(["docker", "exec", container, "cat", "/var/lib/cmarl/id"],
-                                      capture_output=True, text=True, check=True).stdout)
+            """The id the agent in ``container`` was granted (its id file), waited for while
+            the run goes on: a container just started has not written it yet."""
+            got = {}
+
+            def read():
+                r = subprocess.run(["docker", "exec", container, "cat", "/var/lib/cmarl/id"],
+                                   capture_output=True, text=True)
+                if r.returncode == 0 and r.stdout.strip():
+                    got["id"] = int(r.stdout)
+                return "id" in got
+
+            pump_until(watcher, read, 60, f"the id file of agent container {container[:12]}")
+            return got["id"]
 
         watcher.subscribe(keys.tick, on_tick)
         watcher.subscribe(keys.event, on_event)
@@ -185,7 +196,9 @@ def test_a_secure_compose_run_completes_and_refuses_strangers(images, tmp_path):
     from runtime.zenoh_transport import ZenohTransport, make_config
     from zhelpers import zenoh_transport
 
-    steps = 2000
+    # long enough that the router's kill after round 700 comes well before the end on a fast
+    # day (3 agents: 500-600 rounds/s), or the router has exited with the run when it is due
+    steps = 5000
     c = Compose(tmp_path, steps=steps, agents=3, files=("compose.yaml", "compose.secure.yaml"))
     secure = str(tmp_path / "secure")
     create(secure, c.run_id, 6, hosts=["router"], listen=["tls/0.0.0.0:7447"],
