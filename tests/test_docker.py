@@ -104,27 +104,38 @@ def test_compose_run_survives_a_kill_an_add_and_a_restart(images, tmp_path):
         def events(what):
             return [e for e in state["events"] if e.what == what]
 
-        def agent_id(container):
-            """The id the agent in ``container`` was granted (its id file), waited for while
-            the run goes on: a container just started has not written it yet."""
+        def id_of(container):
+            """The id the agent in ``container`` was granted (its id file), or None: not
+            written yet, or the container is not running."""
+            r = subprocess.run(["docker", "exec", container, "cat", "/var/lib/cmarl/id"],
+                               capture_output=True, text=True)
+            return int(r.stdout) if r.returncode == 0 and r.stdout.strip() else None
+
+        def agent(pick):
+            """(container, id) of the agent ``pick`` chooses among the service's containers
+            that run and hold an id, waited for while the run goes on; the failure lists the
+            containers' states."""
             got = {}
 
-            def read():
-                r = subprocess.run(["docker", "exec", container, "cat", "/var/lib/cmarl/id"],
-                                   capture_output=True, text=True)
-                if r.returncode == 0 and r.stdout.strip():
-                    got["id"] = int(r.stdout)
-                return "id" in got
+            def ready():
+                found = [(k, n) for k in c.ids("agent") if (n := id_of(k)) is not None]
+                if found:
+                    got["agent"] = pick(found)
+                return bool(found)
 
-            pump_until(watcher, read, 60, f"the id file of agent container {container[:12]}")
-            return got["id"]
+            try:
+                pump_until(watcher, ready, 60, "an agent container with its id")
+            except AssertionError as exc:
+                ps = subprocess.run(["docker", "ps", "-a", "--filter", f"name={c.project}"],
+                                    capture_output=True, text=True).stdout
+                raise AssertionError(f"{exc}\n{ps}") from None
+            return got["agent"]
 
         watcher.subscribe(keys.tick, on_tick)
         watcher.subscribe(keys.event, on_event)
         pump_until(watcher, lambda: state["round"] >= 800, 300, "round 800")
 
-        victim = c.ids("agent")[0]
-        victim_id = agent_id(victim)
+        victim, victim_id = agent(lambda found: found[0])
         subprocess.run(["docker", "kill", victim], check=True, capture_output=True)
         try:
             pump_until(watcher, lambda: len(events("leave")) == 1, 30, "the leave event")
@@ -138,8 +149,7 @@ def test_compose_run_survives_a_kill_an_add_and_a_restart(images, tmp_path):
                    f"the join of a new agent in id {victim_id}")
 
         pump_until(watcher, lambda: state["round"] >= 2000, 300, "round 2000")
-        target = c.ids("agent")[-1]
-        target_id = agent_id(target)
+        target, target_id = agent(lambda found: found[-1])
         subprocess.run(["docker", "restart", "-t", "10", target], check=True,
                        capture_output=True, timeout=120)
         pump_until(watcher, lambda: len(events("join")) == 2, 120, "the rejoin")
