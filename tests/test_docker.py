@@ -79,7 +79,9 @@ def _until_round(t, keys: Keys, r: int) -> dict:
 def test_compose_run_survives_a_kill_an_add_and_a_restart(images, tmp_path):
     """A killed agent container leaves, a new one joins in its free id, and a restarted one
     (SIGTERM: it checkpoints) asks for its id again and resumes from its checkpoint."""
-    steps = 5000
+    # on a fast day (400-600 rounds/s) the restart and rejoin after round 2000 took longer
+    # than 3,000 rounds: the run ended first and the rejoin was never seen
+    steps = 12000
     c = Compose(tmp_path, steps=steps, agents=5)
     c.env["CMARL_SET"] = "checkpoint_every=200"
     watcher = None
