@@ -1,6 +1,6 @@
-"""Agent checkpoints: theta, w, lambda, G, L, the generator state and the round, in one .npz
-written atomically (temporary file, fsync, rename), so that a crash leaves the old checkpoint or
-the new one, never half of either."""
+"""Agent checkpoints: the learner's state (theta, w, lambda, G, L and the policy's name), the
+generator state and the round, in one .npz written atomically (temporary file, fsync, rename),
+so that a crash leaves the old checkpoint or the new one, never half of either."""
 
 from __future__ import annotations
 
@@ -13,7 +13,6 @@ import numpy as np
 from runtime.files import atomic_write
 from runtime.seeds import generator_at
 
-from .learner import AgentState
 
 
 class CheckpointError(ValueError):
@@ -24,27 +23,20 @@ def checkpoint_path(directory: str, agent_id: int) -> str:
     return os.path.join(directory, f"agent-{agent_id}.npz")
 
 
-def save(directory: str, agent_id: int, state: AgentState, rng: np.random.Generator,
+def save(directory: str, agent_id: int, arrays: dict, rng: np.random.Generator,
          round_done: int) -> str:
+    """Write ``arrays`` (a learner's ``state_arrays``), the generator and the round."""
     buf = io.BytesIO()
-    np.savez(
-        buf,
-        theta=state.theta,
-        critic=state.critic,
-        multiplier=state.multiplier,
-        constraint_avg=state.constraint_avg,
-        lagrangian_avg=np.array(state.lagrangian_avg),
-        rng_state=np.array(json.dumps(rng.bit_generator.state)),
-        round=np.array(round_done),
-        agent=np.array(agent_id),
-    )
+    np.savez(buf, **arrays, rng_state=np.array(json.dumps(rng.bit_generator.state)),
+             round=np.array(round_done), agent=np.array(agent_id))
     path = checkpoint_path(directory, agent_id)
     atomic_write(path, buf.getvalue())
     return path
 
 
-def load(directory: str, agent_id: int, expect_dims: tuple[int, int, int]):
-    """-> (state, rng, round) or None when there is no checkpoint for this agent."""
+def load(directory: str, agent_id: int, learner):
+    """-> (state, rng, round) or None when there is no checkpoint for this agent; the state
+    checked against ``learner`` (its policy and dimensions), which restores it."""
     path = checkpoint_path(directory, agent_id)
     if not os.path.exists(path):
         return None
@@ -56,31 +48,13 @@ def load(directory: str, agent_id: int, expect_dims: tuple[int, int, int]):
     try:
         if int(data["agent"]) != agent_id:
             raise CheckpointError(f"{path} belongs to agent {int(data['agent'])}")
-        state = AgentState(
-            theta=np.array(data["theta"], dtype=float),
-            critic=np.array(data["critic"], dtype=float),
-            multiplier=np.array(data["multiplier"], dtype=float),
-            constraint_avg=np.array(data["constraint_avg"], dtype=float),
-            lagrangian_avg=float(data["lagrangian_avg"]),
-            # the tracker restarts from the agent's own estimate, y_n := G_n: the agents in the
-            # market restarted theirs when it left or as it comes back (agent/dual.py), so
-            # sum y = sum G holds again with it
-            tracker=np.array(data["constraint_avg"], dtype=float),
-            tracker_prev=np.array(data["constraint_avg"], dtype=float),
-        )
+        state = learner.restore(data)
         rng = generator_at(json.loads(str(data["rng_state"])))
         round_done = int(data["round"])
     except CheckpointError:
         raise
+    except ValueError as exc:
+        raise CheckpointError(f"{path}: {exc}") from None
     except Exception as exc:
         raise CheckpointError(f"{path} is missing or has bad fields: {exc}") from None
-    dims = (state.theta.size, state.critic.size, state.multiplier.size)
-    if dims != tuple(expect_dims):
-        raise CheckpointError(f"{path} has dimensions {dims}, this run needs {tuple(expect_dims)}")
-    if state.constraint_avg.shape != state.multiplier.shape:
-        raise CheckpointError(f"{path}: constraint_avg has {state.constraint_avg.size} entries, "
-                              f"the multiplier {state.multiplier.size}")
-    for name in ("theta", "critic", "multiplier", "constraint_avg"):
-        if not np.all(np.isfinite(getattr(state, name))):
-            raise CheckpointError(f"{path}: {name} is not finite")
     return state, rng, round_done

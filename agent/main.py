@@ -20,6 +20,7 @@ from runtime.shell import ask, identity_of, serve, session_for, setup, stopped
 from runtime.transport import Transport, TransportError
 
 from . import checkpoint as ckpt
+from .learner import learner_from_config
 from .role import AgentRole
 
 LINGER = 30.0  # seconds a finished agent waits for the run's Stop before it exits anyway
@@ -108,8 +109,7 @@ def open_and_join(args, keys: Keys, wanted, resume: bool = True):
                   f"pass --checkpoint-dir DIR/checkpoints of its run directory)",
                   file=sys.stderr, flush=True)
         if wanted is not None and args.checkpoint_dir and resume:
-            saved = ckpt.load(args.checkpoint_dir, wanted,
-                              (game.actor_dim, game.critic_dim, game.n_constraints))
+            saved = ckpt.load(args.checkpoint_dir, wanted, learner_from_config(wanted, cfg, game))
         reply = ask_to_join(t, keys, wanted, args.connect_timeout)
         return t, cfg, game, saved, reply
     except BaseException:
@@ -153,12 +153,13 @@ def main(args) -> int:
         if saved is not None:
             state, rng, done = saved
             print(f"[agent {n}] resumes from its checkpoint of round {done} (lambda = "
-                  + ", ".join(repr(float(x)) for x in state.multiplier) + ")",
+                  + ", ".join(repr(float(x)) for x in state.multiplier[0]) + ")",
                   file=sys.stderr, flush=True)
 
         def save_checkpoint(agent):
             state, done = agent.committed
-            ckpt.save(args.checkpoint_dir, agent.id, state, agent.rng, done)
+            ckpt.save(args.checkpoint_dir, agent.id, agent.learner.state_arrays(state), agent.rng,
+                      done)
 
         checkpoint = save_checkpoint if args.checkpoint_dir else None
 

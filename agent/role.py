@@ -18,9 +18,7 @@ mixing stays doubly stochastic among those who take part.
 
 from __future__ import annotations
 
-import math
 import time
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,23 +26,12 @@ import numpy as np
 from runtime.config import Config, max_agents
 from runtime.keys import Keys
 from runtime.messages import Action, Gossip, Observation, Report, Weights
-from runtime.role import Role, TokenGrace
+from runtime.role import Resend, Role, TokenGrace
 from runtime.seeds import ROLE_AGENT, role_rng
 from runtime.transport import Transport
 
-from .dual import DualRule
-from .learner import (
-    AgentState,
-    LocalResult,
-    StepSizes,
-    Transition,
-    consensus_update,
-    local_update,
-    policy_table,
-    restart_tracker,
-    sample_action,
-    softmax_policy,
-)
+from .learner import Learner, Shared, learner_from_config
+from .rule import State
 
 RECORDER = "recorder"  # in our TokenGrace's schedule beside the neighbours' ids
 GOSSIP_WINDOW = 64  # rounds ahead a neighbour's gossip is buffered; further ahead is refused
@@ -61,11 +48,28 @@ class _Mixing:
     """The gossip of one round in progress."""
 
     round: int
-    local: LocalResult
     participants: frozenset  # agents that did the update of this round
     row: tuple | None = None  # (ids, weights) after folding; None until the weights arrive
     expected: set = field(default_factory=set)
     started: float = 0.0
+
+
+def fold_row(me: int, ids, weights, present) -> tuple[list, list, int]:
+    """Agent ``me``'s row of Xi^t restricted to the neighbours in ``present``: an absent
+    neighbour's weight folds into ``me``'s own (SPEC 6), summed in ascending id. The matrix
+    stays symmetric, so the mixing stays doubly stochastic among those who take part. Returns
+    (ids, weights, the position of ``me``), ascending id, ``me`` included."""
+    keep_ids, keep_w, own = [], [], 0.0
+    for j, xi in zip(ids, weights):
+        if j != me and j in present:
+            keep_ids.append(j)
+            keep_w.append(xi)
+        else:
+            own += xi
+    pos = sum(1 for j in keep_ids if j < me)
+    keep_ids.insert(pos, me)
+    keep_w.insert(pos, own)
+    return keep_ids, keep_w, pos
 
 
 def _same_step(a: Observation, b: Observation) -> bool:
@@ -83,25 +87,24 @@ class AgentRole(Role):
     name = "agent"
 
     def __init__(self, agent_id: int, cfg: Config, game, transport: Transport, keys: Keys,
-                 rng: np.random.Generator, state: AgentState | None = None,
+                 rng: np.random.Generator, state: State | None = None,
                  first_gossip_round: int = 0, log=None, clock=time.monotonic,
-                 checkpoint=None, max_agents: int = 1 << 16, env_timeout: float | None = None):
+                 checkpoint=None, max_agents: int = 1 << 16, env_timeout: float | None = None,
+                 learner: Learner | None = None):
         super().__init__(transport, keys, log)
         self.name = f"agent {agent_id}"
         self.id = agent_id
         self.cfg = cfg
         self.game = game
         self.rng = rng
-        self.steps = StepSizes.from_config(cfg)
-        self.dual = DualRule.from_config(cfg)
         self.b = np.asarray(game.b, dtype=float)
-        self.state = state or AgentState.initial(game.actor_dim, game.critic_dim,
-                                                 game.n_constraints, cfg.lambda_init)
+        # the learning rule and agent n's private state: the role only moves bytes to and from it
+        self.learner = learner if learner is not None else \
+            learner_from_config(agent_id, cfg, game, state)
         # Rows of Xi^t before this round do not list us (we were not a member yet): alone there.
         self.first_gossip_round = first_gossip_round
         self.clock = clock
         self.checkpoint = checkpoint  # callable(agent) or None
-        self._psi = [game.actor_features(agent_id, s) for s in range(game.n_states)]
         self.rows: dict[int, tuple] = {}
         self.inbox: dict[int, dict[int, tuple]] = {}
         self.dead: set[int] = set()
@@ -115,11 +118,10 @@ class AgentRole(Role):
         self.rounds_done = 0
         # the state after the last completed round: what a checkpoint saves (mid-round, the
         # live state holds an unmixed critic and a multiplier not yet stepped)
-        self.committed = (self.state, first_gossip_round)
+        self.committed = (self.learner.state, first_gossip_round)
         self.max_agents = max_agents
-        self.sent_reports: deque = deque(maxlen=reports_kept(cfg))  # encoded, oldest first
-        self.reports_sent = 0  # ever
-        self.recorder_gone: int | None = None  # reports_sent when the recorder's token went
+        self.reports = Resend(keys.report(agent_id), reports_kept(cfg))
+        self.recorder_gone: int | None = None  # reports sent when the recorder's token went
         self.recents = 0  # how many of the last reports go again while the recorder is due
         self._alts_cache = None
         # A missing environment must not leave us waiting forever: with ``env_timeout`` set
@@ -130,11 +132,11 @@ class AgentRole(Role):
         self.grace = TokenGrace.of(cfg, transport)
         # With a grace: our gossip of the last two rounds, per neighbour, to send again to one
         # whose token comes back (a neighbour is at most one mixing behind us).
-        self.sent_gossip: dict[int, deque] | None = {} if self.grace.seconds > 0 else None
+        self.sent_gossip: dict[int, Resend] | None = {} if self.grace.seconds > 0 else None
 
     @classmethod
     def from_config(cls, cfg: Config, game, transport: Transport, keys: Keys, agent_id: int,
-                    state: AgentState | None = None, rng: np.random.Generator | None = None,
+                    state: State | None = None, rng: np.random.Generator | None = None,
                     **kw) -> "AgentRole":
         """Agent ``agent_id`` of the run: a fresh generator from the run's seed unless one is
         resumed from a checkpoint with ``state``."""
@@ -188,17 +190,12 @@ class AgentRole(Role):
         mode), those sent since it went, and a few before, go again for a grace period."""
         if not alive:
             if self.recorder_gone is None:
-                self.recorder_gone = self.reports_sent
+                self.recorder_gone = self.reports.sent
         elif self.recorder_gone is not None:
-            self.recents = self.reports_sent - self.recorder_gone + 8
+            self.recents = self.reports.sent - self.recorder_gone + 8
             self.recorder_gone = None
-            self._reports_again(len(self.sent_reports))
+            self.reports.again(self.transport)
             self.grace.again(RECORDER, self.clock())
-
-    def _reports_again(self, count: int) -> None:
-        kept = self.sent_reports
-        for payload in list(kept)[max(0, len(kept) - count):]:
-            self.transport.put(self.keys.report(self.id), payload)
 
     def on_env(self, key: str, alive: bool) -> None:
         self.env_since = None if alive else self.clock()
@@ -247,11 +244,8 @@ class AgentRole(Role):
 
     def _gossip_again(self, n: int) -> None:
         sent = self.sent_gossip.get(n) if self.sent_gossip is not None else None
-        if not sent:
-            return
-        key = self.keys.gossip(n, self.id)
-        for payload in sent:
-            self.transport.put(key, payload)
+        if sent is not None:
+            sent.again(self.transport)
 
     # -- observations: the environment's step -----------------------------------------------------
 
@@ -316,7 +310,7 @@ class AgentRole(Role):
 
     def _act(self, k: int, s: int) -> None:
         """a_n^k ~ pi_{theta}( . | s^k), sent before any further learning work."""
-        a = sample_action(softmax_policy(self.state.theta, self._psi[s]), self.rng)
+        a = self.learner.act(s, self.rng)
         self.last_action = (k, a)
         self.transport.put(self.keys.action(self.id), Action(k, self.id, a).encode())
         if k == 0 and self.rounds_done == 0:
@@ -333,22 +327,12 @@ class AgentRole(Role):
         # and this round's alternatives at (s^{t+1}, a^{t+1}) are the next round's at s^t.
         alts_now = self._alternatives(s_now, members_now, actions_now, i)
         alts_next = self._alternatives(s_next, members_next, actions_next, j)
-        x = Transition(
-            cost=cost,
-            constraint_costs=g,
-            phi_now=alts_now[actions_now[i]],
-            phi_next=alts_next[actions_next[j]],
-            phi_alternatives=alts_now,
-            psi_now=self._psi[s_now],
-            own_action=actions_now[i],
-        )
         t = self.round
-        local = local_update(self.state, x, t, self.steps, self.b, self.cfg.theta_max, self.dual)
-        if members_next != members_now:
-            local = restart_tracker(local)
-        self.state = local.state  # theta^{t+1} already; critic is w~ until the mixing
+        # theta^{t+1} from here on; the critic is w~ until the mixing
+        self.learner.local(t, cost, g, s_now, actions_now[i], alts_now,
+                           alts_next[actions_next[j]], restart=members_next != members_now)
         participants = frozenset(members_now) & frozenset(members_next)
-        self.mixing = _Mixing(t, local, participants)
+        self.mixing = _Mixing(t, participants)
         self.round = t + 1
 
     def _alternatives(self, s, members, actions, i):
@@ -384,7 +368,7 @@ class AgentRole(Role):
     def on_gossip(self, msg: Gossip) -> None:
         if msg.recipient != self.id:
             return self.drop("gossip for another agent")
-        if msg.critic.shape != self.state.critic.shape or msg.multiplier.shape != self.b.shape \
+        if msg.critic.shape != (self.learner.critic_dim,) or msg.multiplier.shape != self.b.shape \
                 or msg.tracker.shape != self.b.shape:
             return self.drop("gossip vectors of the wrong size")
         current = self.mixing.round if self.mixing is not None else (self.round or 0)
@@ -397,7 +381,7 @@ class AgentRole(Role):
         box = self.inbox.setdefault(msg.round, {})
         if msg.sender in box:
             return self.drop("duplicate gossip")
-        box[msg.sender] = (msg.critic, msg.multiplier, msg.tracker)
+        box[msg.sender] = Shared(msg.critic, msg.multiplier, msg.tracker)
         if self.mixing is not None and self.mixing.round == msg.round:
             self._try_finish_mixing()
 
@@ -412,44 +396,27 @@ class AgentRole(Role):
         if row is None:
             return  # weights not here yet: on_weights resumes
         self.rows.pop(m.round, None)
-        ids, weights = row
-        keep_ids, keep_w, own = [], [], 0.0
-        for j, xi in zip(ids, weights):
-            if j == self.id:
-                own += xi
-            elif j in m.participants and j not in self.dead:
-                keep_ids.append(j)
-                keep_w.append(xi)
-            else:
-                own += xi  # absent neighbour: its weight folds into ours (SPEC 6)
-        critic, lam, y = m.local.state.critic, m.local.state.multiplier, m.local.state.tracker
-        if not math.isfinite(float(critic.sum()) + float(lam.sum()) + float(y.sum())
-                             + float(m.local.state.theta.sum())):
+        ids, weights, _own = fold_row(self.id, *row, m.participants - self.dead)
+        if not self.learner.finite():
             # gossip of it would be refused by every neighbour: say why, rather than stall
             return self.fail(f"the learning diverged at round {m.round}: the critic, the "
                              f"multiplier or the policy parameters are no longer finite "
                              f"(step sizes alpha0, beta0 or gamma0 too large?)")
-        if self.id == self.cfg.faulty_agent:
-            lam = self._faulty(lam)
-        for j in keep_ids:
-            payload = Gossip(m.round, self.id, j, critic, lam, y).encode()
-            self.transport.put(self.keys.gossip(j, self.id), payload)
-            if self.sent_gossip is not None:
-                self.sent_gossip.setdefault(j, deque(maxlen=2)).append(payload)
-        pos = sum(1 for j in keep_ids if j < self.id)
-        keep_ids.insert(pos, self.id)
-        keep_w.insert(pos, own)
-        m.row = (keep_ids, keep_w)
-        m.expected = set(keep_ids) - {self.id}
+        sh = self.learner.shared()
+        for j in ids:
+            if j == self.id:
+                continue
+            payload = Gossip(m.round, self.id, j, sh.critic, sh.multiplier, sh.tracker).encode()
+            if self.sent_gossip is None:
+                self.transport.put(self.keys.gossip(j, self.id), payload)
+            else:
+                if j not in self.sent_gossip:
+                    self.sent_gossip[j] = Resend(self.keys.gossip(j, self.id), 2)
+                self.sent_gossip[j].put(self.transport, payload)
+        m.row = (ids, weights)
+        m.expected = set(ids) - {self.id}
         m.started = self.clock()  # the deadline counts from when we could first gossip
         self._try_finish_mixing()
-
-    def _faulty(self, lam: np.ndarray) -> np.ndarray:
-        """What a faulty agent (config faulty_agent) gossips as its multiplier: plausible,
-        inside [0, lambda_max], but not its own. It learns honestly otherwise."""
-        if self.cfg.faulty_gossip == "lambda_max":
-            return np.full_like(lam, self.cfg.lambda_max)
-        return np.clip(lam + self.cfg.faulty_bias, 0.0, self.cfg.lambda_max)
 
     def _try_finish_mixing(self) -> None:
         m = self.mixing
@@ -458,30 +425,10 @@ class AgentRole(Role):
         box = self.inbox.get(m.round, {})
         if not m.expected <= box.keys():
             return
-        ids, w = m.row
-        # Neighbours that left after the row was made: fold their weight into ours.
-        own_extra = sum(xi for j, xi in zip(ids, w) if j != self.id and j not in box)
-        weights, critics, lams, trackers = [], [], [], []
-        for j, xi in zip(ids, w):
-            if j == self.id:
-                weights.append(xi + own_extra)
-                own = m.local.state
-                critics.append(own.critic)
-                lams.append(own.multiplier)
-                trackers.append(own.tracker)
-            elif j in box:
-                weights.append(xi)
-                critic, lam, y = box[j]
-                critics.append(critic)
-                lams.append(lam)
-                trackers.append(y)
-        trim = None
-        if self.cfg.consensus == "trimmed":
-            trim = ([j for j in ids if j == self.id or j in box].index(self.id), self.cfg.trim_f)
-        self.state = consensus_update(m.local, m.round, np.asarray(weights), critics, lams,
-                                      self.steps, self.b, self.cfg.lambda_max, trackers,
-                                      self.dual, trim)
-        self.committed = (self.state, m.round + 1)
+        # neighbours that left after the row was made fold into our weight too
+        ids, weights, own = fold_row(self.id, *m.row, box.keys())
+        self.learner.mix(m.round, weights, [box[j] for j in ids if j != self.id], own)
+        self.committed = (self.learner.state, m.round + 1)
         self.inbox.pop(m.round, None)
         for r in [r for r in self.inbox if r <= m.round]:
             del self.inbox[r]
@@ -508,7 +455,7 @@ class AgentRole(Role):
             self._gone(n)
         for n in self.grace.due(now):
             if n == RECORDER:
-                self._reports_again(self.recents)
+                self.reports.again(self.transport, self.recents)
             else:
                 self._gossip_again(n)
         if self.env_timeout is not None and not self.finished and self.env_since is not None:
@@ -533,17 +480,15 @@ class AgentRole(Role):
     # -- reporting --------------------------------------------------------------------------------
 
     def policy(self) -> np.ndarray:
-        return policy_table(self.state.theta, self._psi)
+        return self.learner.policy_table()
 
     def _report(self, done: int) -> None:
         evaluate = done % self.cfg.eval_every == 0 or done == self.cfg.steps
         table = self.policy() if evaluate else None
-        payload = Report(done, self.id, self.state.multiplier, self.state.critic,
+        payload = Report(done, self.id, self.learner.multiplier, self.learner.critic,
                          None if table is None else table.ravel(), self.game.n_states,
                          self.game.n_actions).encode()
-        self.sent_reports.append(payload)
-        self.reports_sent += 1
-        self.transport.put(self.keys.report(self.id), payload)
+        self.reports.put(self.transport, payload)
 
     def _finish(self) -> None:
         if self.checkpoint is not None:

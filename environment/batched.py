@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cournot import N_LEVELS, Cournot, _mix, _to_unit, transition_p
+from .cournot import N_LEVELS, Cournot, _mix, _to_unit, market_step
 
 _sum = np.add.reduce
 
@@ -54,19 +54,8 @@ class BatchedCournot:
 
     def step(self, state: int, actions: np.ndarray, rng: np.random.Generator):
         """``Cournot.step`` of the whole market: (next_state, c (N,), g (N, 1)), same draws."""
-        n = self.n
-        total = int(_sum(actions))
-        q = total / N_LEVELS
-        x = n - self.state_values[state] * q
-        a = actions / N_LEVELS
-        h = self.game.h
-        c = -(x * a - h * a)
-        g = self.m * x
-        next_state = int(rng.binomial(N_LEVELS, transition_p(q, n)))
-        if self.game.noise > 0:
-            c = c + rng.normal(0.0, self.game.noise, size=n)
-            g = g + rng.normal(0.0, self.game.noise, size=(n, 1))
-        return next_state, c, g
+        return market_step(self.state_values[state], actions, self.m, self.game.h,
+                           self.game.noise, rng)
 
     # -- features ---------------------------------------------------------------------------------
 

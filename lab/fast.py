@@ -1,10 +1,9 @@
 """The in-process fast path: all N agents' states as arrays, one Python loop over rounds.
 
-The learning rule is the one of agent/learner.py (SPEC 2), written over a leading agent axis:
-``batched_local_update`` is ``local_update`` for every agent at once and ``batched_consensus``
-is ``consensus_update`` for every agent at once; tests/test_fast.py checks both against the
-per-agent functions, and whole runs against ``cmarl.loopback_run.run_loopback``. What the per-agent
-runtime spreads over messages is here one round of straight-line code, in the runtime's order:
+The learning rule is agent/rule.py's, the one every agent process runs with N = 1, here called
+once a round for all N agents; tests/test_fast.py checks whole runs against
+``cmarl.loopback_run.run_loopback``. What the per-agent runtime spreads over messages is here one
+round of straight-line code, in the runtime's order:
 
     round t: env step k = t+1 (s^{t+2}, c^{t+2}, g^{t+2})   -- the environment's generator
              local update of round t (steps 1, 4-10)          -- needs (s^t, a^t) -> (s^{t+1}, a^{t+1})
@@ -29,12 +28,11 @@ Modes (the baselines of docs/results.md):
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
-
 import numpy as np
 
-from agent.dual import DualRule, tracking_step
-from agent.learner import StepSizes
+from agent.dual import DualRule
+from agent.policy import policy_from_config
+from agent.rule import State, StepSizes, Transitions, consensus_update, local_update, sample
 from environment import game_from_config
 from environment.batched import batched_view
 from environment.evaluation import evaluator, run_bound
@@ -49,123 +47,29 @@ UNIFORM_BLOCK = 4096  # action uniforms drawn ahead per agent (the same stream a
 WEIGHT_BLOCK = 256  # consensus matrices generated ahead
 
 
-# -- the learning rule over an agent axis ---------------------------------------------------------
+# -- the baselines' step 11 -----------------------------------------------------------------------
 
 
-@dataclass(slots=True)
-class BatchState:
-    """AgentState of every agent stacked on axis 0 (row n = agent ids[n])."""
-
-    theta: np.ndarray  # (N, actor_dim)
-    critic: np.ndarray  # (N, critic_dim)
-    multiplier: np.ndarray  # (N, K)
-    constraint_avg: np.ndarray  # (N, K)
-    lagrangian_avg: np.ndarray  # (N,)
-    tracker: np.ndarray  # (N, K)
-    tracker_prev: np.ndarray  # (N, K)
-
-    @staticmethod
-    def initial(n: int, actor_dim: int, critic_dim: int, n_constraints: int,
-                lambda_init: float) -> "BatchState":
-        return BatchState(np.zeros((n, actor_dim)), np.zeros((n, critic_dim)),
-                          np.full((n, n_constraints), float(lambda_init)),
-                          np.zeros((n, n_constraints)), np.zeros(n),
-                          np.zeros((n, n_constraints)), np.zeros((n, n_constraints)))
-
-
-_add, _max = np.add.reduce, np.maximum.reduce
-
-
-def batched_softmax(theta: np.ndarray, psi: np.ndarray) -> np.ndarray:
-    """softmax_policy for every agent: theta (N, d), psi (N, A, d) -> pi (N, A)."""
-    z = np.matmul(psi, theta[:, :, None])[:, :, 0]
-    z = np.exp(z - _max(z, axis=1, keepdims=True))
-    return z / _add(z, axis=1, keepdims=True)
-
-
-def batched_sample(pi: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """sample_action for every agent from its uniform u_n: the number of cumulative
-    probabilities <= u_n sum(pi_n) (searchsorted, side right), capped at A - 1."""
-    cs = np.cumsum(pi, axis=1)
-    idx = _add(cs <= (u * _add(pi, axis=1))[:, None], axis=1)
-    return np.minimum(idx, pi.shape[1] - 1)
-
-
-def batched_local_update(state: BatchState, cost, g, phi_alternatives, phi_next, psi_now, own,
-                         alpha: float, beta: float, b, theta_max: float, rows=None,
-                         dual: DualRule | None = None):
-    """Steps 1 and 4-10 of round t for every agent (agent/learner.py ``local_update``), with
-    (alpha, beta) = StepSizes.at(t)[:2].
-
-    cost (N,), g (N, K), phi_alternatives (N, A, dC) at (s^t, a^t), phi_next (N, dC),
-    psi_now (N, A, dA) at s^t, own (N,) = a^t. Returns (state with w~ as critic, G^t).
-    """
-    rows = np.arange(len(own)) if rows is None else rows
-    w = state.critic
-    L = state.lagrangian_avg
-    lam = state.multiplier if dual is None else \
-        dual.lagrangian_multiplier(state.multiplier, state.tracker, state.tracker_prev, b)
-    l = cost + _add(lam * (g - b), axis=1)  # (1)
-    q_alt = np.matmul(phi_alternatives, w[:, :, None])[:, :, 0]  # Q(s^t, (a', a_-n); w^t)
-    q_now = q_alt[rows, own]  # Q(s^t, a^t; w^t)
-    q_next = _add(phi_next * w, axis=1)
-    delta = l - L + q_next - q_now  # (4)
-    lagrangian_avg = L + alpha * (l - L)  # (5)
-    critic = w + (alpha * delta)[:, None] * phi_alternatives[rows, own]  # (6) w~
-    G = state.constraint_avg
-    constraint_avg = G + alpha * (g - G)  # (7)
-    pi = batched_softmax(state.theta, psi_now)
-    adv = q_now - _add(pi * q_alt, axis=1)  # (8), with w^t and pi(.|s^t)
-    score = psi_now[rows, own] - np.matmul(pi[:, None, :], psi_now)[:, 0, :]  # (9)
-    theta = state.theta - (beta * adv)[:, None] * score  # (10)
-    if theta_max != np.inf:
-        theta = np.minimum(np.maximum(theta, -theta_max), theta_max)  # P_Theta
-    return BatchState(theta, critic, state.multiplier, constraint_avg, lagrangian_avg,
-                      state.tracker, state.tracker_prev), G
-
-
-def mix(weights: np.ndarray, vectors: np.ndarray) -> np.ndarray:
-    """Row n: sum_j xi_{nj} v_j, accumulated in ascending j one term at a time (a reduction
-    over a non-contiguous axis runs in index order), as learner.consensus does; zero weights
-    add exact zeros."""
-    return _add(weights[:, :, None] * vectors[None, :, :], axis=1)
-
-
-def batched_consensus(local: BatchState, constraint_before, weights, gamma: float, b,
-                      lambda_max: float, mode: str = "distributed",
-                      dual: DualRule | None = None) -> BatchState:
-    """Step 11 for every agent (learner ``consensus_update``), or its baseline variants: the
-    multiplier step P_Lambda[mixed + gamma_t (G_n^t - b)] with Lambda = [0, lambda_max] (the
-    integral term of ``dual``), and the tracking step of agent/dual.py.
-
-    Baselines: ``centralized`` shares one multiplier stepped on the exact mean of the G_n^t, and
-    its tracker is the exact mean of the G_n^{t+1}; ``independent`` steps each multiplier on its
-    own G_n^t, and its tracker is its own G_n^{t+1}."""
+def baseline_consensus(local: State, constraint_before, gamma: float, b, dual: DualRule,
+                       mode: str) -> State:
+    """Step 11 of the baselines that are not the paper's method (the method itself is
+    agent/rule.py's ``consensus_update``): ``centralized`` shares one multiplier stepped on the
+    exact mean of the G_n^t, averages the critics exactly, and its tracker is the exact mean of
+    the G_n^{t+1}; ``independent`` steps each multiplier on its own G_n^t, mixes nothing, and its
+    tracker is its own G_n^{t+1}."""
     G = local.constraint_avg  # G^{t+1}
-    rule = DualRule("paper", lambda_max) if dual is None else dual
-
-    def step(mixed, g_before):
-        return rule.integral_step(mixed, gamma, g_before, b)
-
     if mode == "centralized":
         n = local.critic.shape[0]
         critic = np.broadcast_to(local.critic.mean(axis=0), local.critic.shape).copy()
-        shared = step(local.multiplier[0], constraint_before.mean(axis=0))
-        multiplier = np.broadcast_to(shared, (n, shared.size)).copy()
+        one = dual.integral_step(local.multiplier[0], gamma, constraint_before.mean(axis=0), b)
+        multiplier = np.broadcast_to(one, (n, one.size)).copy()
         tracker = np.broadcast_to(G.mean(axis=0), G.shape).copy()
-    elif mode == "independent":
-        critic = local.critic
-        multiplier = step(local.multiplier, constraint_before)
-        tracker = G.copy()
     else:
-        k = local.multiplier.shape[1]
-        mixed = mix(weights, np.concatenate((local.critic, local.multiplier, local.tracker),
-                                            axis=1))
-        critic, lam, y = mixed[:, :-2 * k], mixed[:, -2 * k:-k], mixed[:, -k:]
-        multiplier = step(lam, constraint_before)
-        tracker = tracking_step(y, G, constraint_before)
-    return BatchState(local.theta, critic, multiplier, G, local.lagrangian_avg, tracker,
-                      local.tracker)
+        critic = local.critic
+        multiplier = dual.integral_step(local.multiplier, gamma, constraint_before, b)
+        tracker = G.copy()
+    return State(local.theta, critic, multiplier, G, local.lagrangian_avg, tracker,
+                 local.tracker)
 
 
 # -- the random streams ---------------------------------------------------------------------------
@@ -209,24 +113,18 @@ class Uniforms:
 # -- the run --------------------------------------------------------------------------------------
 
 
-def policy_tables(theta: np.ndarray, actor_table: np.ndarray) -> np.ndarray:
-    """pi_theta_n(.|s) of every agent and state, (N, S, A): learner.policy_table, batched."""
-    n, S, A, d = actor_table.shape
-    z = np.matmul(actor_table.reshape(n, S * A, d), theta[:, :, None]).reshape(n, S, A)
-    z = np.exp(z - z.max(axis=2, keepdims=True))
-    return z / z.sum(axis=2, keepdims=True)
-
-
 def run_fast(cfg: Config, out_dir: str, mode: str = "distributed", progress=None,
              figures: bool = True, bound=None) -> dict:
     """One run of cfg on the fast path; writes the run directory of run_loopback (config.toml,
     metrics.csv, summary.json, policy.npy, figures) and returns the summary."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
-    if cfg.consensus != "mean" or cfg.faulty_agent >= 0:
-        raise ConfigError("the fast path mixes by the paper's mean with honest agents only: "
-                          "run consensus = trimmed or a faulty_agent on the loopback or Zenoh "
-                          "transport")
+    if cfg.faulty_agent >= 0:
+        raise ConfigError("the fast path runs honest agents only: run a faulty_agent on the "
+                          "loopback or Zenoh transport")
+    if cfg.consensus == "trimmed" and mode != "distributed":
+        raise ConfigError(f"the {mode} baseline mixes nothing to trim: consensus = trimmed "
+                          f"runs in the distributed mode")
     game = game_from_config(cfg)
     bound = run_bound(cfg, game) if bound is None else bound
     ids = list(range(cfg.agents))
@@ -247,32 +145,34 @@ def _loop(cfg: Config, bg, writer: MetricsFile, mode: str, progress) -> None:
     n, T = bg.n, cfg.steps
     steps = StepSizes.from_config(cfg)
     b = np.asarray(bg.game.b, dtype=float)
-    theta_max, lambda_max = cfg.theta_max, cfg.lambda_max
+    theta_max = cfg.theta_max
     dual = DualRule.from_config(cfg)
+    policy = policy_from_config(cfg, bg.actor_dim)
+    trim_f = cfg.trim_f if cfg.consensus == "trimmed" else 0
     env_rng = role_rng(cfg.seed, ROLE_ENV)
     uniforms = Uniforms([role_rng(cfg.seed, ROLE_AGENT, i) for i in range(n)])
     weights = WeightStream(cfg, n, role_rng(cfg.seed, ROLE_TOPOLOGY)) \
         if mode == "distributed" else None
     psi = bg.actor_table
     psi_at = [np.ascontiguousarray(psi[:, s]) for s in range(bg.n_states)]  # psi_n(s, .)
-    state = BatchState.initial(n, bg.actor_dim, bg.critic_dim, bg.game.n_constraints,
-                               cfg.lambda_init)
+    state = State.initial(policy.initial(bg.ids, cfg.seed), bg.critic_dim,
+                          bg.game.n_constraints, cfg.lambda_init)
     log_every, eval_every = cfg.log_every, cfg.eval_every
     rows = bg.rows
 
-    def act(s):
-        return batched_sample(batched_softmax(state.theta, psi_at[s]), uniforms.next())
+    def act(theta, s):
+        return sample(policy.forward(theta, psi_at[s])[0], uniforms.next())
 
     s0 = bg.game.initial_state(env_rng)
-    a0 = act(s0)
+    a0 = act(state.theta, s0)
     exact, ids = evaluator(bg.game), bg.ids
 
     def row(r, tables):
         writer.write(r, ids, state.multiplier, state.critic, tables, exact)
 
-    row(0, policy_tables(state.theta, psi))  # the agents' first report
+    row(0, policy.tables(state.theta, psi))  # the agents' first report
     s1, c1, g1 = bg.step(s0, a0, env_rng)
-    a1 = act(s1)
+    a1 = act(state.theta, s1)
     s_now, a_now = s0, a0
     s_next, a_next, c_next, g_next = s1, a1, c1, g1
     alts_now = bg.critic_alternatives(s_now, a_now)
@@ -280,19 +180,19 @@ def _loop(cfg: Config, bg, writer: MetricsFile, mode: str, progress) -> None:
     for t in range(T):
         if t + 1 < T:  # the environment's step k = t + 1
             s_after, c_after, g_after = bg.step(s_next, a_next, env_rng)
-        alpha, beta, gamma = steps.at(t)
-        local, g_before = batched_local_update(
-            state, c_next, g_next, alts_now, alts_next[rows, a_next], psi_at[s_now], a_now,
-            alpha, beta, b, theta_max, rows, dual)
+        x = Transitions(c_next, g_next, alts_now, alts_next[rows, a_next], psi_at[s_now], a_now)
+        local, g_before = local_update(state, x, t, steps, b, theta_max, policy, dual)
         if t + 2 <= T:
-            a_after = batched_sample(batched_softmax(local.theta, psi_at[s_after]),
-                                     uniforms.next())
-        xi = weights.next() if weights is not None else None
-        state = batched_consensus(local, g_before, xi, gamma, b, lambda_max, mode, dual)
+            a_after = act(local.theta, s_after)
+        if weights is not None:
+            state = consensus_update(local, g_before, t, weights.next(), steps, b, dual,
+                                     trim_f=trim_f)
+        else:
+            state = baseline_consensus(local, g_before, steps.at(t)[2], b, dual, mode)
         done = t + 1
         if done % log_every == 0 or done == T:
             evaluate = done % eval_every == 0 or done == T
-            row(done, policy_tables(state.theta, psi) if evaluate else None)
+            row(done, policy.tables(state.theta, psi) if evaluate else None)
             if progress is not None:
                 progress(done)
         if done < T:

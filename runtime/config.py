@@ -26,7 +26,8 @@ GENERATORS = ("erdos_renyi", "ring", "complete", "pairwise")
 TRANSPORTS = ("loopback", "zenoh")
 DUALS = ("paper", "pid")  # agent/dual.py
 CONSENSUS = ("mean", "trimmed")  # agent/learner.py
-FAULTY_GOSSIP = ("lambda_max", "bias")  # agent/role.py
+FAULTY_GOSSIP = ("lambda_max", "bias")  # agent/learner.py
+POLICIES = ("linear_softmax", "mlp_softmax")  # agent/policy.py
 
 
 class ConfigError(ValueError):
@@ -65,6 +66,13 @@ class Config:
     theta_max: float = _f(math.inf, "actor box [-theta_max, theta_max]^d; inf turns it off")
     lambda_max: float = _f(30.0, "multiplier box [0, lambda_max]; must exceed the LP multiplier")
     lambda_init: float = _f(0.0, "initial multiplier estimate of every agent")
+    # -- the policy parameterization (agent/policy.py)
+    policy: str = _f("linear_softmax", "policy parameterization over the actor features: "
+                     "linear_softmax (the paper's) or mlp_softmax (one hidden layer of "
+                     "mlp_hidden tanh units); theta_max bounds every parameter")
+    mlp_hidden: int = _f(32, "mlp_softmax: hidden tanh units")
+    mlp_init: float = _f(1.0, "mlp_softmax: the hidden layer starts at normal weights of std "
+                         "mlp_init / sqrt(actor_dim) (LeCun), the rest at 0 (a uniform policy)")
     # -- the dual rule (agent/dual.py)
     dual: str = _f("paper", "multiplier rule: paper (the projected gossiped step) or pid (that "
                    "step as the I term, plus P and D terms on a gossiped tracking estimate)")
@@ -450,6 +458,11 @@ def validate(cfg: Config) -> Config:
         0 <= cfg.lambda_init <= cfg.lambda_max,
         f"lambda_init must lie in [0, lambda_max={cfg.lambda_max}], got {cfg.lambda_init}",
     )
+    need(cfg.policy in POLICIES,
+         f"policy must be one of {', '.join(POLICIES)}, got {cfg.policy!r}")
+    need(1 <= cfg.mlp_hidden <= 4096, f"mlp_hidden must lie in [1, 4096], got {cfg.mlp_hidden}")
+    need(math.isfinite(cfg.mlp_init) and 0 < cfg.mlp_init <= 100,
+         f"mlp_init must be a number in (0, 100], got {cfg.mlp_init}")
     need(cfg.dual in DUALS, f"dual must be one of {', '.join(DUALS)}, got {cfg.dual!r}")
     for name in ("pid_kp", "pid_kd", "pid_margin", "pid_i_margin"):
         value = getattr(cfg, name)

@@ -8,7 +8,7 @@ clock for deadlines; nothing in a fault-free run depends on it.
 from __future__ import annotations
 
 import sys
-from collections import Counter
+from collections import Counter, deque
 
 from runtime.keys import Keys
 from runtime.messages import MessageError, Stop, decode
@@ -68,6 +68,28 @@ class Role:
 
 
 RESEND_EVERY = 0.25  # seconds between sends again to a holder whose token came back
+
+
+class Resend:
+    """The last ``keep`` payloads put on one key, oldest first, to put again when what they
+    were sent to may have missed them (its token went and came back, or it was restarted and
+    resumed from a checkpoint). ``sent`` counts every put ever made through it."""
+
+    def __init__(self, key: str, keep: int):
+        self.key = key
+        self.kept: deque = deque(maxlen=keep)
+        self.sent = 0
+
+    def put(self, transport: Transport, payload: bytes) -> None:
+        self.kept.append(payload)
+        self.sent += 1
+        transport.put(self.key, payload)
+
+    def again(self, transport: Transport, count: int | None = None) -> None:
+        """Put the last ``count`` kept payloads again (all of them by default), in order."""
+        kept = list(self.kept)
+        for payload in kept[max(0, len(kept) - (len(kept) if count is None else count)):]:
+            transport.put(self.key, payload)
 
 
 class TokenGrace:

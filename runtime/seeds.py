@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 ROLE_ENV, ROLE_TOPOLOGY, ROLE_AGENT = 1, 2, 3
+ROLE_POLICY = 4  # an agent's initial policy parameters, where they are random (agent/policy.py)
 
 
 def role_rng(seed: int, role: int, agent: int = 0) -> np.random.Generator:

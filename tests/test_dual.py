@@ -1,6 +1,6 @@
 """The dual rules of agent/dual.py: the paper's projected step and the distributed PID
-Lagrangian, against hand arithmetic; the tracking invariant as a property test; one round of
-the learner with each rule."""
+Lagrangian, against hand arithmetic, one agent (N = 1) and row by row; one round of the rule
+with each; the tracker's restart; the tracking invariant as a property test."""
 
 from __future__ import annotations
 
@@ -10,90 +10,171 @@ import numpy as np
 import pytest
 
 from agent.dual import DualRule, tracking_step
-from agent.learner import (LocalResult, consensus, consensus_update, local_update,
-                           multiplier_step, restart_tracker)
-from runtime.config import ConfigError, load_config
+from agent.learner import Learner
+from agent.rule import State, consensus_update, local_update, restart_tracker, shared
+from runtime.config import Config, ConfigError, load_config
 from topology.weights import make_generator
 
-from test_learner import ALPHA, GAMMA, PAPER_STEPS, T, tiny_state, tiny_transition
+from test_learner import (ALPHA, GAMMA, LIN, PAPER_STEPS, T, TinyGame, assert_same,
+                          local_in_batch, one_state, row_of, stack, tiny_state, tiny_transition)
 
 B = np.array([0.75])
 PID = DualRule("pid", lambda_max=30.0, kp=2.0, kd=3.0, margin=0.1, i_margin=0.05)
 
 
 def test_paper_rule_is_the_seed_step():
+    """The paper's rule: step 1 uses lambda_n^t itself, and step 11 is
+    P_Lambda[mixed + gamma (G^t - b)] on [0, lambda_max], row by row."""
     rule = DualRule.from_config(load_config("paper"))
-    lam, y, y_prev = np.array([0.5]), np.array([5.0]), np.array([-5.0])
+    assert (rule.kind, rule.lambda_max) == ("paper", 30.0)
+    lam, y, y_prev = np.array([[0.5]]), np.array([[5.0]]), np.array([[-5.0]])
     assert rule.lagrangian_multiplier(lam, y, y_prev, B) is lam  # step 1 uses lambda_n^t
     rng = np.random.default_rng(0)
     for _ in range(200):
-        mixed, g = rng.uniform(0, 30, 1), rng.uniform(0, 2, 1)
+        n = int(rng.integers(1, 4))
+        mixed, g = rng.uniform(0, 30, (n, 1)), rng.uniform(0, 2, (n, 1))
         gamma = float(rng.uniform(0, 3))
         assert np.array_equal(rule.integral_step(mixed, gamma, g, B),
-                              multiplier_step(mixed, gamma, g, B, 30.0))
+                              np.minimum(np.maximum(mixed + gamma * (g - B), 0.0), 30.0))
 
 
 def test_pid_multiplier_by_hand():
-    lam, y, y_prev = np.array([0.5]), np.array([0.8]), np.array([0.7])
+    """lambda_eff = P_Lambda[lambda + Kp (y - (b - margin)) + Kd (y - y_prev)], by hand."""
+    lam, y, y_prev = np.array([[0.5]]), np.array([[0.8]]), np.array([[0.7]])
     # 0.5 + Kp (0.8 - (0.75 - 0.1)) + Kd (0.8 - 0.7) = 0.5 + 2 * 0.15 + 3 * 0.1 = 1.1
-    assert PID.lagrangian_multiplier(lam, y, y_prev, B)[0] == pytest.approx(1.1, abs=1e-14)
+    assert PID.lagrangian_multiplier(lam, y, y_prev, B)[0, 0] == pytest.approx(1.1, abs=1e-14)
     # below the target the P term pulls it down, and P_Lambda stops it at 0
-    assert PID.lagrangian_multiplier(lam, np.array([0.3]), np.array([0.3]), B)[0] == 0.0
+    assert PID.lagrangian_multiplier(lam, np.array([[0.3]]), np.array([[0.3]]), B)[0, 0] == 0.0
     # and at lambda_max above
     small = DualRule("pid", lambda_max=1.0, kp=2.0, kd=3.0, margin=0.1)
-    assert small.lagrangian_multiplier(lam, y, y_prev, B)[0] == 1.0
+    assert small.lagrangian_multiplier(lam, y, y_prev, B)[0, 0] == 1.0
 
 
 def test_pid_integral_step_by_hand():
+    """The I term aims at b - i_margin: P_Lambda[mixed + gamma (G^t - (b - i_margin))]."""
     # P_Lambda[0.4 + 0.5 (0.9 - (0.75 - 0.05))] = 0.4 + 0.5 * 0.2 = 0.5
-    out = PID.integral_step(np.array([0.4]), 0.5, np.array([0.9]), B)
-    assert out[0] == pytest.approx(0.5, abs=1e-14)
-    assert PID.integral_step(np.array([0.0]), 1.0, np.array([0.1]), B)[0] == 0.0
-    assert PID.integral_step(np.array([29.9]), 1.0, np.array([1.0]), B)[0] == 30.0
+    out = PID.integral_step(np.array([[0.4]]), 0.5, np.array([[0.9]]), B)
+    assert out[0, 0] == pytest.approx(0.5, abs=1e-14)
+    assert PID.integral_step(np.array([[0.0]]), 1.0, np.array([[0.1]]), B)[0, 0] == 0.0
+    assert PID.integral_step(np.array([[29.9]]), 1.0, np.array([[1.0]]), B)[0, 0] == 30.0
 
 
 def test_tracking_step_by_hand():
-    np.testing.assert_allclose(tracking_step(np.array([0.6]), np.array([0.9]), np.array([0.7])),
-                               [0.8], rtol=1e-14)
+    """y^{t+1} = mixed y + G^{t+1} - G^t: 0.6 + 0.9 - 0.7 = 0.8."""
+    np.testing.assert_allclose(tracking_step(np.array([[0.6]]), np.array([[0.9]]),
+                                             np.array([[0.7]])), [[0.8]], rtol=1e-14)
+
+
+def test_dual_rules_act_row_by_row():
+    """Three agents (K = 2) at once: each row of lagrangian_multiplier, integral_step and
+    tracking_step is that agent's N = 1 call, bit for bit."""
+    rng = np.random.default_rng(1)
+    b = np.array([0.75, 0.5])
+    lam, y, y_prev, g = (rng.uniform(0, 3, (3, 2)) for _ in range(4))
+    for rule in (PID, DualRule("paper", 2.0), DualRule("pid", 2.0, 5.0, 0.0, 0.2, 0.0)):
+        eff = rule.lagrangian_multiplier(lam, y, y_prev, b)
+        step = rule.integral_step(lam, 0.7, g, b)
+        for n in range(3):
+            r = slice(n, n + 1)
+            assert np.array_equal(eff[r], rule.lagrangian_multiplier(lam[r], y[r], y_prev[r], b))
+            assert np.array_equal(step[r], rule.integral_step(lam[r], 0.7, g[r], b))
+    track = tracking_step(lam, y, g)
+    for n in range(3):
+        assert np.array_equal(track[n:n + 1], tracking_step(lam[n:n + 1], y[n:n + 1],
+                                                            g[n:n + 1]))
 
 
 def test_one_round_with_the_pid_rule_by_hand():
+    """Step 1 with lambda_eff (here projected to 0), then step 11 with a neighbour: the I term
+    against b - i_margin with G^t, and the tracker mixed and moved by G^{t+1} - G^t."""
     state, x = tiny_state(), tiny_transition()  # lambda 0.5, y 0.3, y_prev 0.25, G 0.2, c 2
-    res = local_update(state, x, T, PAPER_STEPS, B, math.inf, PID)
+    local, before = local_in_batch(state, x, T, PAPER_STEPS, B, math.inf, LIN, PID)
     eff = max(0.5 + 2.0 * (0.3 - 0.65) + 3.0 * (0.3 - 0.25), 0.0)  # 0.5 - 0.7 + 0.15 < 0
     assert eff == 0.0
     l = 2.0 + eff * (0.9 - 0.75)  # (1) with lambda_eff
-    assert res.state.lagrangian_avg == pytest.approx(0.1 + ALPHA * (l - 0.1), rel=1e-14)
-    np.testing.assert_array_equal(res.state.multiplier, [0.5])  # the I term waits for step 11
-    # step 11 with a neighbour: mix lambda and y with weights (0.75, 0.25)
-    w = np.array([0.75, 0.25])
-    new = consensus_update(res, T, w, [res.state.critic, np.zeros(3)], [np.array([0.5]),
-                           np.array([1.5])], PAPER_STEPS, B, 30.0,
-                           [np.array([0.3]), np.array([0.7])], PID)
+    assert local.lagrangian_avg[0] == pytest.approx(0.1 + ALPHA * (l - 0.1), rel=1e-14)
+    np.testing.assert_array_equal(local.multiplier, [[0.5]])  # the I term waits for step 11
+    # step 11 with a neighbour (agent 1, after it): mix lambda and y with weights (0.75, 0.25)
+    other = np.concatenate((np.zeros(3), [1.5], [0.7]))  # [w~ | lambda | y] of agent 1
+    vectors = np.stack([shared(local)[0], other])
+    new = consensus_update(local, before, T, np.array([[0.75, 0.25]]), PAPER_STEPS, B, PID,
+                           vectors, np.array([0]))
     mixed_lam = 0.75 * 0.5 + 0.25 * 1.5
-    assert new.multiplier[0] == pytest.approx(mixed_lam + GAMMA * (0.2 - 0.70), abs=1e-14)
+    assert new.multiplier[0, 0] == pytest.approx(mixed_lam + GAMMA * (0.2 - 0.70), abs=1e-14)
     g_new = 0.2 + ALPHA * (0.9 - 0.2)
-    assert new.tracker[0] == pytest.approx(0.75 * 0.3 + 0.25 * 0.7 + g_new - 0.2, abs=1e-14)
-    assert new.tracker_prev[0] == 0.3  # y^t, for the next round's derivative
+    assert new.tracker[0, 0] == pytest.approx(0.75 * 0.3 + 0.25 * 0.7 + g_new - 0.2, abs=1e-14)
+    assert new.tracker_prev[0, 0] == 0.3  # y^t, for the next round's derivative
+    np.testing.assert_allclose(new.critic, 0.75 * local.critic, rtol=1e-14)
 
 
 def test_the_paper_rule_leaves_a_round_as_it_was():
+    """local_update with the paper's DualRule is the default (no rule) bit for bit."""
     state, x = tiny_state(), tiny_transition()
     rule = DualRule.from_config(load_config("paper"))
-    a = local_update(state, x, T, PAPER_STEPS, B, math.inf)
-    b = local_update(state, x, T, PAPER_STEPS, B, math.inf, rule)
-    for name in ("theta", "critic", "multiplier", "constraint_avg"):
-        assert np.array_equal(getattr(a.state, name), getattr(b.state, name))
-    assert a.state.lagrangian_avg == b.state.lagrangian_avg
+    a, ga = local_update(state, x, T, PAPER_STEPS, B, math.inf, LIN)
+    b, gb = local_update(state, x, T, PAPER_STEPS, B, math.inf, LIN, rule)
+    assert_same(a, b)
+    assert np.array_equal(ga, gb)
+
+
+# --------------------------------------------------------------------------- tracker restarts
+
+
+def test_restart_tracker_by_hand():
+    """restart_tracker: y^t := G^t and y^{t-1} := G^t, each agent its own; nothing else moves."""
+    local, before = local_update(tiny_state(), tiny_transition(), T, PAPER_STEPS, B, math.inf,
+                                 LIN)
+    new = restart_tracker(local, before)  # G^t = 0.2, not G^{t+1} = 0.2 + 0.7 alpha
+    np.testing.assert_array_equal(new.tracker, [[0.2]])
+    np.testing.assert_array_equal(new.tracker_prev, [[0.2]])
+    for name in ("theta", "critic", "multiplier", "constraint_avg", "lagrangian_avg"):
+        assert np.array_equal(getattr(new, name), getattr(local, name)), name
+    np.testing.assert_array_equal(local.tracker, [[0.3]])  # the input is not modified
+    # three agents: row n restarts at its own G_n
+    many = stack([local, one_state(G=(0.9,)), one_state(G=(0.4,))])
+    g = np.array([[0.2], [0.9], [0.4]])
+    out = restart_tracker(many, g)
+    np.testing.assert_array_equal(out.tracker, g)
+    np.testing.assert_array_equal(out.tracker_prev, g)
+    for n in range(3):
+        assert_same(row_of(out, n), restart_tracker(row_of(many, n), g[n:n + 1]))
+
+
+def test_learner_restarts_its_tracker_when_the_market_changed():
+    """Learner.local(restart=True) restarts y at G^t before step 11; then step 11's derivative
+    term starts from there (y^{t-1} = G^t)."""
+    x = tiny_transition()
+    args = (T, 2.0, np.array([0.9]), 0, 0, x.phi_alternatives[0], x.phi_next[0])
+    kept, restarted = (Learner(1, Config(), TinyGame([np.eye(2)]), tiny_state())
+                       for _ in range(2))
+    kept.local(*args, False)
+    restarted.local(*args, True)
+    np.testing.assert_array_equal(kept.state.tracker, [[0.3]])
+    np.testing.assert_array_equal(restarted.state.tracker, [[0.2]])
+    np.testing.assert_array_equal(restarted.state.tracker_prev, [[0.2]])
+    assert np.array_equal(kept.state.theta, restarted.state.theta)
+    restarted.mix(T, [1.0], [], 0)  # alone: y^{t+1} = 0.2 + G^{t+1} - G^t
+    np.testing.assert_allclose(restarted.state.tracker, [[0.2 + ALPHA * 0.7]], rtol=1e-14)
+    np.testing.assert_array_equal(restarted.state.tracker_prev, [[0.2]])
 
 
 # --------------------------------------------------------------------------- tracking invariant
 
 
+def _market(ids, y, G, G_new):
+    """The agents of ``ids`` as one batch after their local step: G^{t+1} and y^t as rows."""
+    n = len(ids)
+    rows = lambda d: np.concatenate([d[i] for i in ids])[:, None]  # noqa: E731
+    return State(np.zeros((n, 1)), np.zeros((n, 1)), np.zeros((n, 1)), rows(G_new),
+                 np.zeros(n), rows(y), rows(y)), rows(G)
+
+
 def _track(n_rounds, ids, y, G, rng, gen, changes=None):
-    """Rounds of dynamic average consensus over doubly stochastic weights among ``ids``, each
-    agent's G moving at random; ``changes`` maps a round to ("join", id) or ("leave", id).
-    Yields (round, ids, y, G) after every round."""
+    """Rounds of dynamic average consensus (consensus_update over the market's own rows, the
+    fast path's form) over doubly stochastic weights among ``ids``, each agent's G moving at
+    random; ``changes`` maps a round to ("join", id) or ("leave", id). Yields (round, ids, y,
+    G) after every round."""
+    paper = DualRule("paper", 30.0)
     for t in range(n_rounds):
         change = (changes or {}).get(t)
         if change and change[0] == "join":
@@ -101,12 +182,13 @@ def _track(n_rounds, ids, y, G, rng, gen, changes=None):
             y[change[1]], G[change[1]] = np.zeros(1), np.zeros(1)  # a fresh agent: y = G = 0
         elif change:
             ids = [i for i in ids if i != change[1]]
-        if change:  # learner.restart_tracker, in every agent of the round
-            y = {i: restart_tracker(LocalResult(tiny_state(), G[i])).state.tracker for i in ids}
         xi = gen(len(ids), rng)
         g_new = {i: G[i] + rng.uniform(-0.1, 0.1, 1) for i in ids}
-        y = {i: tracking_step(consensus(xi[k], np.array([y[j] for j in ids])), g_new[i], G[i])
-             for k, i in enumerate(ids)}
+        local, before = _market(ids, y, G, g_new)
+        if change:  # rule.restart_tracker, in every agent of the round
+            local = restart_tracker(local, before)
+        new = consensus_update(local, before, t, xi, PAPER_STEPS, B, paper)
+        y = {i: new.tracker[k] for k, i in enumerate(ids)}
         G = {**G, **g_new}
         yield t, ids, y, G
 

@@ -1,8 +1,8 @@
-"""The fast path (lab/fast.py) against the per-agent learning rule and the per-agent runtime.
+"""The fast path (lab/fast.py) against the agent's learner and the per-agent runtime.
 
-Pieces first (batched game, weights, sampling, local and consensus updates against
-agent/learner.py), then whole runs: fast-path metrics.csv equal to run_loopback's on every logged
-value, and the two baselines behave as they must.
+Pieces first (batched game, weights, sampling, the rule's steps one agent at a time against all
+at once), then whole runs: the fast path's metrics.csv equal to run_loopback's, byte for byte,
+and the two baselines behave as they must.
 """
 
 from __future__ import annotations
@@ -13,12 +13,14 @@ import json
 import numpy as np
 import pytest
 
+from dataclasses import replace
+
 from agent.dual import DualRule
-from agent.learner import (AgentState, LocalResult, StepSizes, Transition, consensus_update,
-                           local_update, sample_action, softmax_policy)
-from runtime.config import load_config
-from lab.fast import (BatchState, Uniforms, WeightStream, batched_consensus, batched_local_update,
-    batched_sample, batched_softmax, policy_tables, run_fast)
+from agent.learner import Learner
+from agent.policy import policy_from_config
+from agent.rule import State, StepSizes, Transitions, consensus_update, local_update, sample
+from runtime.config import ConfigError, load_config
+from lab.fast import Uniforms, WeightStream, run_fast
 from runtime.seeds import ROLE_TOPOLOGY, role_rng
 from environment import game_from_config
 from cmarl.loopback_run import run_loopback
@@ -78,109 +80,89 @@ def test_uniforms_are_the_agents_streams_one_by_one():
         assert np.array_equal(u.next(), [r.random() for r in refs])
 
 
-def test_batched_sample_equals_sample_action():
+def test_the_fast_path_draws_as_the_agents_do():
+    """One uniform per agent and action, from each agent's stream: the fast path's sample of
+    all agents at once equals each agent's Learner.act."""
+    game = game_of("structured")
+    cfg = load_config("tuned", None, {"policy": "mlp_softmax"})
+    policy = policy_from_config(cfg, game.actor_dim)
     rng = np.random.default_rng(2)
-    for _ in range(300):
-        theta = rng.normal(0, 3, size=(N, 4))
-        psi = rng.random((N, 10, 4))
-        pi = batched_softmax(theta, psi)
+    bg = BatchedCournot(game, range(N))
+    learners = [Learner(n, cfg, game) for n in range(N)]
+    for _ in range(100):
+        theta = rng.normal(0, 3, size=(N, policy.n_params))
+        s = int(rng.integers(10))
         u = rng.random(N)
-        got = batched_sample(pi, u)
-        for n in range(N):
-            ref = softmax_policy(theta[n], psi[n])
-            np.testing.assert_allclose(pi[n], ref, rtol=0, atol=1e-15)
+        got = sample(policy.forward(theta, bg.actor_table[:, s])[0], u)
+        for n, lr in enumerate(learners):
+            lr.state = replace(lr.state, theta=theta[n][None])
 
             class One:
                 def random(self, _u=u[n]):
                     return _u
 
-            assert got[n] == sample_action(pi[n], One())
+            assert got[n] == lr.act(s, One())
 
 
-# -- the learning rule, batched -------------------------------------------------------------------
-
-
-def random_states(rng, dc, da):
-    return [AgentState(rng.normal(size=da), rng.normal(size=dc), rng.random(1) * 5,
-                       rng.random(1), float(rng.normal()), rng.random(1), rng.random(1))
-            for _ in range(N)]
-
-
-def stack(states) -> BatchState:
-    return BatchState(np.stack([s.theta for s in states]), np.stack([s.critic for s in states]),
-                      np.stack([s.multiplier for s in states]),
-                      np.stack([s.constraint_avg for s in states]),
-                      np.array([s.lagrangian_avg for s in states]),
-                      np.stack([s.tracker for s in states]),
-                      np.stack([s.tracker_prev for s in states]))
+# -- the rule: one agent at a time (the role's) against all at once (the fast path's) -------------
 
 
 PID = {"dual": "pid", "pid_kp": 40.0, "pid_kd": 300.0, "pid_margin": 0.01,
        "pid_i_margin": 0.02}
+RULES = {
+    "linear, paper dual": {},
+    "linear, pid dual": PID,
+    "mlp, paper dual": {"policy": "mlp_softmax", "mlp_hidden": 8},
+    "mlp, pid dual": {"policy": "mlp_softmax", "mlp_hidden": 8, **PID},
+    "linear, pid, trimmed": {"consensus": "trimmed", **PID},
+    "mlp, pid, trimmed": {"policy": "mlp_softmax", "mlp_hidden": 8, "consensus": "trimmed",
+                          **PID},
+}
 
 
 @pytest.mark.parametrize("features", FEATURES)
-@pytest.mark.parametrize("theta_max", [np.inf, 0.7])
-@pytest.mark.parametrize("dual", ["paper", "pid"])
-def test_batched_local_and_consensus_updates_equal_the_learner(features, theta_max, dual):
-    over = PID if dual == "pid" else {}
-    cfg = load_config("tuned", None, {"theta_max": float(theta_max), **over}) \
-        if theta_max != np.inf else load_config("paper", None, over)
-    steps = StepSizes.from_config(cfg)
-    rule = DualRule.from_config(cfg)
+@pytest.mark.parametrize("rule", list(RULES))
+def test_the_roles_learners_and_the_fast_path_take_the_same_steps(features, rule):
+    """N Learners (the agent role's, N = 1 each) and the fast path's one batched State, fed the
+    same transitions and Erdos-Renyi weights for 60 rounds from lambda_init = 5 with projections
+    on: every number they hold agrees to 1e-12 (in fact to the bit: one rule)."""
+    cfg = load_config("tuned", None, {"game.features": features, "lambda_init": 5.0,
+                                      **RULES[rule]})
     game = game_of(features)
     bg = BatchedCournot(game, range(N))
+    steps, dual = StepSizes.from_config(cfg), DualRule.from_config(cfg)
+    policy = policy_from_config(cfg, game.actor_dim)
+    trim = cfg.trim_f if cfg.consensus == "trimmed" else 0
     b = np.asarray(game.b)
+    learners = [Learner(n, cfg, game) for n in range(N)]
+    batch = State.initial(policy.initial(range(N), cfg.seed), game.critic_dim, 1,
+                          cfg.lambda_init)
+    weights = WeightStream(cfg, N, role_rng(9, ROLE_TOPOLOGY))
     rng = np.random.default_rng(5)
-    for t in (0, 3, 1000):
-        states = random_states(rng, game.critic_dim, game.actor_dim)
+    for t in range(60):
         s, s_next = int(rng.integers(10)), int(rng.integers(10))
         a, a_next = rng.integers(10, size=N), rng.integers(10, size=N)
         cost, g = rng.normal(size=N), rng.random((N, 1))
         alts, alts_next = bg.critic_alternatives(s, a), bg.critic_alternatives(s_next, a_next)
-        alpha, beta, gamma = steps.at(t)
-        local, g_before = batched_local_update(
-            stack(states), cost, g, alts, alts_next[np.arange(N), a_next], bg.actor_table[:, s],
-            a, alpha, beta, b, cfg.theta_max, dual=rule)
-        refs = []
-        for n in range(N):
-            x = Transition(float(cost[n]), g[n], alts[n, a[n]], alts_next[n, a_next[n]], alts[n],
-                           game.actor_features(n, s), int(a[n]))
-            ref = local_update(states[n], x, t, steps, b, cfg.theta_max, rule)
-            refs.append(ref)
-            for name in ("theta", "critic", "multiplier", "constraint_avg", "tracker",
-                         "tracker_prev"):
-                np.testing.assert_allclose(getattr(local, name)[n], getattr(ref.state, name),
-                                           rtol=1e-13, atol=1e-13, err_msg=name)
-            assert local.lagrangian_avg[n] == pytest.approx(ref.state.lagrangian_avg, abs=1e-13)
-            assert np.array_equal(g_before[n], ref.constraint_avg_before)
-        # consensus with a fresh Erdos-Renyi matrix: the agents' rows hold the nonzero entries
-        xi = WeightStream(cfg, N, role_rng(t, ROLE_TOPOLOGY)).next()
-        mixed = batched_consensus(local, g_before, xi, gamma, b, cfg.lambda_max, dual=rule)
-        for n in range(N):
-            nz = np.flatnonzero(xi[n] > 0)
-            own = AgentState(local.theta[n], local.critic[n], local.multiplier[n],
-                             local.constraint_avg[n], float(local.lagrangian_avg[n]),
-                             local.tracker[n], local.tracker_prev[n])
-            ref = consensus_update(LocalResult(own, g_before[n]), t, xi[n, nz],
-                                   [local.critic[j] for j in nz],
-                                   [local.multiplier[j] for j in nz], steps, b, cfg.lambda_max,
-                                   [local.tracker[j] for j in nz], rule)
-            assert np.array_equal(mixed.critic[n], ref.critic)  # same order: the same bits
-            assert np.array_equal(mixed.multiplier[n], ref.multiplier)
-            assert np.array_equal(mixed.tracker[n], ref.tracker)
-            assert np.array_equal(mixed.tracker_prev[n], ref.tracker_prev)
-
-
-def test_policy_tables_equal_the_learner():
-    game = game_of("paper")
-    bg = BatchedCournot(game, range(N))
-    theta = np.random.default_rng(0).normal(0, 2, size=(N, game.actor_dim))
-    tables = policy_tables(theta, bg.actor_table)
-    for n in range(N):
-        for s in range(10):
-            np.testing.assert_allclose(tables[n, s], softmax_policy(theta[n],
-                                       game.actor_features(n, s)), rtol=0, atol=1e-15)
+        x = Transitions(cost, g, alts, alts_next[np.arange(N), a_next], bg.actor_table[:, s], a)
+        local, before = local_update(batch, x, t, steps, b, cfg.theta_max, policy, dual)
+        xi = weights.next()
+        batch = consensus_update(local, before, t, xi, steps, b, dual, trim_f=trim)
+        for n, lr in enumerate(learners):
+            lr.local(t, float(cost[n]), g[n], s, int(a[n]), alts[n], alts_next[n, a_next[n]],
+                     restart=False)
+        shared = [lr.shared() for lr in learners]
+        for n, lr in enumerate(learners):
+            nz = [j for j in range(N) if xi[n, j] > 0 or j == n]
+            lr.mix(t, xi[n, nz], [shared[j] for j in nz if j != n], nz.index(n))
+    for n, lr in enumerate(learners):
+        for name in State.__slots__:
+            np.testing.assert_allclose(getattr(lr.state, name)[0], getattr(batch, name)[n],
+                                       rtol=1e-12, atol=1e-12, err_msg=name)
+        np.testing.assert_allclose(lr.policy_table(),
+                                   policy.tables(batch.theta, bg.actor_table)[n], rtol=0,
+                                   atol=1e-12)
+    assert np.all(batch.multiplier != cfg.lambda_init) and np.ptp(batch.critic) > 0  # work done
 
 
 # -- whole runs -----------------------------------------------------------------------------------
@@ -192,7 +174,7 @@ def read_rows(path):
     return rows[0], rows[1:]
 
 
-def assert_same_metrics(dir_a, dir_b, tol=1e-9):
+def assert_same_metrics(dir_a, dir_b, tol=0.0):
     head_a, rows_a = read_rows(dir_a / "metrics.csv")
     head_b, rows_b = read_rows(dir_b / "metrics.csv")
     assert head_a == head_b
@@ -219,15 +201,21 @@ def assert_same_metrics(dir_a, dir_b, tol=1e-9):
                         "dual": "paper", "eval_every": 500}),
     ("wireless-tuned", {"agents": 3, "game.q": [0.4, 0.9], "game.b": [0.5, 0.12],
                         "dual": "pid", "pid_kp": 20.0, "eval_every": 500}),
+    ("tuned", {"policy": "mlp_softmax"}),  # the neural policy
+    ("tuned", {"policy": "mlp_softmax", "consensus": "trimmed", "mlp_hidden": 4}),
+    ("tuned", {"consensus": "trimmed", "trim_f": 2}),  # W-MSR mixing
 ])
 def test_fast_path_equals_the_per_agent_runtime(tmp_path, preset, overrides):
+    """The same rule at N = 1 in every agent and at N at once: metrics.csv byte for byte."""
     cfg = load_config(preset, None, {"steps": 2000, "seed": 11, **overrides})
     loop = run_loopback(cfg, str(tmp_path / "loopback"), quiet=True, figures=False)
     fast = run_fast(cfg, str(tmp_path / "fast"), figures=False)
     rows, evaluated = assert_same_metrics(tmp_path / "loopback", tmp_path / "fast")
     assert rows == 2000 // cfg.log_every + 1 and evaluated == 2000 // cfg.eval_every + 1
+    assert (tmp_path / "fast" / "metrics.csv").read_bytes() == \
+        (tmp_path / "loopback" / "metrics.csv").read_bytes()
     for key in ("J", "lambda_spread"):
-        assert fast[key] == pytest.approx(loop[key], abs=1e-9)
+        assert fast[key] == loop[key]
     assert fast["engine"] == "fast" and fast["mode"] == "distributed"
     assert (tmp_path / "fast" / "summary.json").exists()
     assert (tmp_path / "fast" / "policy.npy").exists()
@@ -280,6 +268,14 @@ def test_independent_learners_do_not_reach_consensus(baselines):
     spread_dist = float(dist[-1]["lambda_spread"])
     assert spread_ind > 100 * spread_dist
     assert spread_ind > 0.5
+
+
+def test_what_the_fast_path_cannot_run_is_refused(tmp_path):
+    with pytest.raises(ConfigError, match="honest agents only"):
+        run_fast(load_config("tuned", None, {"steps": 10, "faulty_agent": 1}), str(tmp_path))
+    with pytest.raises(ConfigError, match="nothing to trim"):
+        run_fast(load_config("tuned", None, {"steps": 10, "consensus": "trimmed"}),
+                 str(tmp_path), mode="independent")
 
 
 def test_unknown_mode_is_refused(tmp_path):

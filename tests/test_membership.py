@@ -119,13 +119,11 @@ def test_agent_mixing_folds_absent_neighbours_into_its_own_weight():
     game = game_from_config(cfg)
     bus = LoopbackBus()
     agent = AgentRole.from_config(cfg, game, LoopbackTransport(bus), Keys("u"), 1)
-    from agent.learner import AgentState, LocalResult
     from agent.role import _Mixing
 
-    st = AgentState.initial(game.actor_dim, game.critic_dim, 1, 0.0)
     agent.rows[5] = ((0, 1, 2, 3), np.array([0.25, 0.25, 0.25, 0.25]))
     agent.dead = {3}
-    agent.mixing = _Mixing(5, LocalResult(st, st.constraint_avg), frozenset({1, 2, 3}))
+    agent.mixing = _Mixing(5, frozenset({1, 2, 3}))
     agent._start_mixing()
     ids, w = agent.mixing.row
     assert list(ids) == [1, 2] and np.allclose(w, [0.75, 0.25])  # 0 not in the market, 3 dead
@@ -249,11 +247,11 @@ def test_the_pid_trackers_restart_on_a_market_change_and_track_the_survivors(tmp
     else:
         victim = next(a for a in run.agents if a.id == 2)
         state, done = victim.committed
-        ckpt.save(str(tmp_path), 2, state, victim.rng, done)
+        ckpt.save(str(tmp_path), 2, victim.learner.state_arrays(state), victim.rng, done)
         kill(run, 2)
     if change == "resume":  # back from its checkpoint, with a tracker of its own
         run.advance(until=800)
-        saved_state, rng, _round = ckpt.load(str(tmp_path), 2, (100, 30, 1))
+        saved_state, rng, _round = ckpt.load(str(tmp_path), 2, victim.learner)
         assert np.array_equal(saved_state.tracker, saved_state.constraint_avg)
         run.agents = [a for a in run.agents if a.id != 2]
         run.add_agent(2, resume=(saved_state, rng))
@@ -261,12 +259,12 @@ def test_the_pid_trackers_restart_on_a_market_change_and_track_the_survivors(tmp
     s = run.finish(figures=False)
     live = [a for a in run.agents if a.id in s["live_agents"]]
     assert len(live) == {"leave": 4, "join": 6, "resume": 5}[change]
-    y = np.array([a.state.tracker[0] for a in live])
-    G = np.array([a.state.constraint_avg[0] for a in live])
+    y = np.array([a.learner.state.tracker[0, 0] for a in live])
+    G = np.array([a.learner.state.constraint_avg[0, 0] for a in live])
     assert y.sum() == pytest.approx(G.sum(), abs=1e-9)
     assert y.max() - y.min() < 0.05  # each tracks the network average, not its own G_n
     assert G.max() - G.min() > 0.3  # whose spread is wide: m_n differs from agent to agent
-    assert all(np.isfinite(a.state.multiplier).all() for a in live)
+    assert all(np.isfinite(a.learner.multiplier).all() for a in live)
 
 
 def test_an_agent_restarted_within_the_rows_sent_ahead_gossips_where_they_list_it(tmp_path):
@@ -277,12 +275,11 @@ def test_an_agent_restarted_within_the_rows_sent_ahead_gossips_where_they_list_i
     run.advance(until=600)
     victim = next(a for a in run.agents if a.id == 2)
     state, done = victim.committed
-    ckpt.save(str(tmp_path), 2, state, victim.rng, done)
+    ckpt.save(str(tmp_path), 2, victim.learner.state_arrays(state), victim.rng, done)
     kill(run, 2)
     run.advance(until=605)
     assert run.topology.sent_until > 610  # its old rows reach past the step it comes back at
-    dims = (run.game.actor_dim, run.game.critic_dim, run.game.n_constraints)
-    saved_state, rng, _round = ckpt.load(str(tmp_path), 2, dims)
+    saved_state, rng, _round = ckpt.load(str(tmp_path), 2, victim.learner)
     run.agents = [a for a in run.agents if a.id != 2]
     back = run.add_agent(2, resume=(saved_state, rng))
     assert back.first_gossip_round <= 606
@@ -309,13 +306,12 @@ def test_an_environment_restarted_just_after_readmitting_an_agent_sends_it_its_f
     run.advance(until=600)
     victim = next(a for a in run.agents if a.id == 1)
     state, done = victim.committed
-    ckpt.save(str(tmp_path), 1, state, victim.rng, done)
+    ckpt.save(str(tmp_path), 1, victim.learner.state_arrays(state), victim.rng, done)
     kill(run, 0)
     kill(run, 1)
     run.advance()
     assert run.env.market == [] and run.env.k == 600
-    dims = (run.game.actor_dim, run.game.critic_dim, run.game.n_constraints)
-    saved_state, rng, _round = ckpt.load(str(tmp_path), 1, dims)
+    saved_state, rng, _round = ckpt.load(str(tmp_path), 1, victim.learner)
     run.agents = [a for a in run.agents if a.id not in (0, 1)]
     back = run.add_agent(1, resume=(saved_state, rng))
     while 1 not in run.env.market:
@@ -436,3 +432,45 @@ def test_an_agent_restarted_within_the_grace_is_asked_to_wait_then_rejoins(tmp_p
     s = run.finish(figures=False)
     assert [(e["event"], e["agent"]) for e in s["events"]] == [("leave", 2), ("join", 2)]
     assert s["live_agents"] == [0, 1, 2, 3, 4]
+
+
+def test_fold_row_folds_the_absent_into_the_own_weight_in_id_order():
+    """agent/role.fold_row: absent neighbours' weights go to the agent's own, summed in
+    ascending id; the agent keeps its place among the present, ascending."""
+    from agent.role import fold_row
+
+    ids, w, own = fold_row(2, (0, 1, 2, 5), [0.1, 0.2, 0.3, 0.4], {0, 5})
+    assert ids == [0, 2, 5] and own == 1
+    assert w == [0.1, (0.0 + 0.2) + 0.3, 0.4]
+    assert sum(w) == pytest.approx(1.0, abs=1e-15)
+    ids, w, own = fold_row(7, (3, 7), [0.5, 0.5], set())  # everyone gone: alone, weight 1
+    assert ids == [7] and w == [1.0] and own == 0
+    ids, w, own = fold_row(0, (0, 1, 2), [0.2, 0.3, 0.5], {1, 2, 9})  # 9: not in the row
+    assert ids == [0, 1, 2] and w == [0.2, 0.3, 0.5] and own == 0
+
+
+def test_resend_puts_the_last_payloads_again_in_order():
+    """runtime/role.Resend: keeps the last ``keep`` puts of its key and puts the last few
+    again, oldest first; ``sent`` counts every put."""
+    from runtime.role import Resend
+
+    class Wire:
+        def __init__(self):
+            self.puts = []
+
+        def put(self, key, payload):
+            self.puts.append((key, payload))
+
+    wire, r = Wire(), Resend("k", 3)
+    for i in range(5):
+        r.put(wire, bytes([i]))
+    assert r.sent == 5 and [p for _, p in wire.puts] == [bytes([i]) for i in range(5)]
+    wire.puts.clear()
+    r.again(wire)
+    assert wire.puts == [("k", b"\x02"), ("k", b"\x03"), ("k", b"\x04")]
+    wire.puts.clear()
+    r.again(wire, 2)
+    assert wire.puts == [("k", b"\x03"), ("k", b"\x04")]
+    wire.puts.clear()
+    r.again(wire, 10)  # more than kept: what is kept
+    assert len(wire.puts) == 3

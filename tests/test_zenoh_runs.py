@@ -90,10 +90,14 @@ def test_a_new_agent_joins_a_running_experiment(tmp_path):
     assert abs(lambdas(first)[4] - np.mean(others)) > abs(final[4] - np.mean(others))
 
 
-def test_an_agent_restarted_with_its_id_resumes_from_its_checkpoint(tmp_path):
+@pytest.mark.parametrize("policy", ["linear_softmax", "mlp_softmax"])
+def test_an_agent_restarted_with_its_id_resumes_from_its_checkpoint(tmp_path, policy):
+    """Killed, its leave seen, restarted with its id: back from its checkpoint (a neural
+    policy's parameters as well as the paper's), it rejoins and the multipliers agree again."""
     steps = 2500
     out = str(tmp_path / "run")
-    run = Launched(out, "--steps", str(steps), "--set", "checkpoint_every=200")
+    run = Launched(out, "--steps", str(steps), "--set", "checkpoint_every=200", "--set",
+                   f"policy={policy}")
     w = Watcher(run)
     restarted = None
     try:
@@ -103,6 +107,7 @@ def test_an_agent_restarted_with_its_id_resumes_from_its_checkpoint(tmp_path):
         ckpt = os.path.join(out, "checkpoints", "agent-3.npz")
         with np.load(ckpt) as z:
             saved_round, saved_lam = int(z["round"]), float(z["multiplier"][0])
+            assert str(z["policy"]) == policy and np.any(z["theta"] != 0)
         assert 400 <= saved_round <= 800
         restarted = subprocess.Popen(
             [sys.executable, "-m", "cmarl.cli", "agent", "--connect", run.endpoint, "--run",
@@ -394,6 +399,23 @@ def test_a_client_mode_run_loses_its_router_and_the_run_is_unchanged(tmp_path, r
     assert [(r["role"], r["reason"]) for r in s["restarts"]] == [(name, "exited with code -9")]
     assert s["events"] == []  # the tokens came back within the grace: nobody left
     assert metrics(out) == loopback_metrics(out, tmp_path / "loop")
+
+
+@pytest.mark.twin("paper", steps=800, seed=3, policy="mlp_softmax")
+def test_a_neural_policy_run_is_the_same_on_every_engine(tmp_path):
+    """`--set policy=mlp_softmax` over Zenoh, every role its own process: the loopback run's
+    bytes, and the fast path's."""
+    from lab.fast import run_fast
+
+    run = Launched(str(tmp_path / "run"), "--steps", "800", "--seed", "3", "--set",
+                   "policy=mlp_softmax")
+    assert run.wait() == 0, run.stderr_text[-2000:]
+    assert run.summary()["dropped_messages"] == 0
+    assert metrics(run.out_dir) == loopback_metrics(run.out_dir, tmp_path / "loop")
+    cfg = load_config(None, os.path.join(run.out_dir, "config.toml"), {})
+    assert cfg.policy == "mlp_softmax"
+    run_fast(cfg, str(tmp_path / "fast"), figures=False)
+    assert metrics(str(tmp_path / "fast")) == metrics(run.out_dir)
 
 
 # a wireless market small enough for a quick LP: 3 users, the inner AP strong, both bounds bind

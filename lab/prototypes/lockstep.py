@@ -96,66 +96,55 @@ class _Spin:
 
 
 class _Learner:
-    """cmarl's own learning code on the seed's game, without cmarl's runtime: the features of
-    one joint action, steps 1 and 4-10 (agent.learner.local_update), the softmax draw of the
-    action, and step 11 (consensus_update) over the neighbours' vectors."""
+    """cmarl's own learner (agent/learner.py) on the seed's game, without cmarl's runtime: the
+    features of one joint action, steps 1 and 4-10, the softmax draw of the action, and step 11
+    over the neighbours' vectors."""
 
     def __init__(self, n: int, agents: int):
         import numpy as np
 
-        from agent.learner import (AgentState, StepSizes, Transition, consensus_update,
-                                   local_update, sample_action, softmax_policy)
+        from agent.learner import Learner, Shared
         from environment import game_from_config
         from runtime.config import load_config
 
-        self.np, self.n = np, n
-        self.local_update, self.consensus_update = local_update, consensus_update
-        self.sample_action, self.softmax_policy = sample_action, softmax_policy
-        self.Transition = Transition
-        cfg = load_config("paper", None, {"agents": agents})
-        self.cfg, self.game, self.steps = cfg, game_from_config(cfg), StepSizes.from_config(cfg)
-        self.b = np.asarray(self.game.b, dtype=float)
-        self.state = AgentState.initial(self.game.actor_dim, self.game.critic_dim,
-                                        len(self.b), cfg.lambda_init)
-        self.psi = [self.game.actor_features(n, s) for s in range(self.game.n_states)]
+        self.np, self.n, self.Shared = np, n, Shared
+        cfg = load_config("paper", None, {"agents": agents, "theta_max": float("inf")})
+        self.cfg, self.game = cfg, game_from_config(cfg)
+        self.learner = Learner(n, cfg, self.game)
         self.rng = np.random.default_rng(n)
         self.members = tuple(range(agents))
         self.before = None  # (s, joint actions, features of the alternatives)
-        self.local = None
-        self.g = np.full(len(self.b), 0.5)
+        self.pending = False  # a local update waits for its mixing
+        self.g = np.full(len(self.game.b), 0.5)
 
     @property
     def vectors(self):
-        st = self.local.state if self.local is not None else self.state
-        return st.critic.tobytes(), st.multiplier.tobytes()
+        sh = self.learner.shared()
+        return sh.critic.tobytes(), sh.multiplier.tobytes()
 
     def act(self, k: int) -> int:
-        np, game = self.np, self.game
+        game = self.game
         s = k % game.n_states
-        a = self.sample_action(self.softmax_policy(self.state.theta, self.psi[s]), self.rng)
+        a = self.learner.act(s, self.rng)
         joint = tuple(a if j == self.n else (j + k) % game.n_actions for j in self.members)
         alts = game.critic_features_alternatives(s, self.members, joint, self.n)
         if self.before is not None:
             s0, joint0, alts0 = self.before
-            x = self.Transition(cost=1.0, constraint_costs=self.g,
-                                phi_now=alts0[joint0[self.n]], phi_next=alts[a],
-                                phi_alternatives=alts0, psi_now=self.psi[s0],
-                                own_action=joint0[self.n])
-            self.local = self.local_update(self.state, x, k, self.steps, self.b, np.inf)
-            self.state = self.local.state
+            self.learner.local(k, 1.0, self.g, s0, joint0[self.n], alts0, alts[a], restart=False)
+            self.pending = True
         self.before = (s, joint, alts)
         return a
 
     def mix(self, k: int, received) -> None:
-        if self.local is None:
+        if not self.pending:
             return
         np = self.np
-        critics = [self.local.state.critic] + [np.frombuffer(c) for c, _ in received]
-        lams = [self.local.state.multiplier] + [np.frombuffer(m) for _, m in received]
-        w = np.full(len(critics), 1.0 / len(critics))
-        self.state = self.consensus_update(self.local, k, w, critics, lams, self.steps, self.b,
-                                           self.cfg.lambda_max)
-        self.local = None
+        own = self.learner.shared()
+        others = [self.Shared(np.frombuffer(c), np.frombuffer(m), own.tracker)
+                  for c, m in received]
+        w = np.full(len(others) + 1, 1.0 / (len(others) + 1))
+        self.learner.mix(k, w, others, 0)
+        self.pending = False
 
 
 def agent(endpoint, run, n, agents, degree, dim, before_us=0.0, after_us=0.0, learn=False,

@@ -1,0 +1,138 @@
+"""Policy parameterizations pi_theta_n(a | s) over the actor features psi_n(s, a).
+
+The paper's analysis holds for any parameterized policy with a compact parameter set and a
+smooth log-likelihood ("General Parameterization"); its experiment uses the linear softmax.
+Two are here, chosen by the config key ``policy``; both are array code over a leading agent
+axis (N agents at once, or N = 1 in an agent process) and give the exact gradient of log pi:
+
+- ``linear_softmax`` (the paper's, the default): pi(a|s) proportional to exp(theta . psi(s, a)),
+  theta in R^d, d = actor_dim, started at 0 (the uniform policy).
+- ``mlp_softmax``: one hidden layer of H tanh units scores every action,
+  z(s, a) = u . tanh(W psi(s, a) + c), pi(a|s) proportional to exp z(s, a), with theta =
+  (W, c, u) of H (d + 2) numbers. W starts at LeCun normal (std mlp_init / sqrt(d); LeCun,
+  Bottou, Orr and Mueller, "Efficient BackProp", 1998), c and u at 0: the policy starts uniform,
+  as the linear one does, and grad_u log pi is not zero, so the symmetry is broken.
+
+P_Theta, the projection of step 10, is the box [-theta_max, theta_max] on every parameter for
+both: for the MLP a box per layer with one bound. A box keeps Theta compact, as the analysis
+asks, and its projection is a clip coordinate by coordinate; a norm ball would couple the
+layers' scales and need a choice of norm that nothing in the method suggests.
+
+What a policy must provide (``Policy``): its parameter count, its initial parameters for an
+agent id, ``forward`` (pi for every agent, plus what ``score`` reuses), ``score`` (the gradient
+of log pi at each agent's own action) and ``tables`` (pi of every state, for exact evaluation).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+_add, _max = np.add.reduce, np.maximum.reduce
+
+POLICIES = ("linear_softmax", "mlp_softmax")
+
+
+class Policy(Protocol):
+    name: str
+    n_params: int
+
+    def initial(self, agent_ids, seed: int) -> np.ndarray:
+        """theta of each agent id, (N, n_params)."""
+
+    def forward(self, theta: np.ndarray, psi: np.ndarray):
+        """theta (N, P), psi (N, A, d) -> (pi (N, A), cache for ``score``)."""
+
+    def score(self, theta: np.ndarray, psi: np.ndarray, pi: np.ndarray, cache,
+              own: np.ndarray) -> np.ndarray:
+        """grad_theta log pi(own_n | s) of every agent, (N, P)."""
+
+    def tables(self, theta: np.ndarray, actor_table: np.ndarray) -> np.ndarray:
+        """pi_theta_n(.|s) of every agent and state: actor_table (N, S, A, d) -> (N, S, A)."""
+
+
+def _softmax(z: np.ndarray) -> np.ndarray:
+    """Row-wise softmax over the last axis, stable for huge logits."""
+    z = np.exp(z - _max(z, axis=-1, keepdims=True))
+    return z / _add(z, axis=-1, keepdims=True)
+
+
+class LinearSoftmax:
+    """The paper's policy: logits theta . psi(s, a)."""
+
+    name = "linear_softmax"
+
+    def __init__(self, actor_dim: int):
+        self.actor_dim = self.n_params = int(actor_dim)
+
+    def initial(self, agent_ids, seed: int) -> np.ndarray:
+        return np.zeros((len(agent_ids), self.n_params))
+
+    def forward(self, theta, psi):
+        return _softmax(np.matmul(psi, theta[:, :, None])[:, :, 0]), None
+
+    def score(self, theta, psi, pi, cache, own):
+        rows = np.arange(len(own))
+        return psi[rows, own] - np.matmul(pi[:, None, :], psi)[:, 0, :]  # psi - E_pi psi
+
+    def tables(self, theta, actor_table):
+        n, S, A, d = actor_table.shape
+        z = np.matmul(actor_table.reshape(n, S * A, d), theta[:, :, None]).reshape(n, S, A)
+        return _softmax(z)
+
+
+class MlpSoftmax:
+    """Logits u . tanh(W psi(s, a) + c): one hidden layer of ``hidden`` tanh units."""
+
+    name = "mlp_softmax"
+
+    def __init__(self, actor_dim: int, hidden: int, init_scale: float):
+        self.actor_dim, self.hidden, self.init_scale = int(actor_dim), int(hidden), init_scale
+        self.n_params = self.hidden * (self.actor_dim + 2)
+
+    def _split(self, theta):
+        h, d = self.hidden, self.actor_dim
+        n = theta.shape[0]
+        return (theta[:, :h * d].reshape(n, h, d), theta[:, h * d:h * (d + 1)],
+                theta[:, h * (d + 1):])
+
+    def initial(self, agent_ids, seed: int) -> np.ndarray:
+        from runtime.seeds import ROLE_POLICY, role_rng
+
+        out = np.zeros((len(agent_ids), self.n_params))
+        std = self.init_scale / np.sqrt(self.actor_dim)
+        for row, n in enumerate(agent_ids):  # each agent's own stream: the same on every engine
+            out[row, :self.hidden * self.actor_dim] = \
+                role_rng(seed, ROLE_POLICY, int(n)).normal(0.0, std, self.hidden * self.actor_dim)
+        return out
+
+    def forward(self, theta, psi):
+        W, c, u = self._split(theta)
+        h = np.tanh(np.matmul(psi, W.transpose(0, 2, 1)) + c[:, None, :])  # (N, A, H)
+        return _softmax(np.matmul(h, u[:, :, None])[:, :, 0]), h
+
+    def score(self, theta, psi, pi, h, own):
+        _W, _c, u = self._split(theta)
+        rows = np.arange(len(own))
+        gz = u[:, None, :] * (1.0 - h * h)  # dz_a / d(pre-activation), (N, A, H)
+        g_u = h[rows, own] - np.matmul(pi[:, None, :], h)[:, 0, :]
+        g_c = gz[rows, own] - np.matmul(pi[:, None, :], gz)[:, 0, :]
+        # dz_a/dW = gz_a (x) psi_a; minus its mean under pi
+        g_w = gz[rows, own][:, :, None] * psi[rows, own][:, None, :] \
+            - np.matmul((pi[:, :, None] * gz).transpose(0, 2, 1), psi)
+        return np.concatenate((g_w.reshape(len(own), -1), g_c, g_u), axis=1)
+
+    def tables(self, theta, actor_table):
+        n, S, A, d = actor_table.shape
+        W, c, u = self._split(theta)
+        h = np.tanh(np.matmul(actor_table.reshape(n, S * A, d), W.transpose(0, 2, 1))
+                    + c[:, None, :])
+        return _softmax(np.matmul(h, u[:, :, None])[:, :, 0].reshape(n, S, A))
+
+
+def policy_from_config(cfg, actor_dim: int) -> Policy:
+    """The parameterization of a run's config over ``actor_dim`` actor features."""
+    if cfg.policy == "mlp_softmax":
+        return MlpSoftmax(actor_dim, cfg.mlp_hidden, cfg.mlp_init)
+    return LinearSoftmax(actor_dim)
