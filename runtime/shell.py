@@ -16,7 +16,8 @@ from typing import TYPE_CHECKING
 
 from .keys import Keys
 from .messages import MessageError, decode
-from .transport import Transport, TransportError
+from .transport import Interrupted, Transport, TransportError
+from .transport import blocked as transport_blocked
 from .zenoh_transport import ZenohTransport, make_config
 
 if TYPE_CHECKING:  # an open run never loads the secure module
@@ -38,6 +39,9 @@ def stopped() -> bool:
 def install_signals(flag: dict) -> None:
     def on_signal(signum, _frame):
         flag["stop"] = _SIGNALLED["stop"] = signal.Signals(signum).name
+        if transport_blocked[0]:  # inside pump's wait: end it now, whatever should have woken it
+            transport_blocked[0] = False
+            raise Interrupted(flag["stop"])
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)

@@ -24,6 +24,16 @@ class TransportError(RuntimeError):
     """The transport cannot do what was asked (closed, no reply, cannot connect)."""
 
 
+class Interrupted(Exception):
+    """Raised by a process's signal handler to end a blocking wait of ``pump`` at once (see
+    ``blocked``): a SIGTERM is served within the wait's signal check, whatever else has failed."""
+
+
+# Whether this process's main thread is inside a blocking wait that a signal handler may end by
+# raising Interrupted (set only around such a wait, by the transport that waits).
+blocked = [False]
+
+
 class Closeable(ABC):
     @abstractmethod
     def close(self) -> None: ...

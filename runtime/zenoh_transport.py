@@ -15,13 +15,14 @@ import os
 import queue
 import socket
 import struct
+import sys
 import threading
 import time
 
 import zenoh
 
-from runtime.transport import (Closeable, Handler, LivelinessHandler, QueryHandler, Transport,
-    TransportError, key_matches)
+from runtime.transport import (Closeable, Handler, Interrupted, LivelinessHandler, QueryHandler,
+    Transport, TransportError, blocked, key_matches)
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -269,6 +270,10 @@ class ZenohTransport(Transport):
             allowed_destination=zenoh.Locality.SESSION_LOCAL)
         self._hot = self.session.declare_subscriber(inbox, zenoh.handlers.FifoChannel(1 << 16))
         self._ticker_stop = threading.Event()
+        self._wake_failing = False
+        self._ticker_restarted = False
+        self._pumps = 0  # the ticker's health is looked at every 32nd pump
+        self._main = None  # whether pump runs on the main thread (signals end its waits)
         self._ticker = threading.Thread(target=self._tick, args=(self._tick_every,), daemon=True,
                                         name="cmarl-ticker")
         self._ticker.start()
@@ -282,13 +287,40 @@ class ZenohTransport(Transport):
 
     def _tick(self, every: float) -> None:
         while not self._ticker_stop.wait(every):
-            self._wake()
+            try:
+                self._wake()
+            except BaseException:  # nothing may end the one thread that bounds pump's wait
+                self._wake_failing = True
 
     def _wake(self) -> None:
         try:
             self._waker.put(b"")
-        except Exception:  # closing
-            pass
+            self._wake_failing = False
+        except Exception:  # closing, or a waker that no longer works: pump polls instead
+            self._wake_failing = True
+
+    def _ticker_alive(self) -> bool:
+        """The ticker runs; one that died (it should not) is started again, and said so once."""
+        if self._ticker.is_alive() or self._ticker_stop.is_set():
+            return True
+        if not self._ticker_restarted:
+            self._ticker_restarted = True
+            print("cmarl: the transport's ticker thread died; started again", file=sys.stderr,
+                  flush=True)
+        self._ticker = threading.Thread(target=self._tick, args=(self._tick_every,),
+                                        daemon=True, name="cmarl-ticker")
+        self._ticker.start()
+        return False
+
+    def _poll_inbox(self, timeout: float):
+        """The next inbox sample within ``timeout`` (or None), by polling: the wait when the
+        ticker's wake-ups cannot be counted on."""
+        end = time.monotonic() + timeout
+        while True:
+            sample = self._hot.try_recv()
+            if sample is not None or not self.queue.empty() or time.monotonic() >= end:
+                return sample
+            time.sleep(0.002)
 
     def _enqueue(self, fn, args) -> None:
         self.queue.put((fn, args))
@@ -432,7 +464,13 @@ class ZenohTransport(Transport):
     def pump(self, timeout: float) -> int:
         """Run pending work on this thread: queued callbacks, then the inbox channel (blocking
         until a sample or a wake-up arrives; without an inbox, up to ``timeout`` on the queue).
-        Returns how many handlers ran."""
+        Returns how many handlers ran.
+
+        Every wait is bounded. The inbox wait ends at the ticker's next wake-up (every ``tick``
+        seconds); a ticker found dead (looked at every 32nd pump) is started again, and while
+        its wake-ups fail the wait polls for ``timeout`` instead. On the main thread a SIGTERM or SIGINT ends the
+        wait within Zenoh's signal check (0.1 s) whatever else has failed (``Interrupted``,
+        raised by runtime/shell.py's handler)."""
         n = self._drain_queue() if not self.queue.empty() else 0
         if self._hot is None:
             if n:
@@ -443,8 +481,24 @@ class ZenohTransport(Transport):
                 return 0
             fn(*args)
             return 1 + self._drain_queue()
-        sample = self._hot.recv()
-        n += self._dispatch(sample)
+        self._pumps += 1
+        if self._wake_failing or (self._pumps & 31 == 1 and not self._ticker_alive()):
+            sample = self._poll_inbox(timeout)
+        else:
+            main = self._main
+            if main is None:  # the thread that pumps is always the same one: ask once
+                main = self._main = threading.current_thread() is threading.main_thread()
+            if main:
+                blocked[0] = True
+            try:
+                sample = self._hot.recv()
+            except Interrupted:
+                return n
+            finally:
+                if main:
+                    blocked[0] = False
+        if sample is not None:
+            n += self._dispatch(sample)
         try_recv = self._hot.try_recv
         for _ in range(10000):
             sample = try_recv()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import uuid
 
 import pytest
@@ -9,7 +11,7 @@ import pytest
 from runtime.loopback import LoopbackBus, LoopbackTransport
 from runtime.transport import TransportError, key_matches
 
-from zhelpers import zenoh_transport
+from zhelpers import REPO, zenoh_transport
 
 
 class Net:
@@ -229,3 +231,54 @@ def test_a_login_is_refused_after_three_failures_at_a_listening_endpoint(monkeyp
     with pytest.raises(TransportError, match=r"\(\d+ attempts in .* s, 0 of them at an "
                                              r"endpoint that accepts TCP\): Timeout!"):
         zt.open_session(None, retry_for=0.3, endpoint="tls/127.0.0.1:1")
+
+
+# -- bounded waits --------------------------------------------------------------------------------
+
+_WAIT_SCRIPT = r"""
+import os, signal, sys, threading, time
+from runtime.shell import install_signals
+from runtime.zenoh_transport import ZenohTransport, make_config
+
+flag = {}
+install_signals(flag)
+t = ZenohTransport.open(make_config("peer", [sys.argv[1]], [], 2000), inbox="bounded/t/**")
+t._ticker_stop.set()  # the ticker, which bounds pump's wait, stops for good
+t._ticker.join()
+case = sys.argv[2]
+if case == "dead-ticker":  # and the one that would replace it never wakes: a broken waker
+    class Broken:
+        def put(self, payload):
+            raise RuntimeError("the waker is broken")
+    t._ticker_stop.clear()
+    t._waker = Broken()
+    t._ticker = threading.Thread(target=lambda: None)  # dead: pump starts a real one again
+start = time.monotonic()
+threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGTERM)).start()
+pumps = 0
+while not flag.get("stop"):
+    t.pump(0.05)
+    pumps += 1
+print(f"stopped {flag['stop']} after {time.monotonic() - start:.2f} s, {pumps} pumps", flush=True)
+t.close()
+"""
+
+
+@pytest.mark.parametrize("case", ["stopped-ticker", "dead-ticker"])
+def test_a_pump_whose_ticker_fails_still_ends_on_sigterm(router, case):
+    """runtime/zenoh_transport.ZenohTransport.pump: with no wake-up to end its inbox wait (the
+    ticker stopped; or dead and its waker broken) and no message coming, a SIGTERM still ends
+    the wait, and the role's loop sees its stop flag within the signal check's bound."""
+    proc = subprocess.Popen([sys.executable, "-c", _WAIT_SCRIPT, router, case],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    took = float(out.split(" after ")[1].split(" s")[0])
+    assert out.startswith("stopped SIGTERM") and took < 3.0, out
+    if case == "dead-ticker":  # found dead and started again, said once
+        assert err.count("ticker thread died; started again") == 1
