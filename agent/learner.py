@@ -16,13 +16,15 @@ with all of them; the policy parameterization is agent/policy.py's, chosen by ``
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from .dual import DualRule
 from .policy import policy_from_config
-from .rule import State, StepSizes, Transitions, consensus_update, local_update, restart_tracker
+from .rule import (State, StepSizes, Transitions, actor_update, consensus_update, critic_update,
+                   restart_tracker)
 from .rule import sample as sample_actions
 from .rule import shared as shared_rows
 
@@ -51,75 +53,110 @@ class Learner:
         self.trim_f = cfg.trim_f if cfg.consensus == "trimmed" else 0
         self.n_states, self.n_actions = game.n_states, game.n_actions
         self.critic_dim = game.critic_dim
-        # psi_n(s, .) of every state, (S, A, dA), each state's block a (1, A, dA) view
+        # psi_n(s, .) of every state, (S, A, dA); the rule runs without the agent axis
         self._psi = np.stack([game.actor_features(agent_id, s) for s in range(game.n_states)])
-        self._psi_at = [self._psi[s][None] for s in range(game.n_states)]
-        self.state = state if state is not None else State.initial(
-            self.policy.initial([agent_id], cfg.seed), game.critic_dim, game.n_constraints,
+        self._psi_at = list(self._psi)
+        self._state = state if state is not None else State.initial(
+            self.policy.initial([agent_id], cfg.seed)[0], game.critic_dim, game.n_constraints,
             cfg.lambda_init)
         self._before = None  # G^t of the round between local and mix
+        self._row = None  # its shared row of that round
+        self._pending = None  # what the critic's steps of that round need, until they run
 
     # -- acting and learning ----------------------------------------------------------------------
 
     def act(self, s: int, rng: np.random.Generator) -> int:
         """a_n ~ pi_theta_n(.|s), from one uniform of ``rng``."""
-        pi, _ = self.policy.forward(self.state.theta, self._psi_at[s])
-        return int(sample_actions(pi, np.array([rng.random()]))[0])
+        pi, _ = self.policy.forward(self._state.theta, self._psi_at[s])
+        return int(sample_actions(pi, rng.random()))
 
     def local(self, t: int, cost: float, g: np.ndarray, s_now: int, own_now: int,
               alternatives_now: np.ndarray, phi_next: np.ndarray, restart: bool) -> None:
         """Steps 1 and 4-10 of round t: cost c_n^{t+1}, constraint costs g_n^{t+1} (K,), the
         critic features phi(s^t, (a', a^t_-n)) of every a' (A, dC) and phi(s^{t+1}, a^{t+1})
-        (dC,). ``restart``: the market changed between the two steps (the tracker restarts)."""
-        x = Transitions(np.array([cost], dtype=float), np.asarray(g, dtype=float)[None],
-                        alternatives_now[None], phi_next[None], self._psi_at[s_now],
-                        np.array([own_now]))
-        state, before = local_update(self.state, x, t, self.steps, self.b, self.theta_max,
-                                     self.policy, self.dual)
-        self.state = restart_tracker(state, before) if restart else state
+        (dC,). ``restart``: the market changed between the two steps (the tracker restarts).
+        The actor's steps run at once, so that the next ``act`` can go out; the critic's when
+        something first needs them (``shared``, ``mix``, ``finite``)."""
+        self._settle()
+        x = Transitions(np.float64(cost), np.asarray(g, dtype=float), alternatives_now, phi_next,
+                        self._psi_at[s_now], own_now)
+        theta, q_now = actor_update(self._state, x, t, self.steps, self.theta_max, self.policy)
+        self._pending = (self._state, x, t, theta, q_now, restart)
+        s = self._state
+        self._state = State(theta, s.critic, s.multiplier, s.constraint_avg, s.lagrangian_avg,
+                           s.tracker, s.tracker_prev)
+
+    def _settle(self) -> None:
+        """The critic's steps of the round ``local`` began, once."""
+        if self._pending is None:
+            return
+        old, x, t, theta, q_now, restart = self._pending
+        self._pending = None
+        state, before = critic_update(old, x, t, self.steps, self.b, theta, q_now, self.dual)
+        self._state = restart_tracker(state, before) if restart else state
         self._before = before
+        self._row = shared_rows(self._state)  # [w~ | lambda^t | y^t]: gossiped, and mixed
 
     def shared(self) -> Shared:
         """The vectors of the round in progress (after ``local``), to gossip."""
-        s = self.state
-        return Shared(s.critic[0], s.multiplier[0], s.tracker[0])
+        self._settle()
+        row = shared_rows(self._state) if self._row is None else self._row
+        k = self.b.size
+        return Shared(row[:-2 * k], row[-2 * k:-k], row[-k:])
 
     def mix(self, t: int, weights, neighbours: list[Shared], own: int) -> None:
         """Step 11 of round t: ``weights`` over the neighbours' vectors and this agent's own (at
         position ``own``), in ascending id; ``neighbours`` holds the others', in that order."""
-        rows = [np.concatenate((v.critic, v.multiplier, v.tracker)) for v in neighbours]
-        rows.insert(own, shared_rows(self.state)[0])  # its own, honest whatever it gossips
-        self.state = consensus_update(self.state, self._before, t,
-                                      np.asarray(weights, dtype=float)[None], self.steps,
-                                      self.b, self.dual, np.stack(rows), np.array([own]),
-                                      self.trim_f)
-        self._before = None
+        self._settle()
+        row = shared_rows(self._state) if self._row is None else self._row
+        k = self.b.size
+        rows = np.empty((len(neighbours) + 1, row.size))
+        rows[own] = row  # its own, honest whatever it gossips
+        for i, v in enumerate(neighbours):
+            r = rows[i + (i >= own)]
+            r[:-2 * k], r[-2 * k:-k], r[-k:] = v.critic, v.multiplier, v.tracker
+        self._state = consensus_update(self._state, self._before, t,
+                                      np.asarray(weights, dtype=float), self.steps, self.b,
+                                      self.dual, rows, own, self.trim_f)
+        self._before = self._row = None
 
     # -- what others may read ---------------------------------------------------------------------
 
     @property
+    def state(self) -> State:
+        """The whole state (the critic's steps of a round begun by ``local`` done first)."""
+        self._settle()
+        return self._state
+
+    @state.setter
+    def state(self, value: State) -> None:
+        self._settle()
+        self._state = value
+
+    @property
     def multiplier(self) -> np.ndarray:
-        return self.state.multiplier[0]
+        return self._state.multiplier
 
     @property
     def critic(self) -> np.ndarray:
-        return self.state.critic[0]
+        return self.state.critic
 
     def finite(self) -> bool:
         """Whether everything it holds is still a finite number (a diverged run is not)."""
-        return bool(np.isfinite(shared_rows(self.state)).all() and
-                    np.isfinite(self.state.theta).all())
+        self._settle()
+        row = shared_rows(self._state) if self._row is None else self._row
+        return math.isfinite(float(row.sum()) + float(self._state.theta.sum()))
 
     def policy_table(self) -> np.ndarray:
         """pi_theta_n(.|s) for every state, (n_states, n_actions)."""
-        return self.policy.tables(self.state.theta, self._psi[None])[0]
+        return self.policy.tables(self._state.theta[None], self._psi[None])[0]
 
     # -- saving and loading -----------------------------------------------------------------------
 
     def state_arrays(self, state: State | None = None) -> dict[str, np.ndarray]:
         """``state`` (default the current one) as named arrays, for a checkpoint."""
-        s = self.state if state is None else state
-        out = {name: getattr(s, name)[0] for name in self.SAVED}
+        s = self._state if state is None else state
+        out = {name: np.asarray(getattr(s, name)) for name in self.SAVED}
         out["policy"] = np.array(self.policy.name)
         return out
 
@@ -145,9 +182,8 @@ class Learner:
                         ("constraint_avg", g)):
             if not np.all(np.isfinite(v)):
                 raise ValueError(f"{name} is not finite")
-        L = float(arrays["lagrangian_avg"])
-        return State(theta[None], critic[None], lam[None], g[None], np.array([L]), g[None],
-                     g[None])
+        L = np.float64(arrays["lagrangian_avg"])
+        return State(theta, critic, lam, g, L, g.copy(), g.copy())
 
 
 class FaultyLearner(Learner):

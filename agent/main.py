@@ -153,7 +153,7 @@ def main(args) -> int:
         if saved is not None:
             state, rng, done = saved
             print(f"[agent {n}] resumes from its checkpoint of round {done} (lambda = "
-                  + ", ".join(repr(float(x)) for x in state.multiplier[0]) + ")",
+                  + ", ".join(repr(float(x)) for x in state.multiplier) + ")",
                   file=sys.stderr, flush=True)
 
         def save_checkpoint(agent):

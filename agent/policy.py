@@ -31,6 +31,13 @@ import numpy as np
 
 _add, _max = np.add.reduce, np.maximum.reduce
 
+
+def pick(a: np.ndarray, own) -> np.ndarray:
+    """Each agent's row at its own action: a (..., A, ...) and own (...) -> a[..., own, ...]."""
+    if isinstance(own, (int, np.integer)):
+        return a[own]
+    return a[np.arange(len(own)), own]
+
 POLICIES = ("linear_softmax", "mlp_softmax")
 
 
@@ -42,7 +49,8 @@ class Policy(Protocol):
         """theta of each agent id, (N, n_params)."""
 
     def forward(self, theta: np.ndarray, psi: np.ndarray):
-        """theta (N, P), psi (N, A, d) -> (pi (N, A), cache for ``score``)."""
+            """theta (N, P), psi (N, A, d) -> (pi (N, A), cache for ``score``); the agent axis
+        may be absent (one agent)."""
 
     def score(self, theta: np.ndarray, psi: np.ndarray, pi: np.ndarray, cache,
               own: np.ndarray) -> np.ndarray:
@@ -70,11 +78,10 @@ class LinearSoftmax:
         return np.zeros((len(agent_ids), self.n_params))
 
     def forward(self, theta, psi):
-        return _softmax(np.matmul(psi, theta[:, :, None])[:, :, 0]), None
+        return _softmax(np.matmul(psi, theta[..., None])[..., 0]), None
 
     def score(self, theta, psi, pi, cache, own):
-        rows = np.arange(len(own))
-        return psi[rows, own] - np.matmul(pi[:, None, :], psi)[:, 0, :]  # psi - E_pi psi
+        return pick(psi, own) - np.matmul(pi[..., None, :], psi)[..., 0, :]  # psi - E_pi psi
 
     def tables(self, theta, actor_table):
         n, S, A, d = actor_table.shape
@@ -93,9 +100,9 @@ class MlpSoftmax:
 
     def _split(self, theta):
         h, d = self.hidden, self.actor_dim
-        n = theta.shape[0]
-        return (theta[:, :h * d].reshape(n, h, d), theta[:, h * d:h * (d + 1)],
-                theta[:, h * (d + 1):])
+        lead = theta.shape[:-1]
+        return (theta[..., :h * d].reshape(lead + (h, d)), theta[..., h * d:h * (d + 1)],
+                theta[..., h * (d + 1):])
 
     def initial(self, agent_ids, seed: int) -> np.ndarray:
         from runtime.seeds import ROLE_POLICY, role_rng
@@ -109,19 +116,20 @@ class MlpSoftmax:
 
     def forward(self, theta, psi):
         W, c, u = self._split(theta)
-        h = np.tanh(np.matmul(psi, W.transpose(0, 2, 1)) + c[:, None, :])  # (N, A, H)
-        return _softmax(np.matmul(h, u[:, :, None])[:, :, 0]), h
+        h = np.tanh(np.matmul(psi, np.swapaxes(W, -1, -2)) + c[..., None, :])  # (N, A, H)
+        return _softmax(np.matmul(h, u[..., None])[..., 0]), h
 
     def score(self, theta, psi, pi, h, own):
         _W, _c, u = self._split(theta)
-        rows = np.arange(len(own))
-        gz = u[:, None, :] * (1.0 - h * h)  # dz_a / d(pre-activation), (N, A, H)
-        g_u = h[rows, own] - np.matmul(pi[:, None, :], h)[:, 0, :]
-        g_c = gz[rows, own] - np.matmul(pi[:, None, :], gz)[:, 0, :]
+        gz = u[..., None, :] * (1.0 - h * h)  # dz_a / d(pre-activation), (N, A, H)
+        p = pi[..., None, :]
+        g_u = pick(h, own) - np.matmul(p, h)[..., 0, :]
+        g_c = pick(gz, own) - np.matmul(p, gz)[..., 0, :]
         # dz_a/dW = gz_a (x) psi_a; minus its mean under pi
-        g_w = gz[rows, own][:, :, None] * psi[rows, own][:, None, :] \
-            - np.matmul((pi[:, :, None] * gz).transpose(0, 2, 1), psi)
-        return np.concatenate((g_w.reshape(len(own), -1), g_c, g_u), axis=1)
+        g_w = pick(gz, own)[..., :, None] * pick(psi, own)[..., None, :] \
+            - np.matmul(np.swapaxes(pi[..., :, None] * gz, -1, -2), psi)
+        lead = theta.shape[:-1]
+        return np.concatenate((g_w.reshape(lead + (-1,)), g_c, g_u), axis=-1)
 
     def tables(self, theta, actor_table):
         n, S, A, d = actor_table.shape

@@ -59,7 +59,8 @@ def _config_args(p: argparse.ArgumentParser, run: bool = True) -> None:
     p.add_argument("--preset", default=None,
                    help="tuned (the default for cournot: the method with a PID dual), paper "
                         "(the seed's settings exactly), oracle (told the LP multiplier; a "
-                        "reference), wireless-tuned (the default for wireless), wireless-paper")
+                        "reference), mlp-tuned (tuned with the neural policy), wireless-tuned (the "
+                        "default for wireless), wireless-paper")
     p.add_argument("--config", metavar="FILE", help="TOML file of config keys")
     p.add_argument("--agents", type=int, metavar="N", help="number of agents")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

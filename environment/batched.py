@@ -3,16 +3,16 @@ derived from any game's per-agent calls.
 
 The per-agent runtime asks the game one agent at a time; the fast path holds all N agents'
 states as arrays and asks once per round for all of them. Everything here computes the same
-numbers as ``Cournot.step``, ``Cournot.critic_features_alternatives`` and
-``Cournot.actor_features`` (tests/test_fast.py checks them equal, bit for bit), for a fixed
-market ``ids`` (no joins or leaves: the fast path models a run without faults).
+numbers as ``Cournot.critic_features_alternatives`` and ``Cournot.actor_features``
+(tests/test_fast.py checks them equal, bit for bit), and steps with ``Cournot.step`` itself, for
+a fixed market ``ids`` (no joins or leaves: the fast path models a run without faults).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .cournot import N_LEVELS, Cournot, _mix, _to_unit, market_step
+from .cournot import N_LEVELS, Cournot, _mix, _to_unit
 
 _sum = np.add.reduce
 
@@ -27,8 +27,6 @@ class BatchedCournot:
         self.n_states, self.n_actions = game.n_states, game.n_actions
         self.critic_dim, self.actor_dim = game.critic_dim, game.actor_dim
         self.structured = game.features == "structured"
-        self.m = np.array([[game.m_of(i)] for i in self.ids])  # (N, 1)
-        self.state_values = [float(v) for v in game.state_values]
         self.rows = np.arange(self.n)
         self._alt_offsets = np.arange(self.n_actions)
         if self.structured:
@@ -53,9 +51,9 @@ class BatchedCournot:
     # -- dynamics ---------------------------------------------------------------------------------
 
     def step(self, state: int, actions: np.ndarray, rng: np.random.Generator):
-        """``Cournot.step`` of the whole market: (next_state, c (N,), g (N, 1)), same draws."""
-        return market_step(self.state_values[state], actions, self.m, self.game.h,
-                           self.game.noise, rng)
+        """``Cournot.step`` itself, on the fixed market: the one step of the game (a few
+        microseconds of Python for a market of a few agents)."""
+        return self.game.step(state, self.ids, tuple(actions.tolist()), rng)
 
     # -- features ---------------------------------------------------------------------------------
 

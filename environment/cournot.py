@@ -73,25 +73,6 @@ def transition_p(q, n: int):
     return np.clip(p, 0.0, 1.0) if isinstance(p, np.ndarray) else min(max(p, 0.0), 1.0)
 
 
-def market_step(state_value: float, actions: np.ndarray, m: np.ndarray, h: float, noise: float,
-                rng: np.random.Generator) -> tuple[int, np.ndarray, np.ndarray]:
-    """SPEC 3, one step of a market of N = len(actions) at the state value s: Q = sum a / 9,
-    x = N - s Q, c_n = -(x a_n - h a_n) with a_n in units, g_n = m_n x (``m`` (N, 1)); the next
-    state ~ Binomial(9, transition_p(Q, N)), then, with noise, Gaussian noise on c and on g.
-    The one step of the game: ``Cournot.step`` and the fast path's ``BatchedCournot.step``."""
-    n = len(actions)
-    q = int(actions.sum()) / N_LEVELS
-    x = n - state_value * q
-    a = actions / N_LEVELS
-    c = -(x * a - h * a)
-    g = m * x
-    next_state = int(rng.binomial(N_LEVELS, transition_p(q, n)))
-    if noise > 0:
-        c = c + rng.normal(0.0, noise, size=n)
-        g = g + rng.normal(0.0, noise, size=(n, 1))
-    return next_state, c, g
-
-
 def _mix(z: np.ndarray) -> np.ndarray:
     """splitmix64 finaliser on a uint64 *array* (wraparound multiplication; numpy wraps array
     uint64 arithmetic silently, so callers never pass numpy scalars here)."""
@@ -314,9 +295,18 @@ class Cournot:
         Draw order: binomial next state, then (only if noise > 0) noise on c, then noise on g.
         """
         ids, acts = self._check_joint(state, members, actions)
-        m = np.array([[self.m_of(i)] for i in ids])
-        return market_step(float(self.state_values[state]), np.array(acts), m, self.h,
-                           self.noise, rng)
+        n = len(ids)
+        s = float(self.state_values[state])
+        q = sum(acts) / N_LEVELS
+        x = n - s * q
+        h = self.h
+        c = np.array([-(x * a - h * a) for a in (j / N_LEVELS for j in acts)])
+        g = np.array([[self.m_of(i) * x] for i in ids])
+        next_state = int(rng.binomial(N_LEVELS, transition_p(q, n)))
+        if self.noise > 0:
+            c = c + rng.normal(0.0, self.noise, size=n)
+            g = g + rng.normal(0.0, self.noise, size=(n, 1))
+        return next_state, c, g
 
     # ---------------------------------------------------------------- features
 

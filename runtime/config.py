@@ -167,6 +167,17 @@ _STRUCTURED = {  # structured features and step sizes chosen for the Cournot gam
     "lambda_max": 25.0,
 }
 
+_TUNED = {
+    **_STRUCTURED,
+    "steps": 30000,
+    "beta0": 16.0,
+    "gamma0": 200.0,
+    "lambda_init": 0.0,
+    "dual": "pid",
+    "pid_kp": 6000.0,
+    "pid_margin": 0.003,
+}
+
 PRESETS: dict[str, dict] = {
     # The seed's experiment as the paper specifies it: random features, paper step sizes, the
     # paper's projected dual step.
@@ -174,16 +185,7 @@ PRESETS: dict[str, dict] = {
     # What `cmarl run` does by default: the paper's method with structured features and the
     # distributed PID dual (agent/dual.py), from lambda = 0; nothing taken from the LP
     # (docs/results.md says how it was chosen and what it reaches).
-    "tuned": {
-        **_STRUCTURED,
-        "steps": 30000,
-        "beta0": 16.0,
-        "gamma0": 200.0,
-        "lambda_init": 0.0,
-        "dual": "pid",
-        "pid_kp": 6000.0,
-        "pid_margin": 0.003,
-    },
+    "tuned": _TUNED,
     # A reference that is told the answer: the paper's dual started at lambda_init = 13.4, just
     # above the LP multiplier lambda* = 12.33. Kept to compare against; no learner knows it.
     "oracle": {**_STRUCTURED, "lambda_init": 13.4},
@@ -210,6 +212,9 @@ PRESETS: dict[str, dict] = {
         "dual": "pid",
         "pid_kp": 20.0,
     },
+    # The tuned preset with the neural policy of agent/policy.py: a smaller actor step (its
+    # score has 32 x 102 coordinates against the linear policy's 100; docs/results.md section 7).
+    "mlp-tuned": {**_TUNED, "policy": "mlp_softmax", "beta0": 4.0},
 }
 _GAME_PRESETS = {"cournot": "tuned", "wireless": "wireless-tuned"}
 

@@ -78,12 +78,13 @@ def _until_round(t, keys: Keys, r: int) -> dict:
 
 def test_compose_run_survives_a_kill_an_add_and_a_restart(images, tmp_path):
     """A killed agent container leaves, a new one joins in its free id, and a restarted one
-    (SIGTERM: it checkpoints) asks for its id again and resumes from its checkpoint."""
+    (SIGTERM: it checkpoints) asks for its id again and resumes from its checkpoint; with the
+    neural policy, whose parameters the checkpoint carries (the linear one: the other tests)."""
     # on a fast day (400-600 rounds/s) the restart and rejoin after round 2000 took longer
     # than 3,000 rounds: the run ended first and the rejoin was never seen
     steps = 12000
     c = Compose(tmp_path, steps=steps, agents=5)
-    c.env["CMARL_SET"] = "checkpoint_every=200"
+    c.env["CMARL_SET"] = "checkpoint_every=200 policy=mlp_softmax"
     watcher = None
     try:
         c("up", "-d", "--scale", "agent=5", timeout=600)
@@ -162,6 +163,8 @@ def test_compose_run_survives_a_kill_an_add_and_a_restart(images, tmp_path):
 
         s = c.recorder_done()
         assert s["steps"] == steps and s["metrics_rows"] == steps // 10 + 1
+        with open(os.path.join(c.runs, c.run_id, "config.toml")) as fh:
+            assert 'policy = "mlp_softmax"' in fh.read()
         assert len(s["live_agents"]) == 5
         assert [(e["event"], e["agent"]) for e in s["events"]] == \
             [("leave", victim_id), ("join", victim_id), ("leave", target_id),

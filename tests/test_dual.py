@@ -15,7 +15,7 @@ from agent.rule import State, consensus_update, local_update, restart_tracker, s
 from runtime.config import Config, ConfigError, load_config
 from topology.weights import make_generator
 
-from test_learner import (ALPHA, GAMMA, LIN, PAPER_STEPS, T, TinyGame, assert_same,
+from test_learner import (ALPHA, GAMMA, LIN, PAPER_STEPS, T, TinyGame, assert_same, unbatched,
                           local_in_batch, one_state, row_of, stack, tiny_state, tiny_transition)
 
 B = np.array([0.75])
@@ -145,17 +145,17 @@ def test_learner_restarts_its_tracker_when_the_market_changed():
     term starts from there (y^{t-1} = G^t)."""
     x = tiny_transition()
     args = (T, 2.0, np.array([0.9]), 0, 0, x.phi_alternatives[0], x.phi_next[0])
-    kept, restarted = (Learner(1, Config(), TinyGame([np.eye(2)]), tiny_state())
+    kept, restarted = (Learner(1, Config(), TinyGame([np.eye(2)]), unbatched(tiny_state()))
                        for _ in range(2))
     kept.local(*args, False)
     restarted.local(*args, True)
-    np.testing.assert_array_equal(kept.state.tracker, [[0.3]])
-    np.testing.assert_array_equal(restarted.state.tracker, [[0.2]])
-    np.testing.assert_array_equal(restarted.state.tracker_prev, [[0.2]])
+    np.testing.assert_array_equal(kept.state.tracker, [0.3])
+    np.testing.assert_array_equal(restarted.state.tracker, [0.2])
+    np.testing.assert_array_equal(restarted.state.tracker_prev, [0.2])
     assert np.array_equal(kept.state.theta, restarted.state.theta)
     restarted.mix(T, [1.0], [], 0)  # alone: y^{t+1} = 0.2 + G^{t+1} - G^t
-    np.testing.assert_allclose(restarted.state.tracker, [[0.2 + ALPHA * 0.7]], rtol=1e-14)
-    np.testing.assert_array_equal(restarted.state.tracker_prev, [[0.2]])
+    np.testing.assert_allclose(restarted.state.tracker, [0.2 + ALPHA * 0.7], rtol=1e-14)
+    np.testing.assert_array_equal(restarted.state.tracker_prev, [0.2])
 
 
 # --------------------------------------------------------------------------- tracking invariant

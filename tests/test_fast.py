@@ -95,7 +95,7 @@ def test_the_fast_path_draws_as_the_agents_do():
         u = rng.random(N)
         got = sample(policy.forward(theta, bg.actor_table[:, s])[0], u)
         for n, lr in enumerate(learners):
-            lr.state = replace(lr.state, theta=theta[n][None])
+            lr.state = replace(lr.state, theta=theta[n])
 
             class One:
                 def random(self, _u=u[n]):
@@ -157,7 +157,7 @@ def test_the_roles_learners_and_the_fast_path_take_the_same_steps(features, rule
             lr.mix(t, xi[n, nz], [shared[j] for j in nz if j != n], nz.index(n))
     for n, lr in enumerate(learners):
         for name in State.__slots__:
-            np.testing.assert_allclose(getattr(lr.state, name)[0], getattr(batch, name)[n],
+            np.testing.assert_allclose(getattr(lr.state, name), getattr(batch, name)[n],
                                        rtol=1e-12, atol=1e-12, err_msg=name)
         np.testing.assert_allclose(lr.policy_table(),
                                    policy.tables(batch.theta, bg.actor_table)[n], rtol=0,

@@ -101,6 +101,11 @@ def row_of(batch, n):
     return cls(*(getattr(batch, f.name)[n:n + 1] for f in fields(cls)))
 
 
+def unbatched(state: State) -> State:
+    """An N = 1 State without its agent axis: as an agent process's Learner holds it."""
+    return State(*(getattr(state, f.name)[0] for f in fields(State)))
+
+
 def assert_same(a, b):
     """Two States (or Transitions) hold the same bits in every field."""
     for f in fields(type(a)):
@@ -255,7 +260,7 @@ def learner_at(theta, psis, cfg=None, agent_id=0) -> Learner:
     """A linear-softmax Learner of TinyGame(psis) whose theta is ``theta``."""
     game = TinyGame(psis)
     cfg = Config() if cfg is None else cfg
-    state = State.initial(np.asarray(theta, dtype=float)[None], game.critic_dim,
+    state = State.initial(np.asarray(theta, dtype=float), game.critic_dim,
                           game.n_constraints, cfg.lambda_init)
     return Learner(agent_id, cfg, game, state)
 
@@ -467,7 +472,7 @@ def test_policy_from_config_and_the_learner_start():
     p = policy_from_config(cfg, 2)
     assert isinstance(p, MlpSoftmax) and (p.hidden, p.init_scale, p.n_params) == (5, 0.5, 20)
     learner = Learner(4, cfg, TinyGame([np.eye(2), np.ones((2, 2))]))
-    assert np.array_equal(learner.state.theta, p.initial([4], 3))
+    assert np.array_equal(learner.state.theta, p.initial([4], 3)[0])
     np.testing.assert_array_equal(learner.policy_table(), 0.5)  # uniform at the start
 
 
@@ -854,11 +859,11 @@ def test_consensus_update_rows_are_independent():
 
 def test_learner_round_is_the_rule_at_one_agent():
     """Learner.local, shared and mix: the tiny case by hand through the role's interface."""
-    learner = Learner(1, Config(), TinyGame([np.eye(2)]), tiny_state())
+    learner = Learner(1, Config(), TinyGame([np.eye(2)]), unbatched(tiny_state()))
     x = tiny_transition()
     learner.local(T, 2.0, np.array([0.9]), 0, 0, x.phi_alternatives[0], x.phi_next[0], False)
     expect, _ = local_update(tiny_state(), x, T, PAPER_STEPS, B, math.inf, LIN)
-    assert_same(learner.state, expect)
+    assert_same(learner.state, unbatched(expect))  # without the agent axis: the same bits
     s = learner.shared()
     np.testing.assert_array_equal(s.critic, expect.critic[0])
     np.testing.assert_array_equal(s.multiplier, [0.5])
@@ -867,7 +872,7 @@ def test_learner_round_is_the_rule_at_one_agent():
     np.testing.assert_allclose(learner.critic, 0.25 * OTHER_CRITIC + 0.75 * expect.critic[0],
                                rtol=1e-14)
     np.testing.assert_allclose(learner.multiplier, [0.425 + GAMMA * (0.2 - 0.75)], rtol=1e-14)
-    np.testing.assert_allclose(learner.state.tracker, [[0.3 + ALPHA * 0.7]], rtol=1e-14)
+    np.testing.assert_allclose(learner.state.tracker, [0.3 + ALPHA * 0.7], rtol=1e-14)
     assert learner.finite()
 
 
@@ -981,4 +986,4 @@ def test_initial_state():
     np.testing.assert_array_equal(s.multiplier, 1.5)
     assert s.theta is not theta  # a copy: the caller's array is not the state's
     learner = Learner(0, Config(), TinyGame([np.eye(2)]))
-    assert_same(learner.state, State.initial(np.zeros((1, 2)), 3, 1, 0.0))
+    assert_same(learner.state, State.initial(np.zeros(2), 3, 1, 0.0))  # one agent, no axis

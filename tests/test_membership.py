@@ -259,8 +259,8 @@ def test_the_pid_trackers_restart_on_a_market_change_and_track_the_survivors(tmp
     s = run.finish(figures=False)
     live = [a for a in run.agents if a.id in s["live_agents"]]
     assert len(live) == {"leave": 4, "join": 6, "resume": 5}[change]
-    y = np.array([a.learner.state.tracker[0, 0] for a in live])
-    G = np.array([a.learner.state.constraint_avg[0, 0] for a in live])
+    y = np.array([a.learner.state.tracker[0] for a in live])
+    G = np.array([a.learner.state.constraint_avg[0] for a in live])
     assert y.sum() == pytest.approx(G.sum(), abs=1e-9)
     assert y.max() - y.min() < 0.05  # each tracks the network average, not its own G_n
     assert G.max() - G.min() > 0.3  # whose spread is wide: m_n differs from agent to agent
