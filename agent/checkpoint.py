@@ -1,6 +1,10 @@
 """Agent checkpoints: the learner's state (theta, w, lambda, G, L and the policy's name), the
 generator state and the round, in one .npz written atomically (temporary file, fsync, rename),
-so that a crash leaves the old checkpoint or the new one, never half of either."""
+so that a crash leaves the old checkpoint or the new one, never half of either.
+
+A checkpoint also records the run it belongs to and a fingerprint of the config keys that shape
+the learner (``fingerprint``): an agent pointed at another run's checkpoints, or at those of
+another config, refuses them (``CheckpointMismatch``) unless told to warm-start from them."""
 
 from __future__ import annotations
 
@@ -19,24 +23,56 @@ class CheckpointError(ValueError):
     """A checkpoint file that cannot be used (say which and why)."""
 
 
+class CheckpointMismatch(CheckpointError):
+    """A readable checkpoint of another run or another learner config."""
+
+
+# What shapes an agent's learner: its game (and every game.<name>.<key>), its policy, its step
+# sizes, its dual and its mixing.
+LEARNER_KEYS = ("game", "policy", "mlp_hidden", "mlp_init", "alpha0", "alpha_exp", "alpha_t0",
+                "beta0", "beta_exp", "beta_t0", "gamma0", "gamma_exp", "gamma_t0", "theta_max",
+                "lambda_max", "dual", "pid_kp", "pid_kd", "pid_margin", "pid_i_margin",
+                "consensus", "trim_f")
+
+
+def learner_config(cfg) -> dict:
+    """The keys of ``cfg`` that shape the learner, as load_config takes them."""
+    return {k: v for k, v in cfg.to_dict().items() if k in LEARNER_KEYS or k.startswith("game.")}
+
+
+def fingerprint(cfg) -> str:
+    """A short hash of ``learner_config(cfg)``."""
+    import hashlib
+
+    text = json.dumps(learner_config(cfg), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 def checkpoint_path(directory: str, agent_id: int) -> str:
     return os.path.join(directory, f"agent-{agent_id}.npz")
 
 
 def save(directory: str, agent_id: int, arrays: dict, rng: np.random.Generator,
-         round_done: int) -> str:
-    """Write ``arrays`` (a learner's ``state_arrays``), the generator and the round."""
+         round_done: int, run_id: str = "", cfg=None) -> str:
+    """Write ``arrays`` (a learner's ``state_arrays``), the generator, the round, and whose it
+    is: the run id and the learner keys of ``cfg``."""
+    learner = "" if cfg is None else json.dumps(learner_config(cfg), sort_keys=True)
     buf = io.BytesIO()
     np.savez(buf, **arrays, rng_state=np.array(json.dumps(rng.bit_generator.state)),
-             round=np.array(round_done), agent=np.array(agent_id))
+             round=np.array(round_done), agent=np.array(agent_id), run_id=np.array(run_id),
+             learner_config=np.array(learner),
+             fingerprint=np.array("" if cfg is None else fingerprint(cfg)))
     path = checkpoint_path(directory, agent_id)
     atomic_write(path, buf.getvalue())
     return path
 
 
-def load(directory: str, agent_id: int, learner):
+def load(directory: str, agent_id: int, learner, run_id: str | None = None, cfg=None,
+         warm_start: bool = False):
     """-> (state, rng, round) or None when there is no checkpoint for this agent; the state
-    checked against ``learner`` (its policy and dimensions), which restores it."""
+    checked against ``learner`` (its policy and dimensions), which restores it. With ``run_id``
+    and ``cfg``, a checkpoint of another run or another learner config is a CheckpointMismatch,
+    unless ``warm_start``."""
     path = checkpoint_path(directory, agent_id)
     if not os.path.exists(path):
         return None
@@ -48,6 +84,8 @@ def load(directory: str, agent_id: int, learner):
     try:
         if int(data["agent"]) != agent_id:
             raise CheckpointError(f"{path} belongs to agent {int(data['agent'])}")
+        if not warm_start and run_id is not None:
+            _check_owner(path, data, run_id, cfg)
         state = learner.restore(data)
         rng = generator_at(json.loads(str(data["rng_state"])))
         round_done = int(data["round"])
@@ -58,3 +96,24 @@ def load(directory: str, agent_id: int, learner):
     except Exception as exc:
         raise CheckpointError(f"{path} is missing or has bad fields: {exc}") from None
     return state, rng, round_done
+
+
+def _check_owner(path: str, data: dict, run_id: str, cfg) -> None:
+    hint = "pass --warm-start to start from it anyway"
+    saved_run = str(data["run_id"]) if "run_id" in data else None
+    if not saved_run:
+        raise CheckpointMismatch(f"{path} records no run id (written before checkpoints said "
+                                 f"whose they are); {hint}")
+    if saved_run != run_id:
+        raise CheckpointMismatch(f"{path} is of run {saved_run!r}, not of this run {run_id!r}; "
+                                 f"{hint}")
+    if cfg is not None and str(data.get("fingerprint", "")) != fingerprint(cfg):
+        try:
+            saved = json.loads(str(data.get("learner_config", "")))
+        except ValueError:
+            saved = {}
+        saved = saved if isinstance(saved, dict) else {}
+        mine = learner_config(cfg)
+        keys = sorted(k for k in mine.keys() | saved.keys() if mine.get(k) != saved.get(k))
+        raise CheckpointMismatch(f"{path} was written under another learner config "
+                                 f"({', '.join(keys) or 'its keys'} differ); {hint}")

@@ -109,7 +109,8 @@ def open_and_join(args, keys: Keys, wanted, resume: bool = True):
                   f"pass --checkpoint-dir DIR/checkpoints of its run directory)",
                   file=sys.stderr, flush=True)
         if wanted is not None and args.checkpoint_dir and resume:
-            saved = ckpt.load(args.checkpoint_dir, wanted, learner_from_config(wanted, cfg, game))
+            saved = ckpt.load(args.checkpoint_dir, wanted, learner_from_config(wanted, cfg, game),
+                              keys.run_id, cfg, getattr(args, "warm_start", False))
         reply = ask_to_join(t, keys, wanted, args.connect_timeout)
         return t, cfg, game, saved, reply
     except BaseException:
@@ -159,7 +160,7 @@ def main(args) -> int:
         def save_checkpoint(agent):
             state, done = agent.committed
             ckpt.save(args.checkpoint_dir, agent.id, agent.learner.state_arrays(state), agent.rng,
-                      done)
+                      done, keys.run_id, cfg)
 
         checkpoint = save_checkpoint if args.checkpoint_dir else None
 
@@ -188,6 +189,9 @@ def main(args) -> int:
         if role.failed:
             print(f"cmarl agent: {role.failed}", file=sys.stderr)
             return 1
+    except ckpt.CheckpointMismatch as exc:
+        print(f"cmarl agent: {exc}", file=sys.stderr)
+        return 2
     except (TransportError, ckpt.CheckpointError) as exc:
         print(f"cmarl agent: {exc}", file=sys.stderr)
         return 1

@@ -180,6 +180,9 @@ def build_parser(lab: bool = True) -> argparse.ArgumentParser:
                            help="agent id (default: a free id from the topology service)")
             p.add_argument("--checkpoint-dir", metavar="DIR",
                            help="write checkpoints here and resume from one if it exists")
+            p.add_argument("--warm-start", action="store_true",
+                           help="resume from a checkpoint of another run or learner config "
+                                "(refused otherwise)")
             p.add_argument("--detached", action="store_true",
                            help="keep running when the process that started it exits")
             p.add_argument("--id-file", metavar="FILE",

@@ -109,6 +109,19 @@ def test_an_agent_restarted_with_its_id_resumes_from_its_checkpoint(tmp_path, po
             saved_round, saved_lam = int(z["round"]), float(z["multiplier"][0])
             assert str(z["policy"]) == policy and np.any(z["theta"] != 0)
         assert 400 <= saved_round <= 800
+        if policy == "linear_softmax":  # pointed at its checkpoint under another config: refused
+            with open(os.path.join(out, "config.toml")) as fh:
+                other = re.sub(r"(?m)^beta0 = .*$", "beta0 = 0.5", fh.read())
+            with open(tmp_path / "other.toml", "w") as fh:
+                fh.write(other)
+            r = subprocess.run(
+                [sys.executable, "-m", "cmarl.cli", "agent", "--connect", run.endpoint, "--run",
+                 run.run_id, "--id", "3", "--config", str(tmp_path / "other.toml"),
+                 "--checkpoint-dir", os.path.join(out, "checkpoints")],
+                capture_output=True, text=True, cwd=REPO, timeout=120)
+            assert r.returncode == 2, r.stderr
+            assert "another learner config (beta0 differ); pass --warm-start" in r.stderr
+            assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
         restarted = subprocess.Popen(
             [sys.executable, "-m", "cmarl.cli", "agent", "--connect", run.endpoint, "--run",
              run.run_id, "--id", "3", "--config", os.path.join(out, "config.toml"),
