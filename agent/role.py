@@ -72,6 +72,25 @@ def fold_row(me: int, ids, weights, present) -> tuple[list, list, int]:
     return keep_ids, keep_w, pos
 
 
+def observation_fault(obs: Observation, n_states: int, n_actions: int, n_constraints: int,
+                      last_action: tuple | None) -> tuple | None:
+    """Why agent ``obs.agent`` cannot take a well-formed observation, as drop() takes it (a
+    reason, and a detail or nothing), or None: a state or an action outside the game, constraint
+    costs of another K, or a joint action that is not the step after the one it played
+    (``last_action`` = (step, action) it last sent; its own action must be there)."""
+    if obs.state is not None and not 0 <= obs.state < n_states:
+        return ("observation state out of range",)
+    if obs.constraint_costs is not None and obs.constraint_costs.shape != (n_constraints,):
+        return ("observation constraint costs of the wrong length",)
+    if obs.actions is not None and max(obs.actions) >= n_actions:
+        return ("observation action out of range",)
+    if not obs.first:
+        own = obs.actions[obs.members.index(obs.agent)]
+        if last_action is None or own != last_action[1] or obs.round != last_action[0] + 1:
+            return ("observation out of sequence", f"round {obs.round}")
+    return None
+
+
 def _same_step(a: Observation, b: Observation) -> bool:
     """The same observation of the same step (an environment resumed from its checkpoint sends
     its step's observations again, bit for bit)."""
@@ -273,17 +292,10 @@ class AgentRole(Role):
                              f"market after step {self.last_action[0]} (frozen or cut off for "
                              f"longer than the lease); restart this agent to rejoin: it resumes "
                              f"from its checkpoint")
-        if obs.state is not None and not 0 <= obs.state < self.game.n_states:
-            return self.drop("observation state out of range")
-        if obs.constraint_costs is not None and obs.constraint_costs.shape != self.b.shape:
-            return self.drop("observation constraint costs of the wrong length")
-        if obs.actions is not None and max(obs.actions) >= self.game.n_actions:
-            return self.drop("observation action out of range")
-        if not obs.first:
-            own = obs.actions[obs.members.index(self.id)]
-            if self.last_action is None or own != self.last_action[1] \
-                    or obs.round != self.last_action[0] + 1:
-                return self.drop("observation out of sequence", f"round {obs.round}")
+        fault = observation_fault(obs, self.game.n_states, self.game.n_actions, self.b.size,
+                                  self.last_action)
+        if fault is not None:
+            return self.drop(*fault)
         if self.mixing is not None or self.waiting:
             self.waiting.append(obs)
             return

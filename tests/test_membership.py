@@ -474,3 +474,28 @@ def test_resend_puts_the_last_payloads_again_in_order():
     wire.puts.clear()
     r.again(wire, 10)  # more than kept: what is kept
     assert len(wire.puts) == 3
+
+
+def test_observation_fault_names_what_an_agent_cannot_take():
+    """agent/role.observation_fault: a state or action outside the game, constraint costs of
+    another K, a joint action that is not the step after the agent's own; None for the next
+    step in sequence, and for a first observation whatever the agent played before."""
+    from agent.role import observation_fault
+    from runtime.messages import Observation
+
+    def obs(round=8, actions=(4, 2), state=3, g=(0.5,), members=(0, 2)):
+        return Observation(round, 2, members, actions, state, -1.0,
+                           None if g is None else np.array(g))
+
+    last = (7, 2)  # agent 2 played action 2 at step 7
+    assert observation_fault(obs(), 10, 10, 1, last) is None
+    assert observation_fault(obs(state=10), 10, 10, 1, last) == ("observation state out of range",)
+    assert observation_fault(obs(g=(0.5, 0.1)), 10, 10, 1, last) == \
+        ("observation constraint costs of the wrong length",)
+    assert observation_fault(obs(actions=(4, 10)), 10, 10, 1, last) == \
+        ("observation action out of range",)
+    for wrong in (obs(actions=(4, 3)), obs(round=9)):  # not its action, or a step skipped
+        assert observation_fault(wrong, 10, 10, 1, last)[0] == "observation out of sequence"
+    assert observation_fault(obs(), 10, 10, 1, None)[0] == "observation out of sequence"
+    first = Observation(30, 2, None, None, 5, None, None)
+    assert observation_fault(first, 10, 10, 1, last) is None
