@@ -141,6 +141,14 @@ class Learner:
     def critic(self) -> np.ndarray:
         return self.state.critic
 
+    def effective_multiplier(self) -> np.ndarray | None:
+        """The multiplier the next round's step 1 uses, where the dual rule makes it differ
+        from the gossiped one (the PID's lambda_eff); None for the paper's rule."""
+        if self.dual.kind == "paper":
+            return None
+        s = self.state
+        return self.dual.lagrangian_multiplier(s.multiplier, s.tracker, s.tracker_prev, self.b)
+
     def finite(self) -> bool:
         """Whether everything it holds is still a finite number (a diverged run is not)."""
         self._settle()

@@ -499,7 +499,7 @@ class AgentRole(Role):
         table = self.policy() if evaluate else None
         payload = Report(done, self.id, self.learner.multiplier, self.learner.critic,
                          None if table is None else table.ravel(), self.game.n_states,
-                         self.game.n_actions).encode()
+                         self.game.n_actions, self.learner.effective_multiplier()).encode()
         self.reports.put(self.transport, payload)
 
     def _finish(self) -> None:

@@ -134,7 +134,8 @@ def _bench_child(conn, engine: str, cfg_dict: dict, out_dir: str):
 
             game = game_from_config(cfg)
             bg = batched_view(game, range(cfg.agents))
-            writer = MetricsFile(out_dir, max_agents(cfg), game.n_constraints)
+            writer = MetricsFile(out_dir, max_agents(cfg), game.n_constraints,
+                                 effective=cfg.dual != "paper")
             t0, c0 = time.perf_counter(), time.process_time()
             fast._loop(cfg, bg, writer, "distributed", None)
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0

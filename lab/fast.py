@@ -129,7 +129,8 @@ def run_fast(cfg: Config, out_dir: str, mode: str = "distributed", progress=None
     bound = run_bound(cfg, game) if bound is None else bound
     ids = list(range(cfg.agents))
     bg = batched_view(game, ids)
-    writer = MetricsFile(out_dir, max_agents(cfg), game.n_constraints)
+    writer = MetricsFile(out_dir, max_agents(cfg), game.n_constraints,
+                         effective=cfg.dual != "paper")
     started = time.perf_counter()
     try:
         _loop(cfg, bg, writer, mode, progress)
@@ -168,7 +169,9 @@ def _loop(cfg: Config, bg, writer: MetricsFile, mode: str, progress) -> None:
     exact, ids = evaluator(bg.game), bg.ids
 
     def row(r, tables):
-        writer.write(r, ids, state.multiplier, state.critic, tables, exact)
+        eff = None if dual.kind == "paper" else dual.lagrangian_multiplier(
+            state.multiplier, state.tracker, state.tracker_prev, b)  # the next round's step 1
+        writer.write(r, ids, state.multiplier, state.critic, tables, exact, eff)
 
     row(0, policy.tables(state.theta, psi))  # the agents' first report
     s1, c1, g1 = bg.step(s0, a0, env_rng)

@@ -35,7 +35,8 @@ class MetricsFile:
     that died left it); ``final`` holds the last row's values (and the policies, at an
     evaluation row written by this process) for the run's summary."""
 
-    def __init__(self, out_dir: str, max_agents: int, n_constraints: int, resume: bool = False):
+    def __init__(self, out_dir: str, max_agents: int, n_constraints: int, resume: bool = False,
+                 effective: bool = False):
         self.max_agents, self.K = max_agents, n_constraints
         if self.K == 1:
             lam_cols = [f"lambda_{n}" for n in range(max_agents)]
@@ -45,6 +46,11 @@ class MetricsFile:
             g = [f"G_{k}" for k in range(self.K)]
         self.header = ["round", "live", *lam_cols, "lambda_mean", "lambda_spread",
                        "critic_disagreement", "J", *g]
+        # with a dual rule whose step 1 uses another multiplier than the gossiped one (the
+        # PID's): each agent's effective multiplier and their spread, after the rest
+        self.effective = effective
+        if effective:
+            self.header += ["eff_" + c for c in lam_cols] + ["eff_lambda_spread"]
         os.makedirs(out_dir, exist_ok=True)
         path = os.path.join(out_dir, "metrics.csv")
         self.last_row = -1
@@ -93,30 +99,40 @@ class MetricsFile:
         self.final = {"round": self.last_row, "live": len(ids), "ids": ids,
                       "multipliers": multipliers, "J": J, "G": G, "policy": None}
 
-    def write(self, r: int, ids, multipliers: np.ndarray, critics: np.ndarray | None,
-              tables: np.ndarray | None, evaluate):
-        """The row of round ``r`` for agents ``ids`` (ascending), with their multipliers (N, K),
-        critics (N, d; None when their sizes differ) and, at an evaluation round, their policy
-        tables (N, S, A), judged by ``evaluate(tables, ids) -> (J, G)``. Returns (J, G)."""
-        ids = list(ids)
+    def _cells(self, ids, multipliers: np.ndarray) -> list[str]:
         cells = [""] * (self.max_agents * self.K)
         values = multipliers.tolist()
         for i, n in enumerate(ids):
             for k in range(self.K):
                 cells[n * self.K + k] = repr(values[i][k])
+        return cells
+
+    def write(self, r: int, ids, multipliers: np.ndarray, critics: np.ndarray | None,
+              tables: np.ndarray | None, evaluate, effective: np.ndarray | None = None):
+        """The row of round ``r`` for agents ``ids`` (ascending), with their multipliers (N, K),
+        critics (N, d; None when their sizes differ) and, at an evaluation round, their policy
+        tables (N, S, A), judged by ``evaluate(tables, ids) -> (J, G)``; in a file with the
+        effective multipliers' columns, theirs (N, K; None: empty cells). Returns (J, G)."""
+        ids = list(ids)
         J = G = None
         if tables is not None:
             J, G = evaluate(tables, tuple(ids))
-        row = [str(r), str(len(ids)), *cells, fmt(multipliers.mean()),
+        row = [str(r), str(len(ids)), *self._cells(ids, multipliers), fmt(multipliers.mean()),
                fmt(multiplier_spread(multipliers)),
                fmt(None if critics is None else critic_disagreement(critics)), fmt(J)]
         row += [fmt(None if G is None else G[k]) for k in range(self.K)]
+        if self.effective:
+            if effective is None:
+                row += [""] * (self.max_agents * self.K + 1)
+            else:
+                row += [*self._cells(ids, effective), fmt(multiplier_spread(effective))]
         os.write(self._fd, (",".join(row) + "\n").encode())
         self.last_row = r
         self.rows_written += 1
         self.final = {"round": r, "live": len(ids), "ids": ids, "multipliers": multipliers,
                       "J": J, "G": None if G is None else np.asarray(G, dtype=float),
-                      "policy": tables if J is not None else None}
+                      "policy": tables if J is not None else None,
+                      "effective": effective if self.effective else None}
         return J, G
 
     def close(self) -> None:

@@ -50,13 +50,18 @@ def draw_figures(run_dir: str) -> list[str]:
             parts = c.split("_")
             if (K > 1 and (len(parts) != 3 or int(parts[2]) != k)) or np.all(np.isnan(cols[c])):
                 continue
-            ax.plot(t, cols[c], lw=1.0, label=f"agent {parts[1]}")
+            line, = ax.plot(t, cols[c], lw=1.0, label=f"agent {parts[1]}")
+            eff = cols.get("eff_" + c)
+            if eff is not None and not np.all(np.isnan(eff)):  # what step 1 uses (PID)
+                ax.plot(t, eff, lw=0.6, ls=":", color=line.get_color())
         if lam_star is not None:
             # the LP multiplier on the scale, whether or not the curves come near it
             ax.axhline(lam_star[k], color="k", ls="--", lw=0.8,
                        label=rf"LP $\lambda^*$ = {lam_star[k]:.4g}")
         ax.set_ylabel(r"local multiplier $\lambda_n^t$" + (f" (constraint {k + 1})" if K > 1
                                                           else ""))
+        if any("eff_" + c in cols for c in lam_cols):
+            ax.set_title("solid: gossiped; dotted: effective (what step 1 uses)", fontsize=8)
         ax.legend(fontsize=8, ncol=3)
         ax.grid(alpha=0.3)
     axs = axes[-1]

@@ -51,6 +51,7 @@ class Recorder(Role):
                   cfg.steps, cfg.log_every, evaluator(game), range(cfg.agents),
                   (game.n_states, game.n_actions, game.critic_dim), log=log,
                   checkpoint=checkpoint)
+        rec.effective = cfg.dual != "paper"  # the PID's step 1 uses lambda_eff: a column each
         rec.grace = TokenGrace.of(cfg, transport)
         saved = rec.state_log.load(keys.run_id) if rec.state_log else None
         if saved is not None:
@@ -71,6 +72,7 @@ class Recorder(Role):
         self.pending: dict[int, dict[int, Report]] = {}
         self.market: set[int] = set(initial_agents)  # who acts, as the environment's ticks say
         self.joined_at: dict[int, int] = {n: -1 for n in initial_agents}  # step it entered
+        self.effective = False  # whether metrics.csv has the effective multipliers' columns
         self.n_states, self.n_actions, self.critic_dim = shapes
         self.dead: set[int] = set()
         self.events: list[dict] = []
@@ -136,7 +138,8 @@ class Recorder(Role):
 
     def start(self) -> None:
         try:
-            self.metrics = MetricsFile(self.out_dir, self.max_agents, self.K, resume=self.resumed)
+            self.metrics = MetricsFile(self.out_dir, self.max_agents, self.K, resume=self.resumed,
+                                       effective=self.effective)
         except ValueError as exc:
             raise StateFileError(str(exc)) from None
         self.first_row = self.last_row  # a resumed recorder times the rounds it saw
@@ -274,7 +277,8 @@ class Recorder(Role):
             return self.drop("report from an id beyond max_agents")
         if msg.agent not in self.market:
             return self.drop("report from an agent outside the market")
-        if msg.multiplier.shape != (self.K,) or msg.critic.shape != (self.critic_dim,):
+        if msg.multiplier.shape != (self.K,) or msg.critic.shape != (self.critic_dim,) or (
+                msg.effective is not None and msg.effective.shape != (self.K,)):
             return self.drop("report vectors of the wrong size")
         if msg.policy is not None and (msg.n_states, msg.n_actions) != (self.n_states,
                                                                          self.n_actions):
@@ -327,6 +331,8 @@ class Recorder(Role):
         critics = np.stack(critics) if len({c.shape for c in critics}) == 1 else None
         tables = [reports[n].policy_table() for n in ids]
         tables = np.stack(tables) if all(tb is not None for tb in tables) else None
-        J, G = self.metrics.write(r, ids, lams, critics, tables, self.evaluate)
+        eff = [reports[n].effective for n in ids]
+        eff = np.array(eff) if all(e is not None for e in eff) else None
+        J, G = self.metrics.write(r, ids, lams, critics, tables, self.evaluate, eff)
         if J is not None:
             self.last_eval = (r, float(J), [float(g) for g in G])

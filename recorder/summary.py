@@ -52,6 +52,10 @@ def finish_run(cfg: Config, out_dir: str, game, bound: Bound, metrics, wall: flo
         "dropped_messages": dropped,
         "metrics_rows": metrics.rows_written,
     }
+    if final.get("effective") is not None:  # the PID's lambda_eff, what step 1 uses
+        eff = final["effective"]
+        summary["eff_lambda_mean"] = [float(x) for x in eff.mean(axis=0)]
+        summary["eff_lambda_spread"] = multiplier_spread(eff)
     if summary["evaluation"] == "monte carlo" and final.get("policy") is not None:
         # the final J and G were estimated: the same rollouts again, for their intervals
         from environment.evaluation import monte_carlo

@@ -19,7 +19,7 @@ from typing import ClassVar
 import msgpack
 import numpy as np
 
-VERSION = 3  # 3: Gossip carries the tracker y_n (2: JoinRequest lost resume_round)
+VERSION = 4  # 4: Report carries the effective multiplier (3: Gossip the tracker y_n)
 
 MAX_INT = 2**53  # ids and rounds above this are refused: no legitimate run gets there
 MAX_LIST = 1 << 16  # member lists and batches: bound what a hostile sender can make us allocate
@@ -293,10 +293,13 @@ class Tick(Message):
     policy=optional(_vector),
     n_states=_int,
     n_actions=_int,
+    effective=optional(_vector),
 )
 class Report(Message):
-    """Agent -> recorder: its multiplier and critic after ``round`` completed rounds, and at
-    evaluation rounds its policy table pi_theta_n(a|s) (flattened n_states x n_actions)."""
+    """Agent -> recorder: its multiplier and critic after ``round`` completed rounds, at
+    evaluation rounds its policy table pi_theta_n(a|s) (flattened n_states x n_actions), and,
+    where its dual rule's step 1 uses another multiplier than the gossiped one (the PID's
+    lambda_eff), that one (None otherwise)."""
 
     round: int
     agent: int
@@ -305,6 +308,7 @@ class Report(Message):
     policy: np.ndarray | None
     n_states: int
     n_actions: int
+    effective: np.ndarray | None = None
 
     def policy_table(self) -> np.ndarray | None:
         if self.policy is None:

@@ -281,3 +281,25 @@ def test_what_the_fast_path_cannot_run_is_refused(tmp_path):
 def test_unknown_mode_is_refused(tmp_path):
     with pytest.raises(ValueError, match="mode must be one of"):
         run_fast(load_config("paper", None, {"steps": 10}), str(tmp_path), mode="solo")
+
+
+def test_a_pid_run_writes_what_its_step_1_uses(tmp_path):
+    """With dual = "pid", metrics.csv holds each agent's effective multiplier beside the
+    gossiped one (both engines alike: the byte-equality cases above include pid runs), inside
+    [0, lambda_max] and not the gossiped one; a paper-dual run has no such columns."""
+    cfg = load_config("tuned", None, {"steps": 600, "seed": 2})
+    s = run_fast(cfg, str(tmp_path / "pid"), figures=False)
+    head, body = read_rows(tmp_path / "pid" / "metrics.csv")
+    eff = [head.index(f"eff_lambda_{n}") for n in range(N)]
+    lam = [head.index(f"lambda_{n}") for n in range(N)]
+    assert head[-1] == "eff_lambda_spread"
+    values = np.array([[float(r[i]) for i in eff] for r in body])
+    gossiped = np.array([[float(r[i]) for i in lam] for r in body])
+    assert np.all((values >= 0) & (values <= cfg.lambda_max))
+    assert np.any(values != gossiped)
+    assert s["eff_lambda_spread"] == pytest.approx(float(body[-1][-1]), abs=0)
+    assert len(s["eff_lambda_mean"]) == 1
+    paper = run_fast(load_config("paper", None, {"steps": 100}), str(tmp_path / "paper"),
+                     figures=False)
+    assert not any(c.startswith("eff_") for c in read_rows(tmp_path / "paper" / "metrics.csv")[0])
+    assert "eff_lambda_spread" not in paper

@@ -42,6 +42,7 @@ SAMPLES: dict[str, list[Message]] = {
     "report": [
         Report(10, 1, f8(0.3), TRICKY, f8(0.2, 0.3, 0.5, 1 / 3, 1 / 3, 1 / 3), 2, 3),
         Report(0, 0, f8(-0.0, 1e-300), f8(1.0), None, 10, 10),
+        Report(20, 3, f8(0.3, 1.2), f8(1.0), None, 10, 10, f8(0.5, 0.0)),  # the PID's lambda_eff
     ],
     "event": [Event(3, 1, "join", "free id ünïcode ✓"), Event(0, 0, "leave", "")],
     "stop": [Stop("done"), Stop(""), Stop("x" * 4096)],
@@ -382,7 +383,8 @@ def test_weights_rows_must_be_distributions():
 def test_report_policy_rows_must_be_distributions():
     def rep(policy, n_states=2, n_actions=2):
         return pack([VERSION, "report", 10, 1, f8(0.3).tobytes(), f8(1.0).tobytes(),
-                     None if policy is None else f8(*policy).tobytes(), n_states, n_actions])
+                     None if policy is None else f8(*policy).tobytes(), n_states, n_actions,
+                     None])
 
     assert type(decode(rep([0.5, 0.5, 1.0, 0.0]))) is Report
     assert type(decode(rep(None))) is Report
@@ -392,6 +394,18 @@ def test_report_policy_rows_must_be_distributions():
     assert_refused(rep([0.5, 0.5, 1.0, 0.0], n_states=4, n_actions=1))  # rows of one: 0.5
     assert_refused(rep([], n_states=0, n_actions=2))  # empty table
     assert_refused(rep([1.0, 0.0, 0.0, 1.0], n_states=MAX_INT - 1, n_actions=MAX_INT - 1))
+
+
+def test_report_effective_multiplier_must_be_finite():
+    def rep(effective):
+        return pack([VERSION, "report", 10, 1, f8(0.3).tobytes(), f8(1.0).tobytes(), None, 2, 2,
+                     effective])
+
+    assert decode(rep(f8(0.7).tobytes())).effective.tolist() == [0.7]
+    assert decode(rep(None)).effective is None
+    assert_refused(rep(f8(np.nan).tobytes()))
+    assert_refused(rep(f8(np.inf).tobytes()))
+    assert_refused(rep("0.7"))
 
 
 def test_gossip_tracker_of_another_size_than_the_multiplier_refused():
