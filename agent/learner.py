@@ -97,10 +97,14 @@ class Learner:
         self._before = before
         self._row = shared_rows(self._state)  # [w~ | lambda^t | y^t]: gossiped, and mixed
 
+    def _shared_row(self) -> np.ndarray:
+        """[w~ | lambda^t | y^t] of the round in progress (kept from ``_settle``), else now's."""
+        return shared_rows(self._state) if self._row is None else self._row
+
     def shared(self) -> Shared:
         """The vectors of the round in progress (after ``local``), to gossip."""
         self._settle()
-        row = shared_rows(self._state) if self._row is None else self._row
+        row = self._shared_row()
         k = self.b.size
         return Shared(row[:-2 * k], row[-2 * k:-k], row[-k:])
 
@@ -108,7 +112,7 @@ class Learner:
         """Step 11 of round t: ``weights`` over the neighbours' vectors and this agent's own (at
         position ``own``), in ascending id; ``neighbours`` holds the others', in that order."""
         self._settle()
-        row = shared_rows(self._state) if self._row is None else self._row
+        row = self._shared_row()
         k = self.b.size
         rows = np.empty((len(neighbours) + 1, row.size))
         rows[own] = row  # its own, honest whatever it gossips
@@ -152,7 +156,7 @@ class Learner:
     def finite(self) -> bool:
         """Whether everything it holds is still a finite number (a diverged run is not)."""
         self._settle()
-        row = shared_rows(self._state) if self._row is None else self._row
+        row = self._shared_row()
         return math.isfinite(float(row.sum()) + float(self._state.theta.sum()))
 
     def policy_table(self) -> np.ndarray:

@@ -29,6 +29,8 @@ from typing import Protocol
 
 import numpy as np
 
+from runtime.seeds import ROLE_POLICY, role_rng
+
 _add, _max = np.add.reduce, np.maximum.reduce
 
 
@@ -105,8 +107,6 @@ class MlpSoftmax:
                 theta[..., h * (d + 1):])
 
     def initial(self, agent_ids, seed: int) -> np.ndarray:
-        from runtime.seeds import ROLE_POLICY, role_rng
-
         out = np.zeros((len(agent_ids), self.n_params))
         std = self.init_scale / np.sqrt(self.actor_dim)
         for row, n in enumerate(agent_ids):  # each agent's own stream: the same on every engine

@@ -33,6 +33,8 @@ from dataclasses import MISSING, dataclass, fields, is_dataclass
 
 import numpy as np
 
+from .game import is_index
+
 __all__ = ["Result", "check_game", "main", "CHECKS", "FEATURE_BOUND"]
 
 FEATURE_BOUND = 1e6  # |feature| above this is a failure: a linear learner's steps blow up
@@ -65,10 +67,6 @@ def _one_line(text) -> str:
 
 def _describe(exc: BaseException) -> str:
     return _one_line(f"{type(exc).__name__}: {exc}")
-
-
-def _is_int(x) -> bool:
-    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
 
 
 def _fmt(x) -> str:
@@ -162,7 +160,7 @@ def _random_steps(game, steps: int, game_rng, action_rng, submarkets: bool = Tru
                     members, actions, game_rng)
         yield t, state, members, actions, out
         nxt = out[0] if isinstance(out, tuple) and len(out) == 3 else None
-        state = int(nxt) if _is_int(nxt) and 0 <= nxt < S else game.initial_state(game_rng)
+        state = int(nxt) if is_index(nxt) and 0 <= nxt < S else game.initial_state(game_rng)
 
 
 def _call(what: str, fn, *args):
@@ -196,14 +194,14 @@ def check_attributes(ctx: _Context) -> str:
     for attr in ("n_agents", "n_states", "n_actions", "n_constraints", "critic_dim",
                  "actor_dim"):
         v = getattr(g, attr, None)
-        if not _is_int(v) or v < 1:
+        if not is_index(v) or v < 1:
             problems.append(f"{attr} must be an integer >= 1, got {v!r}")
     b = getattr(g, "b", None)
     K = getattr(g, "n_constraints", None)
     if not isinstance(b, np.ndarray):
         problems.append(f"b must be a float numpy array of shape (K,), got {type(b).__name__}")
     else:
-        if _is_int(K) and b.shape != (K,):
+        if is_index(K) and b.shape != (K,):
             problems.append(f"b has shape {b.shape}, expected (n_constraints,) = ({K},)")
         if not np.issubdtype(b.dtype, np.floating):
             problems.append(f"b has dtype {b.dtype}, expected float")
@@ -226,7 +224,7 @@ def check_shapes(ctx: _Context) -> str:
     rng = ctx.rng(2, 0)
     for _ in range(20):
         s0 = _call("initial_state(rng)", g.initial_state, rng)
-        if not _is_int(s0) or not 0 <= s0 < S:
+        if not is_index(s0) or not 0 <= s0 < S:
             raise _Fail(f"initial_state returned {s0!r}, expected an int in [0, {S})")
     pick = ctx.rng(2, 1)
     calls = 0
@@ -240,7 +238,7 @@ def check_shapes(ctx: _Context) -> str:
                         f"{' of length ' + str(len(out)) if isinstance(out, (tuple, list)) else ''}"
                         ", expected a tuple (next_state, costs, constraint_costs)")
         nxt, c, gc = out
-        if not _is_int(nxt) or not 0 <= nxt < S:
+        if not is_index(nxt) or not 0 <= nxt < S:
             raise _Fail(f"{at}: next state {nxt!r}, expected an int in [0, {S})")
         _float_array(f"{at}: costs", c, (n,))
         _float_array(f"{at}: constraint costs", gc, (n, K))

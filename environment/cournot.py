@@ -99,9 +99,6 @@ def _to_unit(z: np.ndarray) -> np.ndarray:
     return (z >> _S11).astype(np.float64) * _TWO_M53
 
 
-_is_int = is_index
-
-
 def _finite_float(name: str, value) -> float:
     try:
         v = float(value)
@@ -193,7 +190,7 @@ class Cournot:
         feature_seed: int = 0,
         noise: float = 0.0,
     ) -> None:
-        if not _is_int(n_agents) or n_agents < 1:
+        if not is_index(n_agents) or n_agents < 1:
             raise ValueError(f"n_agents must be an integer >= 1, got {n_agents!r}")
         self.n_agents = int(n_agents)
 
@@ -229,7 +226,7 @@ class Cournot:
             self.critic_dim = 3 * N_STATES
             self.actor_dim = N_STATES * N_ACTIONS
 
-        if not _is_int(feature_seed) or not 0 <= int(feature_seed) < 2**64:
+        if not is_index(feature_seed) or not 0 <= int(feature_seed) < 2**64:
             raise ValueError(f"feature_seed must be an integer in [0, 2**64), got {feature_seed!r}")
         self.feature_seed = int(feature_seed)
 
@@ -266,7 +263,7 @@ class Cournot:
 
     def m_of(self, agent_id: int) -> float:
         """Constraint coefficient m_n of agent ``agent_id`` (0-based)."""
-        if not _is_int(agent_id) or agent_id < 0:
+        if not is_index(agent_id) or agent_id < 0:
             raise ValueError(f"agent_id must be an integer >= 0, got {agent_id!r}")
         if agent_id < len(self._m_table):
             return self._m_table[agent_id]
@@ -346,7 +343,7 @@ class Cournot:
     ) -> np.ndarray:
         """Shape (n_actions, critic_dim): row a' = phi(s, (a', a_{-i})), i = ``index``."""
         ids, acts = self._check_joint(state, members, actions)
-        if not _is_int(index) or not 0 <= index < len(ids):
+        if not is_index(index) or not 0 <= index < len(ids):
             raise ValueError(f"index must be a member position in [0, {len(ids)}), got {index!r}")
         if self.features == "structured":
             rest = sum(acts) - acts[index]
@@ -369,9 +366,9 @@ class Cournot:
 
     def actor_features(self, agent_id: int, state: int) -> np.ndarray:
         """psi_n(s, a) for all a, shape (n_actions, actor_dim). Read-only (cached) array."""
-        if not _is_int(agent_id) or agent_id < 0:
+        if not is_index(agent_id) or agent_id < 0:
             raise ValueError(f"agent_id must be an integer >= 0, got {agent_id!r}")
-        if not _is_int(state) or not 0 <= state < N_STATES:
+        if not is_index(state) or not 0 <= state < N_STATES:
             raise ValueError(f"state must be an integer index in [0, {N_STATES}), got {state!r}")
         if self.features == "structured":
             if self._structured_actor is None:
@@ -421,7 +418,7 @@ class Cournot:
             ids = tuple(agent_ids)
         except TypeError:
             raise ValueError(f"agent_ids must be a sequence of ids, got {agent_ids!r}") from None
-        if not ids or not all(_is_int(i) and i >= 0 for i in ids):
+        if not ids or not all(is_index(i) and i >= 0 for i in ids):
             raise ValueError(f"agent_ids must be non-empty integer ids >= 0, got {agent_ids!r}")
         if any(b <= a for a, b in zip(ids, ids[1:])):
             raise ValueError(f"agent_ids must be distinct and ascending, got {agent_ids!r}")
@@ -566,6 +563,5 @@ def _binom_pmf(n: int, p: np.ndarray) -> np.ndarray:
     coef = np.array([math.comb(n, k) for k in s], dtype=float)
     p = np.asarray(p, dtype=float)[:, None]
     return coef * p ** s * (1.0 - p) ** (n - s)
-
 
 

@@ -106,9 +106,6 @@ class PettingZooParams:
                             "a >= 0: the action index played in the env for an absent agent")
 
 
-_is_int = is_index
-
-
 def load_callable(spec: str, what: str):
     """The callable that ``spec`` ("module:attr", attr may be dotted) names; ValueError with
     the reason if there is none."""
@@ -168,7 +165,7 @@ def _index(value, n: int, start: int, what: str) -> int:
     v = value
     if isinstance(v, np.ndarray) and v.size == 1 and np.issubdtype(v.dtype, np.integer):
         v = v.reshape(()).item()
-    if not _is_int(v) or not 0 <= int(v) - start < n:
+    if not is_index(v) or not 0 <= int(v) - start < n:
         raise ValueError(f"{what} is {value!r}, not an integer of Discrete({n}, start={start})")
     return int(v) - start
 
@@ -195,7 +192,7 @@ class PettingZooGame(OneHotFeatures):
         params = PettingZooParams() if params is None else params
         if not isinstance(params, PettingZooParams):
             raise ValueError(f"params must be a PettingZooParams, got {type(params).__name__}")
-        if not _is_int(n_agents) or n_agents < 1:
+        if not is_index(n_agents) or n_agents < 1:
             raise ValueError(f"n_agents must be an integer >= 1, got {n_agents!r}")
         self.params = params
         self.n_agents = int(n_agents)
@@ -243,7 +240,7 @@ class PettingZooGame(OneHotFeatures):
         if p.state not in STATE_MODES and ":" not in p.state:
             raise ValueError(f"state must be one of {', '.join(STATE_MODES)} or "
                              f"'module:callable', got {p.state!r}")
-        if not _is_int(p.n_states) or p.n_states < 0:
+        if not is_index(p.n_states) or p.n_states < 0:
             raise ValueError(f"n_states must be an integer >= 0, got {p.n_states!r}")
         if p.state in STATE_MODES and p.n_states:
             raise ValueError(f"n_states is for a state function only; with state = "
@@ -251,7 +248,7 @@ class PettingZooGame(OneHotFeatures):
         if p.state not in STATE_MODES and p.n_states < 1:
             raise ValueError(f"state = {p.state!r} is a state function: set n_states to the "
                              "number of values it returns")
-        if not _is_int(p.absent_action) or p.absent_action < -1:
+        if not is_index(p.absent_action) or p.absent_action < -1:
             raise ValueError(f"absent_action must be -1 (refuse) or an action index >= 0, got "
                              f"{p.absent_action!r}")
 
@@ -347,7 +344,7 @@ class PettingZooGame(OneHotFeatures):
         if mode == "state":
             return _index(self.env.state(), self.n_states, self._state_start, "env.state()")
         s = self._state_fn(self.env, dict(self._obs))
-        if not _is_int(s) or not 0 <= s < self.n_states:
+        if not is_index(s) or not 0 <= s < self.n_states:
             raise ValueError(f"the state function {mode!r} returned {s!r}, not an integer in "
                              f"[0, n_states = {self.n_states})")
         return int(s)

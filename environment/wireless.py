@@ -102,9 +102,6 @@ class WirelessParams:
         "doc": "feature family: 'local' (one-hot blocks per user; see environment/wireless.py)"})
 
 
-_is_int = is_index
-
-
 def _probability(name: str, value) -> float:
     try:
         v = float(value)
@@ -147,7 +144,7 @@ class Wireless:
         b=(0.5, 0.14),
         features: str = "local",
     ) -> None:
-        if not _is_int(n_agents) or not MIN_AGENTS <= n_agents <= MAX_AGENTS:
+        if not is_index(n_agents) or not MIN_AGENTS <= n_agents <= MAX_AGENTS:
             raise ValueError(
                 f"n_agents must be an integer in [{MIN_AGENTS}, {MAX_AGENTS}] for the wireless "
                 f"game (users on a line with n_agents - 1 access points, 4^n_agents states), "
@@ -232,7 +229,7 @@ class Wireless:
         return int(rng.integers(self.n_states))
 
     def _check_state(self, state) -> int:
-        if not _is_int(state) or not 0 <= state < self.n_states:
+        if not is_index(state) or not 0 <= state < self.n_states:
             raise ValueError(f"state must be an integer index in [0, {self.n_states}), "
                              f"got {state!r}")
         return int(state)
@@ -324,7 +321,7 @@ class Wireless:
         """Shape (3, critic_dim): row a' = phi(s, (a', a_{-i})), i = ``index`` (the position of
         the member in ``members``); bit-identical to ``critic_features`` per row."""
         state, ids, acts = self._check_joint(state, members, actions)
-        if not _is_int(index) or not 0 <= index < len(ids):
+        if not is_index(index) or not 0 <= index < len(ids):
             raise ValueError(f"index must be a member position in [0, {len(ids)}), "
                              f"got {index!r}")
         xs = self.local_states(state)
@@ -336,7 +333,7 @@ class Wireless:
 
     def actor_features(self, agent_id: int, state: int) -> np.ndarray:
         """psi_n(s, a) for every a, shape (3, actor_dim); a read-only view of a shared table."""
-        if not _is_int(agent_id) or not 0 <= agent_id < self.n_agents:
+        if not is_index(agent_id) or not 0 <= agent_id < self.n_agents:
             raise ValueError(f"agent_id must be an integer in [0, {self.n_agents}), "
                              f"got {agent_id!r}")
         state = self._check_state(state)
