@@ -36,6 +36,31 @@ STOP_GRACE = 10.0  # seconds children get to exit after Stop before SIGTERM, the
 RESTARTS = 3  # a router, environment or topology that dies is started again, this many times
 
 
+AGENTS_FAIL_TOGETHER_S = 5.0  # how long a first agent failure waits for the others to follow
+
+
+def _all_failed(procs: list[dict], within: float = 0.0) -> bool:
+    """Whether every one of ``procs`` ended with an error exit (not a signal), waiting up to
+    ``within`` seconds for the ones still running."""
+    until = time.monotonic() + within
+    while True:
+        codes = [p["proc"].poll() for p in procs]
+        if any(c is not None and c <= 0 for c in codes):
+            return False
+        if all(c is not None for c in codes):
+            return True
+        if time.monotonic() >= until:
+            return False
+        time.sleep(POLL)
+
+
+def _every_agent_failed(procs: list[dict], out_dir: str) -> str:
+    p = procs[0]
+    name = f"agent-{p['agent']}"
+    why = _last_line(os.path.join(out_dir, "logs", f"{name}.log"))
+    return f"every agent process failed; {name} exited with code {p['proc'].returncode}: {why}"
+
+
 def _last_line(path: str) -> str:
     """The last non-empty line of a log file (what a failed role said last)."""
     try:
@@ -304,17 +329,17 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
                        and p["role"] not in supervised
                        and not (p["role"] == "env" and p["proc"].poll() == 0)] \
                 if ready else children.procs
-            if ready and mine and all(p["proc"].poll() is not None and p["proc"].returncode > 0
-                                      for p in mine):
+            if ready and mine and _all_failed(mine):
                 # every agent we started ended by an error of its own (a kill would be a
                 # signal): say why now rather than stall until one started by hand comes
-                p = mine[0]
-                name = f"agent-{p['agent']}"
-                why = _last_line(os.path.join(out_dir, "logs", f"{name}.log"))
-                raise RuntimeError(f"every agent process failed; {name} exited with code "
-                                   f"{p['proc'].returncode}: {why}")
+                raise RuntimeError(_every_agent_failed(mine, out_dir))
             dead = [p for p in watched if p["proc"].poll() is not None]
             if dead:
+                if not ready and dead[0]["agent"] is not None and dead[0]["proc"].returncode > 0 \
+                        and _all_failed(mine, within=AGENTS_FAIL_TOGETHER_S):
+                    # agents that share a config fail alike (a divergence, a bad value): the
+                    # first to die is not the news, all of them dying is
+                    raise RuntimeError(_every_agent_failed(mine, out_dir))
                 p = dead[0]
                 name = p["role"] if p["agent"] is None else f"agent-{p['agent']}"
                 log = os.path.join(out_dir, "logs", f"{name}.log")

@@ -285,6 +285,40 @@ def test_a_diverging_zenoh_run_fails_fast_with_the_agents_reason(tmp_path):
     assert "every agent process failed" in r.stderr and "the learning diverged" in r.stderr
 
 
+def test_a_first_agent_failure_before_ready_waits_for_the_others_to_follow(tmp_path):
+    """Agents that share a bad config fail within moments of each other; before the run is
+    ready the launcher took the first exit for the news and named one agent. It now waits a
+    bounded time for the others, and names a lone failure as such."""
+    from cmarl.launcher import _all_failed, _every_agent_failed
+    os.makedirs(tmp_path / "logs")
+    (tmp_path / "logs" / "agent-0.log").write_text("cmarl agent: the learning diverged\n")
+
+    def start(code_after: str | None) -> dict:
+        code = "import sys, time; " + (f"time.sleep({code_after}); sys.exit(1)"
+                                       if code_after else "time.sleep(60)")
+        return {"agent": len(procs), "proc": subprocess.Popen([sys.executable, "-c", code])}
+
+    procs: list[dict] = []
+    procs.append(start("0"))
+    procs.append(start("0.5"))  # fails later than the first
+    procs[0]["proc"].wait()
+    assert not _all_failed(procs)  # not yet
+    assert _all_failed(procs, within=30)
+    assert _every_agent_failed(procs, str(tmp_path)).startswith(
+        "every agent process failed; agent-0 exited with code 1: cmarl agent: the learning")
+    procs.append(start(None))  # one that goes on: the wait is bounded, and says no
+    try:
+        t0 = time.monotonic()
+        assert not _all_failed(procs, within=0.3)
+        assert time.monotonic() - t0 < 10
+    finally:
+        procs[-1]["proc"].kill()
+        procs[-1]["proc"].wait()
+    procs[-1]["proc"] = subprocess.Popen([sys.executable, "-c", "pass"])  # exit 0: not failed
+    procs[-1]["proc"].wait()
+    assert not _all_failed(procs, within=30)
+
+
 def test_a_launcher_paused_near_the_end_still_completes_the_run(tmp_path):
     """The environment may finish and exit while the launcher still has reports to read: that
     exit is not a failure (it was taken for one: exit 1, no summary). The launcher is paused,
