@@ -266,6 +266,11 @@ def lp_joint(model: JointModel, b) -> LPResult:
         # columns at N = 5: 67-185 s against 179-258 s, docs/wireless.md), the same optimum
         res = linprog(cost, A_ub=csc_matrix(g.T), b_ub=b, A_eq=a_eq, b_eq=b_eq,
                       bounds=(0, None), method="highs-ipm")
+        if res.status == 4:
+            # HiGHS's interior point can stop with a solve error on a small, well-posed LP
+            # (scipy 1.17.1 on Cournot at N = 2): its simplex then decides
+            res = linprog(cost, A_ub=csc_matrix(g.T), b_ub=b, A_eq=a_eq, b_eq=b_eq,
+                          bounds=(0, None), method="highs")
     except ValueError as exc:  # scipy's own check of the LP's data
         raise RuntimeError(f"the LP of this game cannot be set up: {exc}") from None
     if res.status == 2:
