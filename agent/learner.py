@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from environment.game import action_counts
+
 from .dual import DualRule
 from .policy import policy_from_config
 from .rule import (State, StepSizes, Transitions, actor_update, consensus_update, critic_update,
@@ -45,7 +47,9 @@ class Learner:
 
     def __init__(self, agent_id: int, cfg, game, state: State | None = None):
         self.id = agent_id
-        self.policy = policy_from_config(cfg, game.actor_dim)
+        counts = action_counts(game, (agent_id,))
+        self.policy = policy_from_config(cfg, game.actor_dim, counts and counts[0],
+                                         game.n_actions)
         self.steps = StepSizes.from_config(cfg)
         self.dual = DualRule.from_config(cfg)
         self.b = np.asarray(game.b, dtype=float)
@@ -68,7 +72,7 @@ class Learner:
     def act(self, s: int, rng: np.random.Generator) -> int:
         """a_n ~ pi_theta_n(.|s), from one uniform of ``rng``."""
         pi, _ = self.policy.forward(self._state.theta, self._psi_at[s])
-        return int(sample_actions(pi, rng.random()))
+        return int(sample_actions(pi, rng.random(), self.policy.last))
 
     def local(self, t: int, cost: float, g: np.ndarray, s_now: int, own_now: int,
               alternatives_now: np.ndarray, phi_next: np.ndarray, restart: bool) -> None:

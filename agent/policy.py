@@ -18,6 +18,11 @@ both: for the MLP a box per layer with one bound. A box keeps Theta compact, as 
 asks, and its projection is a clip coordinate by coordinate; a norm ball would couple the
 layers' scales and need a choice of norm that nothing in the method suggests.
 
+Agents whose action sets are smaller than the game's n_actions (``environment.game.action_counts``)
+get a mask: the logits of actions outside an agent's set are -inf, so pi gives them exactly 0,
+their features drop out of E_pi psi, and ``sample`` never picks them (``last``, each agent's
+largest action). Without such agents there is no mask and no extra arithmetic.
+
 What a policy must provide (``Policy``): its parameter count, its initial parameters for an
 agent id, ``forward`` (pi for every agent, plus what ``score`` reuses), ``score`` (the gradient
 of log pi at each agent's own action) and ``tables`` (pi of every state, for exact evaluation).
@@ -46,6 +51,8 @@ POLICIES = ("linear_softmax", "mlp_softmax")
 class Policy(Protocol):
     name: str
     n_params: int
+    valid: np.ndarray | None  # (N, A) or (A,) bool: the actions in each agent's set; None: all
+    last: np.ndarray | int | None  # each agent's largest action, for ``rule.sample``
 
     def initial(self, agent_ids, seed: int) -> np.ndarray:
         """theta of each agent id, (N, n_params)."""
@@ -68,7 +75,30 @@ def _softmax(z: np.ndarray) -> np.ndarray:
     return z / _add(z, axis=-1, keepdims=True)
 
 
-class LinearSoftmax:
+class _Masked:
+    """The action mask of agents with action sets of their own sizes (module docstring)."""
+
+    valid = None
+    last = None
+
+    def restrict(self, counts, n_actions: int) -> "_Masked":
+        """Mask the actions beyond ``counts`` (one count per agent, or one int for an agent
+        process's single agent); counts of n_actions everywhere leave no mask."""
+        c = np.asarray(counts)
+        if np.all(c == n_actions):
+            return self
+        self.valid = np.arange(n_actions) < c[..., None]
+        self.last = c - 1 if c.ndim else int(c) - 1
+        return self
+
+    def _masked(self, z: np.ndarray, per_state: bool = False) -> np.ndarray:
+        if self.valid is None:
+            return z
+        v = self.valid[:, None, :] if per_state and self.valid.ndim == 2 else self.valid
+        return np.where(v, z, -np.inf)
+
+
+class LinearSoftmax(_Masked):
     """The paper's policy: logits theta . psi(s, a)."""
 
     name = "linear_softmax"
@@ -80,7 +110,7 @@ class LinearSoftmax:
         return np.zeros((len(agent_ids), self.n_params))
 
     def forward(self, theta, psi):
-        return _softmax(np.matmul(psi, theta[..., None])[..., 0]), None
+        return _softmax(self._masked(np.matmul(psi, theta[..., None])[..., 0])), None
 
     def score(self, theta, psi, pi, cache, own):
         return pick(psi, own) - np.matmul(pi[..., None, :], psi)[..., 0, :]  # psi - E_pi psi
@@ -88,10 +118,10 @@ class LinearSoftmax:
     def tables(self, theta, actor_table):
         n, S, A, d = actor_table.shape
         z = np.matmul(actor_table.reshape(n, S * A, d), theta[:, :, None]).reshape(n, S, A)
-        return _softmax(z)
+        return _softmax(self._masked(z, per_state=True))
 
 
-class MlpSoftmax:
+class MlpSoftmax(_Masked):
     """Logits u . tanh(W psi(s, a) + c): one hidden layer of ``hidden`` tanh units."""
 
     name = "mlp_softmax"
@@ -117,7 +147,7 @@ class MlpSoftmax:
     def forward(self, theta, psi):
         W, c, u = self._split(theta)
         h = np.tanh(np.matmul(psi, np.swapaxes(W, -1, -2)) + c[..., None, :])  # (N, A, H)
-        return _softmax(np.matmul(h, u[..., None])[..., 0]), h
+        return _softmax(self._masked(np.matmul(h, u[..., None])[..., 0])), h
 
     def score(self, theta, psi, pi, h, own):
         _W, _c, u = self._split(theta)
@@ -136,11 +166,15 @@ class MlpSoftmax:
         W, c, u = self._split(theta)
         h = np.tanh(np.matmul(actor_table.reshape(n, S * A, d), W.transpose(0, 2, 1))
                     + c[:, None, :])
-        return _softmax(np.matmul(h, u[:, :, None])[:, :, 0].reshape(n, S, A))
+        return _softmax(self._masked(np.matmul(h, u[:, :, None])[:, :, 0].reshape(n, S, A),
+                                     per_state=True))
 
 
-def policy_from_config(cfg, actor_dim: int) -> Policy:
-    """The parameterization of a run's config over ``actor_dim`` actor features."""
+def policy_from_config(cfg, actor_dim: int, counts=None, n_actions: int = 0) -> Policy:
+    """The parameterization of a run's config over ``actor_dim`` actor features; ``counts``:
+    the agents' numbers of actions where they differ from the game's ``n_actions``."""
     if cfg.policy == "mlp_softmax":
-        return MlpSoftmax(actor_dim, cfg.mlp_hidden, cfg.mlp_init)
-    return LinearSoftmax(actor_dim)
+        policy = MlpSoftmax(actor_dim, cfg.mlp_hidden, cfg.mlp_init)
+    else:
+        policy = LinearSoftmax(actor_dim)
+    return policy if counts is None else policy.restrict(counts, n_actions)

@@ -31,6 +31,7 @@ from runtime.seeds import ROLE_AGENT, role_rng
 from runtime.transport import Transport
 
 from .learner import Learner, Shared, learner_from_config
+from .pipeline import Pipeline, Round, observation_fault, same_step
 from .rule import State
 
 RECORDER = "recorder"  # in our TokenGrace's schedule beside the neighbours' ids
@@ -72,36 +73,6 @@ def fold_row(me: int, ids, weights, present) -> tuple[list, list, int]:
     return keep_ids, keep_w, pos
 
 
-def observation_fault(obs: Observation, n_states: int, n_actions: int, n_constraints: int,
-                      last_action: tuple | None) -> tuple | None:
-    """Why agent ``obs.agent`` cannot take a well-formed observation, as drop() takes it (a
-    reason, and a detail or nothing), or None: a state or an action outside the game, constraint
-    costs of another K, or a joint action that is not the step after the one it played
-    (``last_action`` = (step, action) it last sent; its own action must be there)."""
-    if obs.state is not None and not 0 <= obs.state < n_states:
-        return ("observation state out of range",)
-    if obs.constraint_costs is not None and obs.constraint_costs.shape != (n_constraints,):
-        return ("observation constraint costs of the wrong length",)
-    if obs.actions is not None and max(obs.actions) >= n_actions:
-        return ("observation action out of range",)
-    if not obs.first:
-        own = obs.actions[obs.members.index(obs.agent)]
-        if last_action is None or own != last_action[1] or obs.round != last_action[0] + 1:
-            return ("observation out of sequence", f"round {obs.round}")
-    return None
-
-
-def _same_step(a: Observation, b: Observation) -> bool:
-    """The same observation of the same step (an environment resumed from its checkpoint sends
-    its step's observations again, bit for bit)."""
-    if (a.round, a.agent, a.members, a.actions, a.state, a.cost) != \
-            (b.round, b.agent, b.members, b.actions, b.state, b.cost):
-        return False
-    if a.constraint_costs is None or b.constraint_costs is None:
-        return a.constraint_costs is None and b.constraint_costs is None
-    return bool(np.array_equal(a.constraint_costs, b.constraint_costs))
-
-
 class AgentRole(Role):
     name = "agent"
 
@@ -129,9 +100,8 @@ class AgentRole(Role):
         self.dead: set[int] = set()
         self.mixing: _Mixing | None = None
         self.waiting: list[Observation] = []  # observations held until the mixing is done
-        self.before = None  # (s^t, members^t, actions^t) of the next round to update
-        self.after = None  # (s^{t+1}, c^{t+1}, g^{t+1}), waiting for a^{t+1}
-        self.round = None  # index t of the next local update
+        self.pipeline = Pipeline()  # which round each observation completes
+        self._actions_of = getattr(game, "actions_of", None)  # agents' own action set sizes
         self.last_action = None
         self.acted_on: Observation | None = None  # the observation last_action answered
         self.rounds_done = 0
@@ -273,12 +243,12 @@ class AgentRole(Role):
             return self.drop("observation for another agent")
         if obs.round > self.cfg.steps + 1:
             return self.drop("observation beyond the run's last step", f"step {obs.round}")
-        if self.acted_on is not None and _same_step(obs, self.acted_on):
+        if self.acted_on is not None and same_step(obs, self.acted_on):
             # a restarted environment asks for step k again: the same action, not a new draw
             k, a = self.last_action
             self.transport.put(self.keys.action(self.id), Action(k, self.id, a).encode())
             return
-        if any(_same_step(obs, held) for held in self.waiting):
+        if any(same_step(obs, held) for held in self.waiting):
             return self.drop("duplicate observation", f"step {obs.round}")
         if obs.first and self.last_action is not None:
             if obs.round < self.last_action[0]:  # a step before the last we played: stale
@@ -293,7 +263,7 @@ class AgentRole(Role):
                              f"longer than the lease); restart this agent to rejoin: it resumes "
                              f"from its checkpoint")
         fault = observation_fault(obs, self.game.n_states, self.game.n_actions, self.b.size,
-                                  self.last_action)
+                                  self.last_action, self._actions_of)
         if fault is not None:
             return self.drop(*fault)
         if self.mixing is not None or self.waiting:
@@ -303,16 +273,12 @@ class AgentRole(Role):
 
     def _process(self, obs: Observation) -> None:
         self.acted_on = None if obs.final else obs
-        if obs.first:
-            # Start (or restart) of our pipeline at step k: nothing to update yet.
-            self.before, self.after = None, (obs.state, None, None)
-            self.round = obs.round
+        completed = self.pipeline.take(obs)
+        if obs.first:  # the start (or restart) of our pipeline at step k: nothing to update
             self._act(obs.round, obs.state)
             return
-        if self.before is not None:
-            self._local_round((obs.members, obs.actions))  # round t = k-2
-        self.before = (self.after[0], obs.members, obs.actions)
-        self.after = None if obs.final else (obs.state, obs.cost, obs.constraint_costs)
+        if completed is not None:
+            self._local_round(completed)  # round t = k-2
         if not obs.final:
             self._act(obs.round, obs.state)  # the critical path: out before the gossip
         if self.mixing is not None:
@@ -328,24 +294,17 @@ class AgentRole(Role):
         if k == 0 and self.rounds_done == 0:
             self._report(0)
 
-    def _local_round(self, joint) -> None:
-        """Round t = the one whose (s^t, a^t) is ``before`` and whose next step is ``joint``."""
-        s_now, members_now, actions_now = self.before
-        s_next, cost, g = self.after
-        members_next, actions_next = joint
-        i = members_now.index(self.id)
-        j = members_next.index(self.id)
+    def _local_round(self, r: Round) -> None:
+        i = r.members.index(self.id)
+        j = r.next_members.index(self.id)
         # phi(s, a) is the row a_n of phi(s, (a', a_{-n})): one feature evaluation per round,
         # and this round's alternatives at (s^{t+1}, a^{t+1}) are the next round's at s^t.
-        alts_now = self._alternatives(s_now, members_now, actions_now, i)
-        alts_next = self._alternatives(s_next, members_next, actions_next, j)
-        t = self.round
+        alts_now = self._alternatives(r.state, r.members, r.actions, i)
+        alts_next = self._alternatives(r.next_state, r.next_members, r.next_actions, j)
         # theta^{t+1} from here on; the critic is w~ until the mixing
-        self.learner.local(t, cost, g, s_now, actions_now[i], alts_now,
-                           alts_next[actions_next[j]], restart=members_next != members_now)
-        participants = frozenset(members_now) & frozenset(members_next)
-        self.mixing = _Mixing(t, participants)
-        self.round = t + 1
+        self.learner.local(r.t, r.cost, r.constraint_costs, r.state, r.actions[i], alts_now,
+                           alts_next[r.next_actions[j]], restart=r.next_members != r.members)
+        self.mixing = _Mixing(r.t, frozenset(r.members) & frozenset(r.next_members))
 
     def _alternatives(self, s, members, actions, i):
         key = (s, members, actions)
@@ -362,8 +321,8 @@ class AgentRole(Role):
             return self.drop("weights for another agent")
         if self.mixing is not None:
             floor = self.mixing.round
-        elif self.round is not None:
-            floor = self.round
+        elif self.pipeline.round is not None:
+            floor = self.pipeline.round
         else:  # not started yet: the rows we need begin where the service put us in
             floor = self.first_gossip_round
         ceiling = floor + 4 * self.cfg.weights_ahead  # the service is never further ahead
@@ -383,7 +342,7 @@ class AgentRole(Role):
         if msg.critic.shape != (self.learner.critic_dim,) or msg.multiplier.shape != self.b.shape \
                 or msg.tracker.shape != self.b.shape:
             return self.drop("gossip vectors of the wrong size")
-        current = self.mixing.round if self.mixing is not None else (self.round or 0)
+        current = self.mixing.round if self.mixing is not None else (self.pipeline.round or 0)
         if msg.round < current:
             return self.drop("gossip of a past round")
         if msg.round > current + GOSSIP_WINDOW:
@@ -452,7 +411,7 @@ class AgentRole(Role):
         if self.checkpoint is not None and self.cfg.checkpoint_every and \
                 done % self.cfg.checkpoint_every == 0:
             self.checkpoint(self)
-        if self.after is None and not self.waiting:
+        if self.pipeline.done and not self.waiting:
             self._finish()
             return
         while self.waiting and self.mixing is None and not self.finished:
@@ -471,12 +430,12 @@ class AgentRole(Role):
             else:
                 self._gossip_again(n)
         if self.env_timeout is not None and not self.finished and self.env_since is not None:
-            started = self.round is not None
+            started = self.pipeline.round is not None
             limit = self.cfg.round_deadline if started else self.env_timeout
             if now - self.env_since > limit:
                 return self.fail(
                     f"the environment of run {self.keys.run_id!r} has been gone for "
-                    f"{limit:g} s since round {self.round}; giving up" if started else
+                    f"{limit:g} s since round {self.pipeline.round}; giving up" if started else
                     self._no_env(limit))
         m = self.mixing
         if m is None or m.row is None or not m.expected:

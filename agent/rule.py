@@ -103,12 +103,13 @@ class Transitions:
     own: np.ndarray  # a_n^t (N,) integers
 
 
-def sample(pi: np.ndarray, u: np.ndarray) -> np.ndarray:
+def sample(pi: np.ndarray, u: np.ndarray, last=None) -> np.ndarray:
     """a_n ~ pi_n from one uniform u_n each: the number of cumulative probabilities <= u_n
-    sum(pi_n) (the inverse CDF), capped at A - 1."""
+    sum(pi_n) (the inverse CDF), capped at A - 1, or at ``last`` (each agent's largest action,
+    where action sets differ: the rounding of the sums must not reach beyond them)."""
     cs = np.cumsum(pi, axis=-1)
     idx = _add(cs <= (u * _add(pi, axis=-1))[..., None], axis=-1)
-    return np.minimum(idx, pi.shape[-1] - 1)
+    return np.minimum(idx, pi.shape[-1] - 1 if last is None else last)
 
 
 def actor_update(state: State, x: Transitions, t: int, steps: StepSizes, theta_max: float,

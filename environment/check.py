@@ -33,7 +33,7 @@ from dataclasses import MISSING, dataclass, fields, is_dataclass
 
 import numpy as np
 
-from .game import is_index
+from .game import action_counts, action_mask, is_index
 
 __all__ = ["Result", "check_game", "main", "CHECKS", "FEATURE_BOUND"]
 
@@ -133,6 +133,11 @@ class _Context:
         rng = self.rng(0xD1, tag)
         out = [np.full((n, S, A), 1.0 / A)]
         out += [rng.dirichlet(np.ones(A), size=(n, S)) for _ in range(count - 1)]
+        counts = _counts(g, tuple(range(n)))
+        if counts is not None:  # each agent's own actions only
+            mask = action_mask(counts, A)[:, None, :]
+            out = [np.where(mask, p, 0.0) / np.where(mask, p, 0.0).sum(axis=2, keepdims=True)
+                   for p in out]
         return out
 
 
@@ -155,12 +160,28 @@ def _random_steps(game, steps: int, game_rng, action_rng, submarkets: bool = Tru
         if submarkets and n > 1 and action_rng.random() < 0.25:
             gone = int(action_rng.integers(n))
             members = tuple(i for i in full if i != gone)
-        actions = tuple(int(a) for a in action_rng.integers(A, size=len(members)))
+        counts = _counts(game, members) or (A,) * len(members)
+        actions = tuple(int(a) for a in action_rng.integers(counts))
         out = _call(f"step {t}: step({state}, {members}, {actions}, rng)", game.step, state,
                     members, actions, game_rng)
         yield t, state, members, actions, out
         nxt = out[0] if isinstance(out, tuple) and len(out) == 3 else None
         state = int(nxt) if is_index(nxt) and 0 <= nxt < S else game.initial_state(game_rng)
+
+
+def _counts(game, members, what=_Skip) -> tuple | None:
+    """The members' own numbers of actions (``actions_of``), or None. A count outside
+    [1, n_actions] is the attributes check's failure, and makes the others skip."""
+    counts = _call("actions_of", action_counts, game, members)
+    if counts is not None:
+        bad = [(n, c) for n, c in zip(members, counts) if not 1 <= c <= int(game.n_actions)]
+        if bad:
+            n, c = bad[0]
+            if what is _Skip:
+                raise _Skip("actions_of gives a count outside [1, n_actions] (see attributes)")
+            raise _Fail(f"actions_of({n}) = {c}, expected an int in [1, n_actions = "
+                        f"{game.n_actions}]")
+    return counts
 
 
 def _call(what: str, fn, *args):
@@ -207,11 +228,17 @@ def check_attributes(ctx: _Context) -> str:
             problems.append(f"b has dtype {b.dtype}, expected float")
         elif not np.all(np.isfinite(b)):
             problems.append(f"b must be finite, got {b.tolist()}")
+    own = None
+    if not problems and callable(getattr(g, "actions_of", None)):
+        try:
+            own = _counts(g, tuple(range(g.n_agents)), _Fail)
+        except _Fail as exc:
+            problems.append(str(exc))
     if problems:
         raise _Fail("; ".join(problems))
     return (f"{name}: N = {g.n_agents}, S = {g.n_states}, A = {g.n_actions}, "
             f"K = {g.n_constraints}, b = {_vec(b)}, critic_dim = {g.critic_dim}, "
-            f"actor_dim = {g.actor_dim}")
+            f"actor_dim = {g.actor_dim}" + ("" if own is None else f", own actions {own}"))
 
 
 # -- 2. shapes ------------------------------------------------------------------------------------
@@ -384,6 +411,10 @@ def model_problem(game, model, members) -> str | None:
         return f"joint_model({members}) has members {model.members}"
     if model.n_actions != A:
         return f"the joint model has n_actions = {model.n_actions}, the game {A}"
+    counts = _counts(game, members)
+    if (None if model.action_counts is None else tuple(model.action_counts)) != counts:
+        return (f"the joint model's action_counts are {model.action_counts}, the game's "
+                f"actions_of gives {counts} for members {tuple(members)}")
     for what, x, shape in (("cost", model.cost, (S, nj)),
                            ("constraint", model.constraint, (S, nj, K))):
         x = np.asarray(x)
@@ -403,6 +434,9 @@ def model_problem(game, model, members) -> str | None:
                     f"({S}, {nj}, M, L) with L^M = {S}")
     if not np.all(np.isfinite(p)):
         return f"the {what} table is not finite"
+    if model.action_counts is not None:  # rows of joint actions never played are not read
+        keep = model.playable.reshape((1, -1) + (1,) * (p.ndim - 2))
+        p = np.where(keep, p, 1.0 / p.shape[-1])
     neg = np.unravel_index(np.argmin(p), p.shape)
     if p[neg] < 0:
         return f"{what}[{', '.join(map(str, neg))}] = {p[neg]:.3g} is negative"

@@ -18,7 +18,7 @@ import numpy as np
 
 from runtime.config import Config, ConfigError, check_lambda_max
 
-from .game import JointModel, joint_actions
+from .game import JointModel, action_counts, joint_actions
 
 __all__ = ["Bound", "EvaluationError", "exact_joint", "lp_joint", "stationary", "evaluator",
            "lp_bound", "bound_key", "run_bound", "monte_carlo"]
@@ -212,10 +212,11 @@ def _columns(model: JointModel):
     nothing, such as a send from an empty buffer): the optimum is unchanged. A factored model
     is compared on its factors, and only the distinct columns are expanded."""
     f, S, nj = model.factors, model.n_states, model.n_joint
+    keep = model.playable  # joint actions no market can play are no columns
     for s in range(S):
         moves = model.transition[s] if f is None else f[s].reshape(nj, -1)
-        block = np.unique(np.concatenate([moves, model.cost[s][:, None], model.constraint[s]],
-                                         axis=1), axis=0)
+        block = np.concatenate([moves, model.cost[s][:, None], model.constraint[s]], axis=1)
+        block = np.unique(block if keep is None else block[keep], axis=0)
         if f is None:
             p = block[:, :S]
         else:
@@ -302,6 +303,7 @@ def monte_carlo(game, tables, members=None, rollouts: int = 16, rounds: int = 20
     are drawn as agents draw them (one uniform each, learner.sample_action's rule)."""
     pt = check_tables(tables, game.n_states, game.n_actions)
     members = tuple(range(pt.shape[0])) if members is None else tuple(members)
+    counts = action_counts(game, members) or (game.n_actions,) * len(members)
     # a game that keeps a simulator inside (a hosted PettingZoo env) hands out an independent
     # copy, so that judging a run never moves the run's own game
     game = game.fork() if callable(getattr(game, "fork", None)) else game
@@ -315,7 +317,7 @@ def monte_carlo(game, tables, members=None, rollouts: int = 16, rounds: int = 20
         for t in range(burn_in + rounds):
             u = rng.random(len(members))
             acts = tuple(int(min(np.searchsorted(cum[i, s], u[i] * cum[i, s, -1], "right"),
-                                 game.n_actions - 1)) for i in range(len(members)))
+                                 counts[i] - 1)) for i in range(len(members)))
             s, c, g = game.step(s, members, acts, rng)
             if t >= burn_in:
                 tot_c += float(np.mean(c))

@@ -2,7 +2,13 @@
 
 A game is defined over the agents *in the market* at a step: ``members`` is the tuple of their ids
 in ascending order (N = len(members)), and ``actions[i]`` is the action index of ``members[i]``.
-States and actions are integer indices (0 .. n_states-1, 0 .. n_actions-1). Games are continuing
+States and actions are integer indices (0 .. n_states-1, 0 .. n_actions-1). Agents may have
+action sets of their own sizes: a game that says so has ``actions_of(agent_id)``, agent n's
+number of actions A_n <= n_actions, and agent n's actions are then 0 .. A_n-1 (``n_actions`` is
+the largest A_n). Policies give the actions A_n .. n_actions-1 probability 0, the environment
+refuses them, and the evaluators and the LP leave joint actions with them out; a game's
+features and tables are still indexed over 0 .. n_actions-1 (what they hold there is never used,
+but must be finite). Games are continuing
 tasks: there are no episodes, no terminations and no resets after the first state; every
 quantity is a long-run average (SPEC 1).
 
@@ -28,7 +34,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 __all__ = ["ConstrainedMarkovGame", "GameClass", "JointModel", "joint_index", "joint_actions",
-           "is_index", "check_members", "check_joint"]
+           "action_counts", "playable_joint", "action_mask", "is_index", "check_members",
+           "check_joint"]
 
 
 @runtime_checkable
@@ -96,6 +103,9 @@ class ConstrainedMarkovGame(Protocol):
         """psi_n(s, a) for every action a, shape (n_actions, actor_dim)."""
         ...
 
+    # Optional: ``actions_of(agent_id) -> int``, agent n's number of actions A_n in
+    # [1, n_actions] (``action_counts`` reads it); without it every agent has n_actions.
+
 
 class GameClass(Protocol):
     """What the registry holds under a game's name (and a ``cmarl.games`` entry point names):
@@ -138,10 +148,21 @@ class JointModel:
     constraint: np.ndarray  # (S, A^N, K)
     transition: np.ndarray | None = None  # (S, A^N, S)
     factors: np.ndarray | None = None  # (S, A^N, M, S_local)
+    # A_n of each member where action sets differ (the game's ``action_counts``); the joint
+    # actions with an action a_n >= A_n are not played: their entries are never read
+    action_counts: tuple[int, ...] | None = None
 
     def __post_init__(self):
         if (self.transition is None) == (self.factors is None):
             raise ValueError("a JointModel has exactly one of transition and factors")
+        if self.action_counts is not None and len(self.action_counts) != len(self.members):
+            raise ValueError("a JointModel's action_counts has one count per member")
+
+    @property
+    def playable(self) -> np.ndarray | None:
+        """Which joint actions can be played, (A^N,) bool; None: all of them."""
+        return None if self.action_counts is None else \
+            playable_joint(self.action_counts, self.n_actions)
 
     @property
     def n_states(self) -> int:
@@ -163,6 +184,29 @@ def joint_index(actions, n_actions: int) -> int:
 def joint_actions(n: int, n_actions: int) -> np.ndarray:
     """Every joint action of n members, shape (A^n, n), row k the actions of joint action k."""
     return np.array(np.unravel_index(np.arange(n_actions**n), (n_actions,) * n)).T.reshape(-1, n)
+
+
+def action_counts(game, members) -> tuple[int, ...] | None:
+    """A_n of each of ``members`` for a game whose agents' action sets differ in size (it has
+    ``actions_of``), or None when every agent has ``game.n_actions``."""
+    of = getattr(game, "actions_of", None)
+    if of is None:
+        return None
+    counts = tuple(int(of(int(n))) for n in members)
+    if all(c == game.n_actions for c in counts):
+        return None
+    return counts
+
+
+def playable_joint(counts, n_actions: int) -> np.ndarray:
+    """(A^N,) bool: the joint actions whose every member's action is below its count."""
+    acts = joint_actions(len(counts), n_actions)
+    return np.all(acts < np.asarray(counts)[None, :], axis=1)
+
+
+def action_mask(counts, n_actions: int) -> np.ndarray:
+    """(N, A) bool: action a of member i is in its set (a < counts[i])."""
+    return np.arange(n_actions)[None, :] < np.asarray(counts)[:, None]
 
 
 def is_index(x) -> bool:
@@ -191,11 +235,12 @@ def check_members(members, places: int | None = None) -> list[int]:
 
 
 def check_joint(state, members, actions, n_states: int, n_actions: int,
-                places: int | None = None, actions_hint: str = ""
+                places: int | None = None, actions_hint: str = "", actions_of=None
                 ) -> tuple[int, list[int], list[int]]:
     """The inputs of ``step`` and the features: ``state`` an index in [0, n_states), the
-    ``members`` of ``check_members`` and one action in [0, n_actions) per member. Returns them
-    as ints; a ValueError that says what is wrong otherwise."""
+    ``members`` of ``check_members`` and one action in [0, n_actions) per member (in
+    [0, actions_of(member)) where that is given). Returns them as ints; a ValueError that says
+    what is wrong otherwise."""
     if not is_index(state) or not 0 <= state < n_states:
         raise ValueError(f"state must be an integer index in [0, {n_states}), got {state!r}")
     ids = check_members(members, places)
@@ -209,4 +254,9 @@ def check_joint(state, members, actions, n_states: int, n_actions: int,
             f"actions must be integer indices, one per member ({len(ids)}), got {actions!r}")
     if min(acts) < 0 or max(acts) >= n_actions:
         raise ValueError(f"actions must be in [0, {n_actions}){actions_hint}, got {actions!r}")
+    if actions_of is not None:
+        for n, a in zip(ids, acts):
+            if a >= actions_of(n):
+                raise ValueError(f"agent {n} has {actions_of(n)} actions: its action must be "
+                                 f"in [0, {actions_of(n)}), got {a}")
     return int(state), ids, acts

@@ -8,9 +8,9 @@ and the adapter steps the env with the members' actions and hands back (s', c, g
 Rules
 -----
 1. Agents. Member id n is ``env.possible_agents[n]``; the run's ``agents`` must equal
-   ``len(possible_agents)``. Every action space is a ``gymnasium.spaces.Discrete`` of one size A
-   (cmarl has one n_actions for every agent: per-agent sizes are refused, not padded); action
-   index a is the env's action ``space.start + a``.
+   ``len(possible_agents)``. Every action space is a ``gymnasium.spaces.Discrete``; action
+   index a is the env's action ``space.start + a``. Sizes may differ: n_actions is the largest,
+   and ``actions_of(n)`` agent n's own (environment/game.py: its policy never plays beyond it).
 2. State. ``state = "observations"`` (default): every observation space is Discrete and
    s = sum_n o_n prod_{m > n} |O_m|, o_n = observation - start (possible_agents[0] most
    significant), n_states = prod_n |O_n|; an agent that is done keeps its last observation in s.
@@ -277,15 +277,12 @@ class PettingZooGame(OneHotFeatures):
         self._id = {a: n for n, a in enumerate(agents)}
         acts = [_discrete(env.action_space(a), f"the action space of agent {a!r}",
                           "cmarl's actions are indices") for a in agents]
-        sizes = {a: n for a, (n, _) in zip(agents, acts)}
-        if len(set(sizes.values())) != 1:
-            raise ValueError(f"the agents' action spaces differ in size ({sizes}): cmarl gives "
-                             "every agent the same number of actions")
-        self.n_actions = acts[0][0]
+        self._act_sizes = [int(n) for n, _ in acts]
+        self.n_actions = max(self._act_sizes)
         self._act_start = [s for _, s in acts]
-        if self.params.absent_action >= self.n_actions:
-            raise ValueError(f"absent_action must be -1 or an action index below "
-                             f"{self.n_actions}, got {self.params.absent_action}")
+        if self.params.absent_action >= min(self._act_sizes):
+            raise ValueError(f"absent_action must be -1 or an action index every agent has, "
+                             f"below {min(self._act_sizes)}, got {self.params.absent_action}")
         mode = self.params.state
         if mode == "observations":
             obs = [_discrete(env.observation_space(a), f"the observation space of agent {a!r}",
@@ -313,6 +310,12 @@ class PettingZooGame(OneHotFeatures):
                              "tabular features would not fit; give a state function that "
                              "aggregates (state = 'module:callable', n_states)")
         self.n_states = int(n_states)
+
+    def actions_of(self, agent_id: int) -> int:
+        """The size of agent ``agent_id``'s Discrete action space."""
+        if not 0 <= agent_id < self.n_agents:
+            return self.n_actions  # not an agent of the env: refused by the step
+        return self._act_sizes[agent_id]
 
     def fork(self) -> "PettingZooGame":
         """An independent adapter over a fresh env from the same factory (for Monte Carlo)."""
@@ -367,7 +370,8 @@ class PettingZooGame(OneHotFeatures):
     # -- the step ---------------------------------------------------------------------------------
 
     def _check_step(self, state, members, actions) -> tuple[list[int], list[int]]:
-        _, ids, acts = check_joint(state, members, actions, self.n_states, self.n_actions)
+        _, ids, acts = check_joint(state, members, actions, self.n_states, self.n_actions,
+                                   actions_of=self.actions_of)
         if ids[-1] >= self.n_agents:
             raise ValueError(f"member id {ids[-1]} is not an agent of the env (ids 0.."
                              f"{self.n_agents - 1}): a hosted PettingZoo env has a fixed set of "

@@ -72,6 +72,7 @@ class EnvironmentServer(Role):
         self.held = False  # a step was complete while the recorder was away
         self.resume_since = 0.0
         self.grace = TokenGrace.of(cfg, transport)
+        self._actions_of = getattr(game, "actions_of", None)  # agents' own action set sizes
 
     # -- checkpoint -------------------------------------------------------------------------------
 
@@ -289,7 +290,8 @@ class EnvironmentServer(Role):
             return self.drop("action of another step", f"step {msg.round}, at {self.k}")
         if msg.agent not in self.market:
             return self.drop("action from an agent outside the market")
-        if not 0 <= msg.action < self.game.n_actions:
+        if not 0 <= msg.action < (self.game.n_actions if self._actions_of is None
+                                  else self._actions_of(msg.agent)):
             return self.drop("action out of range")
         if msg.agent in self.actions:
             return self.drop("duplicate action")

@@ -35,6 +35,7 @@ from agent.policy import policy_from_config
 from agent.rule import State, StepSizes, Transitions, consensus_update, local_update, sample
 from environment import game_from_config
 from environment.batched import batched_view
+from environment.game import action_counts
 from environment.evaluation import evaluator, run_bound
 from recorder.metrics import MetricsFile
 from recorder.summary import finish_run
@@ -148,7 +149,8 @@ def _loop(cfg: Config, bg, writer: MetricsFile, mode: str, progress) -> None:
     b = np.asarray(bg.game.b, dtype=float)
     theta_max = cfg.theta_max
     dual = DualRule.from_config(cfg)
-    policy = policy_from_config(cfg, bg.actor_dim)
+    policy = policy_from_config(cfg, bg.actor_dim, action_counts(bg.game, bg.ids),
+                                bg.game.n_actions)
     trim_f = cfg.trim_f if cfg.consensus == "trimmed" else 0
     env_rng = role_rng(cfg.seed, ROLE_ENV)
     uniforms = Uniforms([role_rng(cfg.seed, ROLE_AGENT, i) for i in range(n)])
@@ -162,7 +164,7 @@ def _loop(cfg: Config, bg, writer: MetricsFile, mode: str, progress) -> None:
     rows = bg.rows
 
     def act(theta, s):
-        return sample(policy.forward(theta, psi_at[s])[0], uniforms.next())
+        return sample(policy.forward(theta, psi_at[s])[0], uniforms.next(), policy.last)
 
     s0 = bg.game.initial_state(env_rng)
     a0 = act(state.theta, s0)

@@ -30,6 +30,19 @@ COST = _tables.uniform(0.0, 1.0, size=(L, A, A))  # [x, a_own, a_other]
 CONSTRAINT = _tables.uniform(0.0, 1.0, size=(L, A, K))  # [x, a_own] -> g (K,)
 _CUM = np.cumsum(TRANSITION, axis=-1).tolist()
 _CONSTRAINT = CONSTRAINT.tolist()
+# ``n_actions`` with a 3: an agent with a third action, over tables of their own (A = 3)
+_wide = np.random.default_rng(20261220)
+TRANSITION3 = _wide.dirichlet(np.ones(L), size=(L, 3, 3))
+COST3 = _wide.uniform(0.0, 1.0, size=(L, 3, 3))
+CONSTRAINT3 = _wide.uniform(0.0, 1.0, size=(L, 3, K))
+_CUM3 = np.cumsum(TRANSITION3, axis=-1).tolist()
+_CONSTRAINT3 = CONSTRAINT3.tolist()
+
+
+def tables(n_actions=(A, A)):
+    """(TRANSITION, COST, CONSTRAINT) of an env with these action space sizes."""
+    return (TRANSITION3, COST3, CONSTRAINT3) if max(n_actions) > A else \
+        (TRANSITION, COST, CONSTRAINT)
 
 
 class TabularEnv(ParallelEnv):
@@ -47,6 +60,9 @@ class TabularEnv(ParallelEnv):
         self._obs_spaces = {
             a: Box(0.0, 1.0, (1,)) if box_obs else Discrete(L, start=start) for a in AGENTS}
         self._act_spaces = {a: Discrete(k, start=start) for a, k in zip(AGENTS, n_actions)}
+        wide = max(n_actions) > A
+        self._cost, self._g, self._cum = (COST3, _CONSTRAINT3, _CUM3) if wide else \
+            (COST, _CONSTRAINT, _CUM)
         self.state_space = Discrete(L * L, start=start)
         self._rng = None
         self.x = [0, 0]
@@ -88,14 +104,14 @@ class TabularEnv(ParallelEnv):
         rewards, infos = {}, {}
         for agent in self.agents:
             n = AGENTS.index(agent)
-            rewards[agent] = -float(COST[self.x[n], a[n], a[1 - n]])
-            g = _CONSTRAINT[self.x[n]][a[n]]
+            rewards[agent] = -float(self._cost[self.x[n], a[n], a[1 - n]])
+            g = self._g[self.x[n]][a[n]]
             infos[agent] = ({"costs": list(g)} if self.cost_key == "costs" else
                             {"cost": g[0]} if self.cost_key == "cost" else {})
         nxt = list(self.x)
         for agent in self.agents:
             n = AGENTS.index(agent)
-            u, cum = self._rng.random(), _CUM[self.x[n]][a[n]][a[1 - n]]
+            u, cum = self._rng.random(), self._cum[self.x[n]][a[n]][a[1 - n]]
             nxt[n] = next((x for x in range(L - 1) if u < cum[x]), L - 1)
         self.x = nxt
         self.t += 1
@@ -131,23 +147,30 @@ def first_cost(agent, info):
     return info["costs"][:1]
 
 
-def joint_model(members=(0, 1)):
+def joint_model(members=(0, 1), n_actions=(A, A), playable_only=True):
     """The tabular game the env is (max_cycles = 0, early = 0), as a JointModel: s = 3 x_0 +
-    x_1, joint action a_0 A + a_1."""
+    x_1, joint action a_0 W + a_1 with W = max(n_actions). Where the sizes differ, the model
+    says so (``action_counts``); ``playable_only=False`` instead gives every joint action
+    beyond them a cost and constraint costs of 100, an LP that cannot want them."""
     from environment.game import JointModel
 
+    T, C, G = tables(n_actions)
+    W = max(n_actions)
     S = L * L
-    cost = np.zeros((S, A * A))
-    constraint = np.zeros((S, A * A, K))
-    transition = np.zeros((S, A * A, S))
+    cost = np.zeros((S, W * W))
+    constraint = np.zeros((S, W * W, K))
+    transition = np.zeros((S, W * W, S))
     for x0 in range(L):
         for x1 in range(L):
             s = x0 * L + x1
-            for a0 in range(A):
-                for a1 in range(A):
-                    j = a0 * A + a1
-                    cost[s, j] = (COST[x0, a0, a1] + COST[x1, a1, a0]) / 2
-                    constraint[s, j] = (CONSTRAINT[x0, a0] + CONSTRAINT[x1, a1]) / 2
-                    transition[s, j] = np.outer(TRANSITION[x0, a0, a1],
-                                                TRANSITION[x1, a1, a0]).ravel()
-    return JointModel(tuple(members), A, cost, constraint, transition=transition)
+            for a0 in range(W):
+                for a1 in range(W):
+                    j = a0 * W + a1
+                    cost[s, j] = (C[x0, a0, a1] + C[x1, a1, a0]) / 2
+                    constraint[s, j] = (G[x0, a0] + G[x1, a1]) / 2
+                    transition[s, j] = np.outer(T[x0, a0, a1], T[x1, a1, a0]).ravel()
+                    if not playable_only and (a0 >= n_actions[0] or a1 >= n_actions[1]):
+                        cost[s, j], constraint[s, j] = 100.0, 100.0
+    counts = tuple(n_actions) if playable_only and len(set(n_actions)) > 1 else None
+    return JointModel(tuple(members), W, cost, constraint, transition=transition,
+                      action_counts=counts)

@@ -141,6 +141,38 @@ class LyingTables(Tiny):
         return JointModel(m.members, A, m.cost + 0.3, m.constraint, transition=m.transition)
 
 
+class TinyOwnSets(Tiny):
+    """Agent 0 has one action of the two: actions_of, a step that refuses its second, and
+    tables that say so (their unplayable rows left at zero: never read)."""
+
+    def actions_of(self, agent_id):
+        return 1 if agent_id == 0 else A
+
+    def step(self, state, members, actions, rng):
+        if 0 in members and actions[list(members).index(0)] != 0:
+            raise ValueError("agent 0 has one action")
+        return super().step(state, members, actions, rng)
+
+    def joint_model(self, members):
+        m = super().joint_model(members)
+        counts = tuple(self.actions_of(n) for n in m.members)
+        t = m.transition.copy()
+        own = JointModel(m.members, A, m.cost, m.constraint, transition=t, action_counts=counts)
+        t[:, ~own.playable] = 0.0
+        return own
+
+
+class OwnSetsUntold(TinyOwnSets):
+    def joint_model(self, members):
+        m = super().joint_model(members)
+        return JointModel(m.members, A, m.cost, m.constraint, transition=m.transition)
+
+
+class NoActions(Tiny):
+    def actions_of(self, agent_id):
+        return 0
+
+
 @dataclass(frozen=True)
 class UndocumentedParams:
     b: tuple = field(default=(0.8, 0.8), metadata={"doc": "the two constraint bounds"})
@@ -173,6 +205,13 @@ def test_every_check_reports_once_in_order():
     assert results[0].line().startswith("ok   attributes: tiny: N = 2")
 
 
+def test_a_game_whose_agents_have_action_sets_of_their_own_sizes_passes():
+    results = check_game(TinyOwnSets(), quick=True)
+    assert failures(results) == {}, failures(results)
+    assert "own actions (1, 2)" in results[0].detail
+    assert not any(r.detail.startswith("skipped") for r in results)
+
+
 def test_cournot_passes():
     results = check_game(make_game("cournot", 3), seed=0)
     assert failures(results) == {}, failures(results)
@@ -194,6 +233,8 @@ def test_cournot_passes():
                                    "CI half-widths"]),
     (Tiny(b=(-0.1, -0.1)), "lp-bound", ["infeasible", "G <= b = [-0.1, -0.1]"]),
     (ParamWithoutDoc(), "params", ["scale has no doc"]),
+    (OwnSetsUntold(), "tables", ["action_counts are None", "gives (1, 2)"]),
+    (NoActions(), "attributes", ["actions_of(0) = 0", "[1, n_actions = 2]"]),
 ], ids=lambda x: type(x).__name__ if isinstance(x, Tiny) else None)
 def test_one_defect_fails_one_check(game, check, phrases):
     failed = failures(check_game(game, quick=True))

@@ -503,6 +503,33 @@ def test_a_step_held_for_the_recorder_survives_a_change_of_market():
     assert env.k == 2
 
 
+def test_the_environment_refuses_an_action_beyond_its_players_own_set():
+    """A game whose agent 0 has 2 of the 10 actions: its action 2 is dropped as out of range,
+    agent 1's is taken, and agent 0's action 1 completes the step."""
+    from environment import game_from_config
+    from environment.server import EnvironmentServer
+    from runtime.config import load_config
+    from runtime.keys import Keys
+    from runtime.loopback import LoopbackBus, LoopbackTransport
+    from runtime.messages import Action
+
+    cfg = load_config("paper", None, {"agents": 2, "steps": 10})
+    game = game_from_config(cfg)
+    game.actions_of = lambda n: 2 if n == 0 else game.n_actions
+    keys = Keys("u")
+    env = EnvironmentServer.from_config(cfg, game, LoopbackTransport(LoopbackBus()), keys,
+                                        log=lambda text: None)
+    env.on_role(keys.alive_role("topology"), True)
+    env.on_liveliness(keys.alive_agent(0), True)
+    env.on_liveliness(keys.alive_agent(1), True)
+    env.on_role(keys.alive_role("recorder"), True)
+    env.on_action(keys.action(0), Action(0, 0, 2).encode())
+    env.on_action(keys.action(1), Action(0, 1, 7).encode())
+    assert env.dropped["action out of range"] == 1 and env.actions == {1: 7} and env.k == 0
+    env.on_action(keys.action(0), Action(0, 0, 1).encode())
+    assert env.k == 1
+
+
 def test_a_generic_lp_bound_is_kept_in_the_cache_by_game_and_parameters(tmp_path, monkeypatch):
     """The second run of the same game and parameters reads its bound; another parameter, or
     no key, solves again; "off" keeps nothing."""

@@ -987,3 +987,40 @@ def test_initial_state():
     assert s.theta is not theta  # a copy: the caller's array is not the state's
     learner = Learner(0, Config(), TinyGame([np.eye(2)]))
     assert_same(learner.state, State.initial(np.zeros(2), 3, 1, 0.0))  # one agent, no axis
+
+
+@pytest.mark.parametrize("name", ["linear_softmax", "mlp_softmax"])
+def test_a_masked_policy_never_plays_beyond_an_agents_own_actions(name):
+    """Agents of 2 and 4 actions in a game of 4: pi is exactly 0 beyond each one's set, the
+    score is finite and equals the finite difference of log pi, and sample stays inside the
+    set even at u -> 1, where the rounding of the sums would reach past it."""
+    from agent.policy import policy_from_config
+    from agent.rule import sample
+    from runtime.config import load_config
+
+    cfg = load_config("paper", None, {"policy": name, "mlp_hidden": 4})
+    rng = np.random.default_rng(5)
+    d, A = 6, 4
+    policy = policy_from_config(cfg, d, (2, 4), A)
+    theta = rng.normal(size=(2, policy.n_params))
+    psi = rng.normal(size=(2, A, d))
+    pi, cache = policy.forward(theta, psi)
+    assert np.all(pi[0, 2:] == 0.0) and np.all(pi[1] > 0) and np.allclose(pi.sum(axis=1), 1)
+    own = np.array([1, 3])
+    g = policy.score(theta, psi, pi, cache, own)
+    assert np.all(np.isfinite(g))
+    eps = 1e-6
+    for i in range(2):
+        for p in rng.choice(policy.n_params, 5, replace=False):
+            up, down = theta.copy(), theta.copy()
+            up[i, p] += eps
+            down[i, p] -= eps
+            fd = (np.log(policy.forward(up, psi)[0][i, own[i]])
+                  - np.log(policy.forward(down, psi)[0][i, own[i]])) / (2 * eps)
+            assert abs(fd - g[i, p]) < 1e-6
+    assert sample(pi, np.array([1 - 1e-16, 1 - 1e-16]), policy.last).tolist()[0] <= 1
+    tables = policy.tables(theta, rng.normal(size=(2, 3, A, d)))
+    assert np.all(tables[0, :, 2:] == 0.0) and np.allclose(tables.sum(axis=2), 1)
+    one = policy_from_config(cfg, d, 2, A)  # an agent process's single agent
+    assert one.last == 1 and np.all(one.forward(theta[0], psi[0])[0][2:] == 0.0)
+    assert policy_from_config(cfg, d, (4, 4), A).valid is None  # nothing to mask

@@ -211,7 +211,7 @@ def test_an_agent_gives_up_when_the_environment_is_missing_or_gone():
     a = agent()
     env.put(Keys("u").obs(0), Observation(0, 0, None, None, 3, None, None).encode())
     bus.run()
-    assert a.round == 0 and a.env_up
+    assert a.pipeline.round == 0 and a.env_up
     assert not gives_up_at(a, 1000.0), "an environment that is up is never given up on"
     token.close()
     bus.run()
@@ -477,10 +477,10 @@ def test_resend_puts_the_last_payloads_again_in_order():
 
 
 def test_observation_fault_names_what_an_agent_cannot_take():
-    """agent/role.observation_fault: a state or action outside the game, constraint costs of
+    """agent/pipeline.observation_fault: a state or action outside the game, constraint costs of
     another K, a joint action that is not the step after the agent's own; None for the next
     step in sequence, and for a first observation whatever the agent played before."""
-    from agent.role import observation_fault
+    from agent.pipeline import observation_fault
     from runtime.messages import Observation
 
     def obs(round=8, actions=(4, 2), state=3, g=(0.5,), members=(0, 2)):
@@ -499,3 +499,35 @@ def test_observation_fault_names_what_an_agent_cannot_take():
     assert observation_fault(obs(), 10, 10, 1, None)[0] == "observation out of sequence"
     first = Observation(30, 2, None, None, 5, None, None)
     assert observation_fault(first, 10, 10, 1, last) is None
+    # agent 0 has 4 actions of the game's 10: its 4 is outside its own set
+    assert observation_fault(obs(), 10, 10, 1, last, lambda n: 4 if n == 0 else 10) == \
+        ("observation action outside its player's action set",)
+    assert observation_fault(obs(), 10, 10, 1, last, lambda n: 5) is None
+
+
+def test_the_pipeline_completes_round_k_minus_2_with_observation_k():
+    """agent/pipeline.Pipeline (SPEC 6): a first observation starts it at step k; observation
+    k+1 completes nothing; observation k+2 completes round k with (s^k, a^k), (s^{k+1},
+    c^{k+1}, g^{k+1}) and a^{k+1}; the final observation completes the last round and ends it.
+    A first observation again (a readmission) restarts it at its step."""
+    from agent.pipeline import Pipeline
+    from runtime.messages import Observation
+
+    def step(k, actions, state, cost, members=(1, 3), final=False):
+        return Observation(k, 3, members, actions, None if final else state,
+                           None if final else cost, None if final else np.array([cost / 2]))
+
+    p = Pipeline()
+    assert p.take(Observation(5, 3, None, None, 7, None, None)) is None
+    assert (p.round, p.done) == (5, False)
+    assert p.take(step(6, (0, 1), 8, -1.0)) is None  # a^5: round 5 waits for a^6
+    r = p.take(step(7, (2, 2), 9, -2.0, members=(1, 2, 3)))
+    assert (r.t, r.state, r.members, r.actions) == (5, 7, (1, 3), (0, 1))
+    assert (r.next_state, r.cost, r.next_members, r.next_actions) == (8, -1.0, (1, 2, 3), (2, 2))
+    assert r.constraint_costs.tolist() == [-0.5]
+    assert p.round == 6
+    r = p.take(step(8, (1, 0, 1), None, None, members=(1, 2, 3), final=True))
+    assert (r.t, r.state, r.cost, r.next_actions) == (6, 8, -2.0, (1, 0, 1))
+    assert p.done
+    p.take(Observation(40, 3, None, None, 2, None, None))  # readmitted: a fresh start
+    assert (p.round, p.done, p.before) == (40, False, None)

@@ -48,7 +48,8 @@ def local(s: int) -> tuple[int, int]:
     {"max_cycles": 10, "cost_key": "cost"},
     {"max_cycles": 10, "early": 3},
     {"max_cycles": 7, "start": 2},
-], ids=["K2", "K1", "early", "start"])
+    {"max_cycles": 10, "n_actions": (2, 3)},
+], ids=["K2", "K1", "early", "start", "sizes"])
 def test_the_test_env_passes_pettingzoos_checkers(kwargs):
     parallel_api_test(pz_env.make(**kwargs), num_cycles=40)
     parallel_seed_test(functools.partial(pz_env.make, **kwargs), num_cycles=20)
@@ -226,7 +227,7 @@ def test_features_are_tabular():
     (3, {}, "set agents = 2"),
     (1, {}, "set agents = 2"),
     (2, {"kw_box_obs": True}, "not a gymnasium.spaces.Discrete"),
-    (2, {"kw_n_actions": [2, 3]}, "action spaces differ in size"),
+    (2, {"kw_n_actions": [3, 2], "absent_action": 2}, "every agent has, below 2"),
     (2, {"state": "pz_env:total", "n_states": 5000}, "tabular features would not fit"),
 ], ids=lambda x: str(x)[:40])
 def test_what_cannot_run_is_refused_with_a_reason(n_agents, params, says):
@@ -320,6 +321,55 @@ def test_monte_carlo_agrees_with_the_exact_evaluation_of_the_same_game(policy, s
     assert g._state == s and g.env.t == 0  # judged on a fork: the run's env did not move
 
 
+# -- action sets of their own sizes ----------------------------------------------------------------
+
+
+def test_agents_with_action_spaces_of_their_own_sizes():
+    """Discrete(2) and Discrete(3): n_actions is the larger, each agent's own size is its
+    actions_of, and an action beyond an agent's own set is refused by name."""
+    g = game(kw_n_actions=[2, 3])
+    assert (g.n_actions, g.actions_of(0), g.actions_of(1)) == (3, 2, 3)
+    s = g.initial_state(np.random.default_rng(3))
+    rng = np.random.default_rng(4)
+    with pytest.raises(ValueError, match=r"agent 0 has 2 actions: its action must be in \[0, 2\)"):
+        g.step(s, (0, 1), (2, 0), rng)
+    nxt, c, gc = g.step(s, (0, 1), (1, 2), rng)  # agent 1's third action is its own
+    assert c.shape == (2,) and gc.shape == (2, 2)
+
+
+def masked_policy(seed, counts=(2, 3)):
+    """Random tables (2, 9, 3) of agents whose action sets are ``counts``."""
+    p = np.random.default_rng(seed).dirichlet(np.full(3, 0.5), size=(2, 9))
+    p[0, :, counts[0]:] = 0.0
+    return p / p.sum(axis=2, keepdims=True)
+
+
+def test_monte_carlo_agrees_with_the_exact_evaluation_where_action_sets_differ():
+    g = game(kw_n_actions=[2, 3])
+    model = pz_env.joint_model(n_actions=(2, 3))
+    assert model.playable.sum() == 6 and model.playable.size == 9
+    tables = masked_policy(1)
+    J, G = evaluation.exact_joint(model, tables)
+    mc = evaluation.monte_carlo(g, tables, rollouts=16, rounds=1000, burn_in=50)
+    assert abs(mc.J - J) <= mc.J_half_width, (mc.J, J, mc.J_half_width)
+    assert np.all(np.abs(mc.G - G) <= mc.G_half_width), (mc.G, G, mc.G_half_width)
+
+
+def test_the_lp_leaves_out_the_joint_actions_no_agent_can_play():
+    """The LP over the playable joint actions equals the LP over all of them where the others
+    cost too much to be wanted, and lies above the LP of a market where both have 3 actions."""
+    b = np.array([0.55, 0.55])
+    own = evaluation.lp_joint(pz_env.joint_model(n_actions=(2, 3)), b)
+    priced = evaluation.lp_joint(pz_env.joint_model(n_actions=(2, 3), playable_only=False), b)
+    wide = evaluation.lp_joint(pz_env.joint_model(n_actions=(3, 3)), b)
+    assert abs(own.j_star - priced.j_star) < 1e-7, (own.j_star, priced.j_star)
+    np.testing.assert_allclose(own.lambda_star, priced.lambda_star, atol=1e-6)
+    assert own.j_star > wide.j_star + 1e-4  # agent 0's third action would have helped
+    for seed in range(4):  # a bound: no product policy of the market does better
+        assert evaluation.exact_joint(pz_env.joint_model(n_actions=(2, 3)),
+                                      masked_policy(seed))[0] >= own.j_star - 1e-9
+
+
 def test_it_is_judged_by_monte_carlo_without_a_bound():
     g = game()
     assert evaluation.evaluation_kind(g) == "monte carlo"
@@ -387,6 +437,31 @@ def test_a_loopback_run(registered, tmp_path, monkeypatch, capsys):
     assert "LP bound J*" in out and "none" in out
 
 
+def test_agents_with_their_own_action_sets_learn_on_both_engines_alike(registered, tmp_path,
+                                                                      monkeypatch):
+    """Discrete(2) beside Discrete(3): agent 0's policy gives its missing third action exactly
+    0 in every state, agent 1 plays its own, and the fast path writes loopback's bytes."""
+    from cmarl.loopback_run import run_loopback
+    from lab.fast import run_fast
+    from runtime.config import load_config
+
+    monkeypatch.setattr(evaluation, "monte_carlo", functools.partial(
+        evaluation.monte_carlo, rollouts=4, rounds=200, burn_in=20))
+    cfg = load_config("paper", None, {
+        "agents": 2, "steps": 300, "eval_every": 100, "log_every": 10, "transport": "loopback",
+        "beta0": 50.0, "game": "pettingzoo", "game.pettingzoo.env": "pz_env:make",
+        "game.pettingzoo.env_kwargs": '{"n_actions": [2, 3]}', "game.pettingzoo.b": [0.5, 0.5]})
+    run_loopback(cfg, str(tmp_path / "loopback"), quiet=True, figures=False)
+    run_fast(cfg, str(tmp_path / "fast"), figures=False)
+    assert (tmp_path / "loopback" / "metrics.csv").read_bytes() == \
+        (tmp_path / "fast" / "metrics.csv").read_bytes()
+    policy = np.load(tmp_path / "loopback" / "policy.npy")
+    assert policy.shape == (2, 9, 3)
+    assert np.all(policy[0, :, 2] == 0.0) and np.all(policy[1, :, 2] > 0.0)
+    np.testing.assert_allclose(policy.sum(axis=2), 1.0)
+    assert not np.allclose(policy[1], 1 / 3)  # it learned
+
+
 # -- a whole run over Zenoh ------------------------------------------------------------------------
 
 
@@ -404,10 +479,12 @@ def test_a_zenoh_run_hosts_the_env(tmp_path):
     run = Launched(str(tmp_path / "run"), "--steps", str(steps), "--agents", "2",
                    "--set", "eval_every=400", "--set", "game=pettingzoo",
                    "--set", "game.pettingzoo.env=pz_env:make",
-                   "--set", 'game.pettingzoo.env_kwargs={"max_cycles": 40}',
+                   "--set", 'game.pettingzoo.env_kwargs={"max_cycles": 40, "n_actions": [2, 3]}',
                    "--set", "game.pettingzoo.b=[0.5, 0.5]", env={"PYTHONPATH": path})
     assert run.wait() == 0, run.stderr_text[-2000:]
     s = run.summary()
     assert s["game"] == "pettingzoo" and s["evaluation"] == "monte carlo"
     assert s["steps"] == steps and s["live_agents"] == [0, 1] and s["events"] == []
     assert 0 < s["J"] < 1 and len(s["G"]) == 2
+    policy = np.load(os.path.join(run.out_dir, "policy.npy"))  # its own action set: Discrete(2)
+    assert policy.shape == (2, 9, 3) and np.all(policy[0, :, 2] == 0.0)
