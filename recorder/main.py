@@ -8,7 +8,7 @@ import sys
 import time
 
 from environment import game_from_config
-from environment.evaluation import bound_key, lp_bound
+from environment.evaluation import run_bound
 from runtime.config import load_config
 from runtime.files import atomic_write
 from runtime.messages import Stop
@@ -22,7 +22,7 @@ def main(args) -> int:
     flag, keys = setup(args)
     cfg = load_config(None, args.config)
     game = game_from_config(cfg)
-    bound = lp_bound(game, key=bound_key(cfg))
+    bound = run_bound(cfg, game)  # refuses a lambda_max below what the game needs
     try:
         os.makedirs(args.out, exist_ok=True)
         atomic_write(os.path.join(args.out, "config.toml"), cfg.as_toml().encode())

@@ -34,6 +34,20 @@ def test_a_run_directory_with_checkpoints_is_not_reused(tmp_path):
     assert not (out / "processes.json").exists()  # refused before any process started
 
 
+def test_a_recorder_started_alone_refuses_a_lambda_max_below_the_games_need(tmp_path):
+    """The recorder of a compose run checks lambda_max against the LP as `cmarl run` does:
+    one line, exit 2, before it connects anywhere."""
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(load_config("paper", None, {"lambda_max": 5.0}).as_toml())
+    r = subprocess.run([sys.executable, "-m", "cmarl.cli", "recorder", "--connect",
+                        free_endpoint(), "--run", "r", "--config", str(cfg), "--out",
+                        str(tmp_path / "out")], capture_output=True, text=True, timeout=120,
+                       cwd=REPO)
+    assert r.returncode == 2, r.stderr
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and "lambda_max=5.0 is not well above" in err[0], r.stderr
+
+
 def test_a_role_that_cannot_start_fails_the_run_cleanly(tmp_path):
     out = tmp_path / "run"
     env = dict(os.environ, CMARL_ZENOH_CONFIG=str(tmp_path / "missing.json5"))
