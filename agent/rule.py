@@ -178,7 +178,13 @@ def mix(weights: np.ndarray, vectors: np.ndarray) -> np.ndarray:
     """The paper's mixing: row n is sum_j xi_nj v_j, weights (N, M), vectors (M, D) in
     ascending agent id. Accumulated in ascending j one term at a time, whatever the arrays'
     layout (a numpy reduction may sum pairwise), so every engine and transport gives the same
-    bits for the same neighbours; a zero weight adds an exact zero."""
+    bits for the same neighbours; a zero weight adds an exact zero. Weights (S, N, M) and
+    vectors (S, M, D) mix S separate networks (the fast path's seeds), each as alone."""
+    if weights.ndim == 3:
+        total = weights[:, :, 0, None] * vectors[:, None, 0]
+        for j in range(1, weights.shape[-1]):
+            total = total + weights[:, :, j, None] * vectors[:, None, j]
+        return total
     total = weights[..., 0, None] * vectors[0]
     for j in range(1, weights.shape[-1]):
         total = total + weights[..., j, None] * vectors[j]
@@ -245,15 +251,24 @@ def consensus_update(local: State, constraint_avg_before: np.ndarray, t: int,
 
     ``weights`` (N, M) mixes ``vectors`` (M, D), the neighbours' ``shared`` rows in ascending
     id, agent n's own at column ``own[n]``; without ``vectors`` the M = N agents mix their own
-    rows (the fast path). ``trim_f`` > 0 mixes by ``trimmed_mix`` instead of the weighted mean."""
+    rows (the fast path). ``trim_f`` > 0 mixes by ``trimmed_mix`` instead of the weighted mean.
+    Weights (S, N, N) mix S separate networks of N agents whose rows are ``local``'s S N rows
+    in order (the fast path's seeds; mean mixing only)."""
     _alpha, _beta, gamma = steps.at(t)
-    if vectors is None:
-        vectors = shared(local)
-        own = np.arange(weights.shape[0]) if own is None else own
-    elif own is None and trim_f > 0:
-        raise ValueError("trimmed mixing of given vectors needs each row's own position")
     k = local.multiplier.shape[-1]
-    mixed = mix(weights, vectors) if trim_f <= 0 else trimmed_mix(weights, vectors, own, trim_f)
+    if weights.ndim == 3:
+        if vectors is not None or trim_f > 0:
+            raise ValueError("separate networks mix their own rows, by the weighted mean")
+        v = shared(local)
+        mixed = mix(weights, v.reshape(weights.shape[0], weights.shape[2], -1)).reshape(v.shape)
+    else:
+        if vectors is None:
+            vectors = shared(local)
+            own = np.arange(weights.shape[0]) if own is None else own
+        elif own is None and trim_f > 0:
+            raise ValueError("trimmed mixing of given vectors needs each row's own position")
+        mixed = mix(weights, vectors) if trim_f <= 0 else \
+            trimmed_mix(weights, vectors, own, trim_f)
     critic, lam, y = mixed[..., :-2 * k], mixed[..., -2 * k:-k], mixed[..., -k:]
     multiplier = dual.integral_step(lam, gamma, constraint_avg_before, b)
     tracker = tracking_step(y, local.constraint_avg, constraint_avg_before)

@@ -137,7 +137,7 @@ def _bench_child(conn, engine: str, cfg_dict: dict, out_dir: str):
             writer = MetricsFile(out_dir, max_agents(cfg), game.n_constraints,
                                  effective=cfg.dual != "paper")
             t0, c0 = time.perf_counter(), time.process_time()
-            fast._loop(cfg, bg, writer, "distributed", None)
+            fast._loop([cfg], [bg], [writer], "distributed", None)
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             writer.close()
         else:

@@ -28,6 +28,8 @@ Modes (the baselines of docs/results.md):
 from __future__ import annotations
 
 import time
+from dataclasses import replace
+
 import numpy as np
 
 from agent.dual import DualRule
@@ -118,89 +120,155 @@ def run_fast(cfg: Config, out_dir: str, mode: str = "distributed", progress=None
              figures: bool = True, bound=None) -> dict:
     """One run of cfg on the fast path; writes the run directory of run_loopback (config.toml,
     metrics.csv, summary.json, policy.npy, figures) and returns the summary."""
+    return run_fast_seeds([cfg], [out_dir], mode, progress, figures, bound)[0]
+
+
+def run_fast_seeds(cfgs: list[Config], out_dirs: list[str], mode: str = "distributed",
+                   progress=None, figures: bool = True, bound=None) -> list[dict]:
+    """The runs of ``cfgs``, configs that differ in their seed at most, as one batch: the rule
+    steps all S x N agents at once (agent/rule.py over a leading axis of S N), each seed's
+    game, generators, weights and run directory its own. Every run directory is byte for byte
+    the one ``run_fast`` writes for its seed alone. ``progress(done)`` counts rounds of the
+    batch (each round of every seed)."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if not cfgs or len(cfgs) != len(out_dirs):
+        raise ValueError("one run directory per config, and at least one config")
+    cfg = cfgs[0]
+    for other in cfgs[1:]:
+        if replace(other, seed=cfg.seed) != cfg:
+            raise ValueError("a batch of fast runs differs in the seed only")
     if cfg.faulty_agent >= 0:
         raise ConfigError("the fast path runs honest agents only: run a faulty_agent on the "
                           "loopback or Zenoh transport")
     if cfg.consensus == "trimmed" and mode != "distributed":
         raise ConfigError(f"the {mode} baseline mixes nothing to trim: consensus = trimmed "
                           f"runs in the distributed mode")
-    game = game_from_config(cfg)
-    bound = run_bound(cfg, game) if bound is None else bound
+    games = [game_from_config(c) for c in cfgs]  # one each: a game may hold a simulator
+    bound = run_bound(cfg, games[0]) if bound is None else bound
     ids = list(range(cfg.agents))
-    bg = batched_view(game, ids)
-    writer = MetricsFile(out_dir, max_agents(cfg), game.n_constraints,
-                         effective=cfg.dual != "paper")
+    bgs = [batched_view(g, ids) for g in games]
+    writers = [MetricsFile(d, max_agents(cfg), games[0].n_constraints,
+                           effective=cfg.dual != "paper") for d in out_dirs]
     started = time.perf_counter()
     try:
-        _loop(cfg, bg, writer, mode, progress)
+        _loop(cfgs, bgs, writers, mode, progress)
     finally:
-        writer.close()
+        for w in writers:
+            w.close()
     wall = time.perf_counter() - started
     extra = {"engine": "fast", "mode": mode}
-    return finish_run(cfg, out_dir, game, bound, writer, wall, transport="fast", live=ids,
-                      events=[], dropped=0, extra=extra, figures=figures)
+    if len(cfgs) > 1:  # wall_s and steps_per_s are then the batch's: every seed's rounds at once
+        extra["batch_seeds"] = [c.seed for c in cfgs]
+    return [finish_run(c, d, g, bound, w, wall, transport="fast", live=ids, events=[],
+                       dropped=0, extra=extra, figures=figures)
+            for c, d, g, w in zip(cfgs, out_dirs, games, writers)]
 
 
-def _loop(cfg: Config, bg, writer: MetricsFile, mode: str, progress) -> None:
-    n, T = bg.n, cfg.steps
+class _Seeds:
+    """S runs of N agents as one agent axis of S N: seed k's agents are rows k N .. k N + N-1."""
+
+    def __init__(self, S: int, n: int):
+        self.S, self.n = S, n
+        self.parts = [slice(k * n, (k + 1) * n) for k in range(S)]
+
+    def join(self, arrays):
+        return arrays[0] if self.S == 1 else np.concatenate(arrays)
+
+    def state(self, state: State, k: int) -> State:
+        part = self.parts[k]
+        return State(*(getattr(state, f)[part] for f in State.__slots__))
+
+    def states(self, parts: list[State]) -> State:
+        return parts[0] if self.S == 1 else \
+            State(*(np.concatenate([getattr(p, f) for p in parts]) for f in State.__slots__))
+
+
+def _loop(cfgs: list[Config], bgs: list, writers: list, mode: str, progress) -> None:
+    cfg, bg = cfgs[0], bgs[0]
+    n, T, S = bg.n, cfg.steps, len(cfgs)
+    seeds = _Seeds(S, n)
     steps = StepSizes.from_config(cfg)
     b = np.asarray(bg.game.b, dtype=float)
     theta_max = cfg.theta_max
     dual = DualRule.from_config(cfg)
-    policy = policy_from_config(cfg, bg.actor_dim, action_counts(bg.game, bg.ids),
+    counts = action_counts(bg.game, bg.ids)
+    policy = policy_from_config(cfg, bg.actor_dim, None if counts is None else counts * S,
                                 bg.game.n_actions)
+    one = policy_from_config(cfg, bg.actor_dim, counts, bg.game.n_actions)  # a seed's tables
     trim_f = cfg.trim_f if cfg.consensus == "trimmed" else 0
-    env_rng = role_rng(cfg.seed, ROLE_ENV)
-    uniforms = Uniforms([role_rng(cfg.seed, ROLE_AGENT, i) for i in range(n)])
-    weights = WeightStream(cfg, n, role_rng(cfg.seed, ROLE_TOPOLOGY)) \
+    env_rngs = [role_rng(c.seed, ROLE_ENV) for c in cfgs]
+    uniforms = Uniforms([role_rng(c.seed, ROLE_AGENT, i) for c in cfgs for i in range(n)])
+    weights = [WeightStream(c, n, role_rng(c.seed, ROLE_TOPOLOGY)) for c in cfgs] \
         if mode == "distributed" else None
     psi = bg.actor_table
     psi_at = [np.ascontiguousarray(psi[:, s]) for s in range(bg.n_states)]  # psi_n(s, .)
-    state = State.initial(policy.initial(bg.ids, cfg.seed), bg.critic_dim,
-                          bg.game.n_constraints, cfg.lambda_init)
+    state = State.initial(np.concatenate([policy.initial(bg.ids, c.seed) for c in cfgs]),
+                          bg.critic_dim, bg.game.n_constraints, cfg.lambda_init)
     log_every, eval_every = cfg.log_every, cfg.eval_every
-    rows = bg.rows
+    rows = np.arange(S * n)
+    parts = seeds.parts
 
-    def act(theta, s):
-        return sample(policy.forward(theta, psi_at[s])[0], uniforms.next(), policy.last)
+    def psi_of(states):
+        return seeds.join([psi_at[s] for s in states])
 
-    s0 = bg.game.initial_state(env_rng)
+    def act(theta, states):
+        return sample(policy.forward(theta, psi_of(states))[0], uniforms.next(), policy.last)
+
+    def step(states, actions):
+        out = [g.step(s, actions[part], rng) for g, s, part, rng in
+               zip(bgs, states, parts, env_rngs)]
+        return ([o[0] for o in out], seeds.join([o[1] for o in out]),
+                seeds.join([o[2] for o in out]))
+
+    def alternatives(states, actions):
+        return seeds.join([g.critic_alternatives(s, actions[part])
+                           for g, s, part in zip(bgs, states, parts)])
+
+    s0 = [g.game.initial_state(rng) for g, rng in zip(bgs, env_rngs)]
     a0 = act(state.theta, s0)
     exact, ids = evaluator(bg.game), bg.ids
 
-    def row(r, tables):
+    def row(r, evaluate):
         eff = None if dual.kind == "paper" else dual.lagrangian_multiplier(
             state.multiplier, state.tracker, state.tracker_prev, b)  # the next round's step 1
-        writer.write(r, ids, state.multiplier, state.critic, tables, exact, eff)
+        for k, part in enumerate(parts):
+            tables = one.tables(state.theta[part], psi) if evaluate else None
+            writers[k].write(r, ids, state.multiplier[part], state.critic[part], tables, exact,
+                             None if eff is None else eff[part])
 
-    row(0, policy.tables(state.theta, psi))  # the agents' first report
-    s1, c1, g1 = bg.step(s0, a0, env_rng)
+    row(0, True)  # the agents' first report
+    s1, c1, g1 = step(s0, a0)
     a1 = act(state.theta, s1)
     s_now, a_now = s0, a0
     s_next, a_next, c_next, g_next = s1, a1, c1, g1
-    alts_now = bg.critic_alternatives(s_now, a_now)
-    alts_next = bg.critic_alternatives(s_next, a_next)
+    alts_now = alternatives(s_now, a_now)
+    alts_next = alternatives(s_next, a_next)
     for t in range(T):
         if t + 1 < T:  # the environment's step k = t + 1
-            s_after, c_after, g_after = bg.step(s_next, a_next, env_rng)
-        x = Transitions(c_next, g_next, alts_now, alts_next[rows, a_next], psi_at[s_now], a_now)
+            s_after, c_after, g_after = step(s_next, a_next)
+        x = Transitions(c_next, g_next, alts_now, alts_next[rows, a_next], psi_of(s_now), a_now)
         local, g_before = local_update(state, x, t, steps, b, theta_max, policy, dual)
         if t + 2 <= T:
             a_after = act(local.theta, s_after)
-        if weights is not None:
-            state = consensus_update(local, g_before, t, weights.next(), steps, b, dual,
-                                     trim_f=trim_f)
+        if weights is None:
+            state = seeds.states([
+                baseline_consensus(seeds.state(local, k), g_before[part], steps.at(t)[2], b,
+                                   dual, mode) for k, part in enumerate(parts)])
+        elif trim_f > 0 and S > 1:  # trimmed mixing goes row by row anyway
+            state = seeds.states([
+                consensus_update(seeds.state(local, k), g_before[part], t, w.next(), steps, b,
+                                 dual, trim_f=trim_f) for k, (part, w) in
+                enumerate(zip(parts, weights))])
         else:
-            state = baseline_consensus(local, g_before, steps.at(t)[2], b, dual, mode)
+            xi = weights[0].next() if S == 1 else np.stack([w.next() for w in weights])
+            state = consensus_update(local, g_before, t, xi, steps, b, dual, trim_f=trim_f)
         done = t + 1
         if done % log_every == 0 or done == T:
-            evaluate = done % eval_every == 0 or done == T
-            row(done, policy.tables(state.theta, psi) if evaluate else None)
+            row(done, done % eval_every == 0 or done == T)
             if progress is not None:
                 progress(done)
         if done < T:
             s_now, a_now, alts_now = s_next, a_next, alts_next
             s_next, a_next, c_next, g_next = s_after, a_after, c_after, g_after
-            alts_next = bg.critic_alternatives(s_next, a_next)
+            alts_next = alternatives(s_next, a_next)

@@ -143,27 +143,49 @@ def _init_worker(queue):
 
 
 def _run_one(task: dict) -> dict:
-    """Worker: one run into its directory; progress goes to the parent through the queue."""
-    cfg = load_config(None, None, task["cfg"])
+    """Worker: the runs of one task (seeds of one point: one batch on the fast path, one run on
+    loopback) into their directories; progress goes to the parent through the queue."""
+    cfgs = [load_config(None, None, c) for c in task["cfgs"]]
     bound = task["bound"]
-    index, last = task["index"], [0.0]
+    indices, last = task["indices"], [0.0]
+    steps = cfgs[0].steps
 
     def progress(done):
         now = time.monotonic()
-        if _QUEUE is not None and (now - last[0] > 0.5 or done == cfg.steps):
+        if _QUEUE is not None and (now - last[0] > 0.5 or done == steps):
             last[0] = now
-            _QUEUE.put((index, done))
+            for index in indices:
+                _QUEUE.put((index, done))
 
     if task["engine"] == "fast":
-        from lab.fast import run_fast
+        from lab.fast import run_fast_seeds
 
-        summary = run_fast(cfg, task["dir"], mode=task["mode"], progress=progress,
-                           figures=task["figures"], bound=bound)
+        summaries = run_fast_seeds(cfgs, task["dirs"], mode=task["mode"], progress=progress,
+                                   figures=task["figures"], bound=bound)
     else:
         from cmarl.loopback_run import run_loopback
 
-        summary = run_loopback(cfg, task["dir"], progress=progress, quiet=True, bound=bound)
-    return {"index": index, "summary": summary}
+        summaries = [run_loopback(cfgs[0], task["dirs"][0], progress=progress, quiet=True,
+                                  bound=bound)]
+    return {"indices": indices, "summaries": summaries}
+
+
+def plan_tasks(runs: list[dict], workers: int) -> list[list[int]]:
+    """The runs' indices in tasks: on the fast path the seeds of one point run as one batch
+    (lab/fast.run_fast_seeds: the rule steps them at once), split so that ``workers`` have
+    work; on loopback one run each."""
+    if not runs or runs[0]["engine"] != "fast":
+        return [[i] for i in range(len(runs))]
+    most = max(1, math.ceil(len(runs) / max(1, workers)))
+    groups: dict[tuple, list[int]] = {}
+    for i, r in enumerate(runs):
+        groups.setdefault((r["name"], r["mode"]), []).append(i)
+    tasks = []
+    for members in groups.values():
+        parts = math.ceil(len(members) / most)
+        size = math.ceil(len(members) / parts)
+        tasks += [members[k:k + size] for k in range(0, len(members), size)]
+    return tasks
 
 
 def run_sweep(runs: list[dict], out: str, workers: int = 1, figures: bool = True,
@@ -172,12 +194,15 @@ def run_sweep(runs: list[dict], out: str, workers: int = 1, figures: bool = True
     import multiprocessing as mp
 
     os.makedirs(out, exist_ok=True)
+    for r in runs:
+        r["dir"] = os.path.join(out, r["name"], f"seed{r['seed']}")
     tasks = []
-    for i, r in enumerate(runs):
-        d = os.path.join(out, r["name"], f"seed{r['seed']}")
-        r["dir"] = d
-        tasks.append({"index": i, "cfg": r["cfg"].to_dict(), "mode": r["mode"],
-                      "engine": r["engine"], "dir": d, "figures": figures, "bound": r["bound"]})
+    for indices in plan_tasks(runs, workers):
+        first = runs[indices[0]]
+        tasks.append({"indices": indices, "cfgs": [runs[i]["cfg"].to_dict() for i in indices],
+                      "mode": first["mode"], "engine": first["engine"],
+                      "dirs": [runs[i]["dir"] for i in indices], "figures": figures,
+                      "bound": first["bound"]})
     bar = SweepBar([r["cfg"].steps for r in runs], quiet=quiet)
     ctx = mp.get_context("spawn")  # no fork: a worker may open a Zenoh session some day
     queue = ctx.Queue()
@@ -238,9 +263,10 @@ def _pool_loop(ctx, workers, queue, tasks, runs, results, bar):
                 i, done = queue.get_nowait()
                 bar.update(i, done)
             if res is not None:
-                results[res["index"]] = res["summary"]
                 remaining -= 1
-                bar.update(res["index"], runs[res["index"]]["cfg"].steps, finished=True)
+                for index, summary in zip(res["indices"], res["summaries"]):
+                    results[index] = summary
+                    bar.update(index, runs[index]["cfg"].steps, finished=True)
 
 
 def _quartiles(x) -> tuple[float, float, float]:

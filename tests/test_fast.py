@@ -221,6 +221,42 @@ def test_fast_path_equals_the_per_agent_runtime(tmp_path, preset, overrides):
     assert (tmp_path / "fast" / "policy.npy").exists()
 
 
+@pytest.mark.parametrize("preset,overrides,mode", [
+    ("tuned", {}, "distributed"),  # the PID dual, structured features
+    ("paper", {"policy": "mlp_softmax", "mlp_hidden": 4}, "distributed"),
+    ("tuned", {"consensus": "trimmed", "trim_f": 1}, "distributed"),  # seed by seed
+    ("wireless-tuned", {"agents": 3, "game.q": [0.4, 0.9], "game.b": [0.5, 0.12],
+                        "eval_every": 200}, "distributed"),
+    ("tuned", {}, "centralized"),
+    ("tuned", {}, "independent"),
+])
+def test_seeds_batched_write_what_each_seed_writes_alone(tmp_path, preset, overrides, mode):
+    """run_fast_seeds steps S seeds' agents as one axis of S N: every run directory's
+    metrics.csv and policy.npy byte for byte run_fast's for that seed alone."""
+    from lab.fast import run_fast_seeds
+
+    cfgs = [load_config(preset, None, {"steps": 600, "seed": s, **overrides}) for s in (4, 0, 9)]
+    for c in cfgs:
+        run_fast(c, str(tmp_path / f"alone{c.seed}"), mode=mode, figures=False)
+    done = []
+    batch = run_fast_seeds(cfgs, [str(tmp_path / f"batch{c.seed}") for c in cfgs], mode=mode,
+                           figures=False, progress=done.append)
+    assert done[-1] == 600 and [s["seed"] for s in batch] == [4, 0, 9]
+    assert batch[0]["batch_seeds"] == [4, 0, 9]
+    for c in cfgs:
+        for name in ("metrics.csv", "policy.npy"):
+            assert (tmp_path / f"batch{c.seed}" / name).read_bytes() == \
+                (tmp_path / f"alone{c.seed}" / name).read_bytes(), (c.seed, name)
+
+
+def test_a_batch_differs_in_the_seed_only(tmp_path):
+    from lab.fast import run_fast_seeds
+
+    a, b = (load_config("tuned", None, {"steps": 10, "seed": 0, "beta0": x}) for x in (1.0, 2.0))
+    with pytest.raises(ValueError, match="differs in the seed only"):
+        run_fast_seeds([a, b], [str(tmp_path / "a"), str(tmp_path / "b")])
+
+
 def test_fast_path_writes_figures(tmp_path):
     cfg = load_config("tuned", None, {"steps": 300, "seed": 0})
     run_fast(cfg, str(tmp_path))

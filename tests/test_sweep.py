@@ -35,6 +35,20 @@ def read_csv(path):
         return list(csv.DictReader(fh))
 
 
+def test_the_fast_paths_seeds_of_a_point_run_as_batches_that_keep_every_worker_busy():
+    from lab.sweep import plan_tasks
+
+    def runs(points, seeds, engine="fast"):
+        return [{"name": p, "mode": "distributed", "engine": engine}
+                for p in points for _ in range(seeds)]
+
+    assert plan_tasks(runs("a", 5), 2) == [[0, 1, 2], [3, 4]]
+    assert plan_tasks(runs("ab", 5), 2) == [[0, 1, 2, 3, 4], [5, 6, 7, 8, 9]]
+    assert plan_tasks(runs("ab", 2), 4) == [[0], [1], [2], [3]]
+    assert plan_tasks(runs("a", 4), 1) == [[0, 1, 2, 3]]
+    assert plan_tasks(runs("a", 3, "loopback"), 1) == [[0], [1], [2]]
+
+
 def test_sweep_writes_a_run_directory_per_run(sweep):
     for point in ("beta0=1", "beta0=3"):
         for seed in (0, 1):
