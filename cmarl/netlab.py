@@ -265,6 +265,22 @@ class NetRun:
         rows = self.rows()
         return int(rows[-1][0]) if rows else -1
 
+    def listed(self) -> set[int]:
+        """The agents the last metrics row counts: those in the market (joined, not left)."""
+        try:
+            with open(os.path.join(self.out_dir, "metrics.csv")) as fh:
+                lines = fh.read().splitlines()
+        except FileNotFoundError:
+            return set()
+        if len(lines) < 2:
+            return set()
+        out = set()
+        for name, cell in zip(lines[0].split(","), lines[-1].split(",")):
+            parts = name.split("_")
+            if parts[0] == "lambda" and len(parts) in (2, 3) and parts[1].isdigit() and cell:
+                out.add(int(parts[1]))
+        return out
+
     def failed(self) -> str | None:
         """Why the run cannot go on: a core role that exited early."""
         for name in ("router", "topology", "env", "recorder"):
@@ -294,8 +310,12 @@ class Soak:
         self.started = None
 
     def _live(self) -> list[int]:
+        """Agents a fault may hit: running, not frozen, and in the market. One restarted a
+        moment ago and not joined yet (seconds on a loaded machine) would leave no leave
+        event to check the fault by."""
+        listed = self.run.listed()
         return [n for n, p in self.run.agents.items() if p.poll() is None
-                and n not in self.frozen]
+                and n not in self.frozen and n in listed]
 
     def _note(self, now: float, fault: str, agent: int, **kw) -> None:
         self.faults.append({"t": round(now - self.started, 2), "round": self.run.last_round(),
@@ -332,7 +352,8 @@ class Soak:
         self.next_at = now + self.every * self.rng.uniform(0.7, 1.3)
         live = self._live()
         busy = {n for _, _, n in self.pending}
-        choices = ["kill", "freeze", "cut", "loss"] + (["add"] if len(live) < self.max_live
+        running = sum(1 for p in run.agents.values() if p.poll() is None)
+        choices = ["kill", "freeze", "cut", "loss"] + (["add"] if running < self.max_live
                                                        else [])
         fault = self.rng.choice(choices)
         idle = [n for n in live if n not in busy and n not in self.lossy]

@@ -181,14 +181,40 @@ def test_compose_run_survives_a_kill_an_add_and_a_restart(images, tmp_path):
     assert left == [], "compose down left containers behind"
 
 
+def _cmarl_pid(container: str, service: str, timeout: float = 180.0) -> int:
+    """The host pid of the cmarl process of ``service`` in ``container``. A container that is
+    restarting (an earlier kill's, or a role that exited while its peer was away), or whose
+    entrypoint has not yet started cmarl, is waited for: on its start events, checked again
+    every second, for at most ``timeout`` seconds."""
+    events = subprocess.Popen(["docker", "events", "--since", f"{time.time():.3f}",
+                               "--filter", f"container={container}", "--filter", "event=start",
+                               "--format", "{{.Status}}"], stdout=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + timeout
+        while True:
+            top = subprocess.run(["docker", "top", container, "-eo", "pid,args"],
+                                 capture_output=True, text=True)
+            pids = [int(line.split()[0]) for line in top.stdout.splitlines()[1:]
+                    if f" {service} " in f"{line} " and "cmarl" in line
+                    and "entrypoint" not in line] if top.returncode == 0 else []
+            if len(pids) == 1:
+                return pids[0]
+            left = deadline - time.monotonic()
+            assert left > 0, f"no running cmarl {service} in its container: {top.stderr}"
+            ready, _, _ = select.select([events.stdout], [], [], min(1.0, left))
+            if ready:
+                events.stdout.readline()
+    finally:
+        events.kill()
+        events.wait()
+        events.stdout.close()
+
+
 def _kill_until_restarted(c, service: str) -> None:
     """SIGKILL the cmarl process of ``service`` in its container (by its pid, as the host sees
     it); return once compose's restart policy has started the container again."""
     (container,) = c.ids(service)
-    top = subprocess.run(["docker", "top", container, "-eo", "pid,args"],
-                         capture_output=True, text=True, check=True).stdout.splitlines()
-    (pid,) = [int(line.split()[0]) for line in top[1:] if f" {service} " in f"{line} "
-              and "cmarl" in line and "entrypoint" not in line]
+    pid = _cmarl_pid(container, service)
     # its start events from now on: the restart
     events = subprocess.Popen(["docker", "events", "--since", f"{time.time():.3f}",
                                "--filter", f"container={container}",

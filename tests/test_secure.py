@@ -200,10 +200,10 @@ def _kill_join_and_restart(tmp_path, started):
         w.until_round(400)
         # the operator hands a new agent the identity of a spare id
         joiner = agent(os.path.join(agents, "agent-6"))
-        w.until_event("join", 6, timeout=60.0)
+        w.until_event("join", 6, alive=(joiner, run.proc))
         # or the pool of agent identities, as a scaled compose service: it takes a free id
         pooled = agent(agents)
-        w.until_event("join", 4, timeout=60.0)
+        w.until_event("join", 4, alive=(pooled, run.proc))
         w.until_round(1000)
         os.kill(run.pid_of_agent(1), signal.SIGKILL)
         # restarted at once: the others hold its token for token_grace still, and the topology
@@ -211,7 +211,7 @@ def _kill_join_and_restart(tmp_path, started):
         restarted = agent(os.path.join(agents, "agent-1"), "--checkpoint-dir",
                           os.path.join(out, "checkpoints"))
         w.until_event("leave", 1)
-        w.until_event("join", 1, timeout=60.0)
+        w.until_event("join", 1, alive=(restarted, run.proc))
         status = subprocess.run(
             [sys.executable, "-m", "cmarl.cli", "status", "--connect", run.endpoint, "--run",
              run.run_id, "--identity", os.path.join(ids, "observer")],

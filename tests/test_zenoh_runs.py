@@ -61,7 +61,7 @@ def test_a_new_agent_joins_a_running_experiment(tmp_path):
         joiner = subprocess.Popen(
             [sys.executable, "-m", "cmarl.cli", "agent", "--connect", run.endpoint,
              "--run", run.run_id], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO)
-        w.until_event("join", 4, timeout=30.0)
+        w.until_event("join", 4, alive=(joiner, run.proc))
         w.until_round(700)
         status = subprocess.run(
             [sys.executable, "-m", "cmarl.cli", "status", "--connect", run.endpoint,
@@ -127,7 +127,7 @@ def test_an_agent_restarted_with_its_id_resumes_from_its_checkpoint(tmp_path, po
              run.run_id, "--id", "3", "--config", os.path.join(out, "config.toml"),
              "--checkpoint-dir", os.path.join(out, "checkpoints")],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO)
-        w.until_event("join", 3)
+        w.until_event("join", 3, alive=(restarted, run.proc))
     finally:
         w.close()
     assert run.wait() == 0
@@ -371,7 +371,7 @@ def test_a_killed_router_is_restarted_and_the_run_does_not_notice(tmp_path):
         joiner = subprocess.Popen(
             [sys.executable, "-m", "cmarl.cli", "agent", "--connect", run.endpoint,
              "--run", run.run_id], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO)
-        w.until_event("join", 5, timeout=60.0)
+        w.until_event("join", 5, alive=(joiner, run.proc))
         status = subprocess.run(
             [sys.executable, "-m", "cmarl.cli", "status", "--connect", run.endpoint,
              "--run", run.run_id], capture_output=True, text=True, timeout=60, cwd=REPO)

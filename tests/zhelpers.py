@@ -111,12 +111,20 @@ class Launched:
                 stream.close()
 
 
-def pump_until(transport, predicate, timeout: float, what: str):
-    """Run a Zenoh transport's handlers until ``predicate()`` holds; fail after ``timeout``."""
+JOIN_TIMEOUT = 300.0  # a joiner's bound: it fails at once if it or the run exits first
+
+
+def pump_until(transport, predicate, timeout: float, what: str, alive=()):
+    """Run a Zenoh transport's handlers until ``predicate()`` holds; fail after ``timeout``,
+    or as soon as one of the processes ``alive`` (Popen objects the wait depends on) exits."""
     deadline = time.monotonic() + timeout
     while not predicate():
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        for p in alive:
+            if p.poll() is not None:
+                raise AssertionError(f"process {p.pid} ({' '.join(map(str, p.args[2:5]))} ...) "
+                                     f"exited with code {p.returncode} while waiting for {what}")
         transport.pump(0.05)
 
 
@@ -220,11 +228,15 @@ class Watcher:
     def until_round(self, r: int, timeout: float = 120.0):
         pump_until(self.t, lambda: self.round >= r, timeout, f"round {r}")
 
-    def until_event(self, what: str, agent: int, timeout: float = 30.0) -> float:
+    def until_event(self, what: str, agent: int, timeout: float = 30.0, alive=()) -> float:
+        """The time the event arrived. A join of a process the test started waits on it:
+        ``alive`` (it and the run's launcher), under JOIN_TIMEOUT, rather than on a guess of
+        how long a loaded machine takes to start a Python process."""
         def seen():
             return any(e.what == what and e.agent == agent for _, e in self.events)
 
-        pump_until(self.t, seen, timeout, f"{what} of agent {agent}")
+        pump_until(self.t, seen, JOIN_TIMEOUT if alive else timeout, f"{what} of agent {agent}",
+                   alive)
         return next(ts for ts, e in self.events if e.what == what and e.agent == agent)
 
     def signal_until_leave(self, pid: int, agent: int, sig, timeout: float) -> float:
