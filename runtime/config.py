@@ -22,7 +22,7 @@ from runtime.messages import MAX_LIST
 if TYPE_CHECKING:  # only a type here: a role process need not import pathlib
     from pathlib import Path
 
-GENERATORS = ("erdos_renyi", "ring", "complete", "pairwise")
+GENERATORS = ("erdos_renyi", "ring", "complete", "pairwise", "matchings")
 TRANSPORTS = ("loopback", "zenoh")
 DUALS = ("paper", "pid")  # agent/dual.py
 CONSENSUS = ("mean", "trimmed")  # agent/learner.py
@@ -91,8 +91,13 @@ class Config:
                             "lambda_max, or bias (its own plus faulty_bias)")
     faulty_bias: float = _f(1.0, "bias: added to the faulty agent's gossiped multiplier")
     # -- consensus weights
-    topology: str = _f("erdos_renyi", "weight generator: erdos_renyi, ring, complete, pairwise")
+    topology: str = _f("erdos_renyi", "weight generator: erdos_renyi, ring, complete, "
+                       "pairwise, matchings")
     edge_prob: float = _f(0.5, "edge probability of the fresh Erdos-Renyi graph of each round")
+    mean_degree: float = _f(5.0, "erdos_renyi: the edge probability is at most mean_degree / "
+                            "(N - 1), so the expected degree stays at most this whatever N "
+                            "(no cap up to N = 2 mean_degree + 1; 0: never, the paper's rule)")
+    degree: int = _f(3, "matchings: random perfect matchings a round (neighbours at most)")
     weights_ahead: int = _f(32, "rounds of weights the topology service keeps sent ahead")
     # -- distributed runtime
     round_deadline: float = _f(10.0, "seconds a role waits for a live agent before dropping it")
@@ -484,6 +489,9 @@ def validate(cfg: Config) -> Config:
     need(math.isfinite(cfg.faulty_bias), f"faulty_bias must be finite, got {cfg.faulty_bias}")
     need(cfg.topology in GENERATORS, f"topology must be one of {', '.join(GENERATORS)}")
     need(0 < cfg.edge_prob <= 1, f"edge_prob must lie in (0, 1], got {cfg.edge_prob}")
+    need(0 <= cfg.mean_degree < math.inf, f"mean_degree must be a number >= 0 (0: no cap), "
+                                           f"got {cfg.mean_degree}")
+    need(cfg.degree >= 1, f"degree must be an integer >= 1, got {cfg.degree}")
     # the environment ticks every 8 steps and an agent needs the row of round k-3 at step k
     need(cfg.weights_ahead >= 16, f"weights_ahead must be at least 16, got {cfg.weights_ahead}")
     # a batch (weights_ahead / 2 rows of up to max_agents ids) must fit in one Weights message

@@ -12,6 +12,7 @@ from topology.weights import (
     GENERATOR_NAMES,
     Complete,
     ErdosRenyiMetropolis,
+    Matchings,
     PairwiseGossip,
     Ring,
     WeightError,
@@ -31,6 +32,9 @@ GENERATORS = {
     "ring": Ring(),
     "complete": Complete(),
     "pairwise": PairwiseGossip(),
+    "erdos_renyi_capped": ErdosRenyiMetropolis(0.5, mean_degree=2.0),
+    "matchings": Matchings(3),
+    "matching": Matchings(1),
 }
 SEEDS = range(200)
 SIZES = range(1, 13)
@@ -70,6 +74,8 @@ def test_draw_count_depends_only_on_n(gen_name):
             k = n * (n - 1) // 2
         elif gen_name == "pairwise":
             k = 1 if n >= 2 else 0
+        elif gen_name.startswith("matching"):
+            k = GENERATORS[gen_name].degree * n
         else:
             k = 0
         for seed in range(30):
@@ -207,6 +213,40 @@ def test_erdos_renyi_edge_frequency():
     freq = counts[np.triu_indices(n, 1)] / reps
     assert abs(freq.mean() - p) < 0.01
     assert np.all(np.abs(freq - p) < 0.06)
+
+
+def test_a_capped_erdos_renyi_is_the_paper_s_up_to_2d_plus_1_agents_then_keeps_degree_d():
+    """mean_degree d: bit for bit the uncapped matrices (and draws) while d / (n - 1) >= p;
+    above, an expected degree of d whatever n, where the paper's grows as n / 2."""
+    paper, capped = ErdosRenyiMetropolis(0.5), ErdosRenyiMetropolis(0.5, mean_degree=5.0)
+    for n in range(1, 12):
+        a, b = np.random.default_rng(n), np.random.default_rng(n)
+        np.testing.assert_array_equal(paper.batch(n, 4, a), capped.batch(n, 4, b))
+        assert a.random() == b.random()
+    for n in (20, 50, 100):
+        degrees = (capped.batch(n, 200, np.random.default_rng(n)) > 0).sum(axis=2) - 1
+        assert abs(degrees.mean() - 5.0) < 0.15, (n, degrees.mean())
+    with pytest.raises(ValueError, match="mean_degree must be a number >= 0"):
+        ErdosRenyiMetropolis(0.5, mean_degree=-1.0)
+
+
+def test_matchings_bound_every_degree_and_average_the_network():
+    rng = np.random.default_rng(2)
+    for n in (2, 5, 9, 50):
+        for _ in range(20):
+            xi = Matchings(3)(n, rng)
+            check_doubly_stochastic(xi)
+            assert ((xi > 0).sum(axis=1) - 1).max() <= 3
+    xi = Matchings(1)(6, rng)  # one perfect matching: every agent exactly one partner, 1/2 each
+    assert sorted(((xi > 0).sum(axis=1) - 1).tolist()) == [1] * 6
+    np.testing.assert_allclose(xi[xi > 0], 0.5)
+    odd = Matchings(1)(5, rng)  # an odd n: one sits out
+    assert sorted(((odd > 0).sum(axis=1) - 1).tolist()) == [0, 1, 1, 1, 1]
+    # mixing over rounds contracts the disagreement: rho below 1 (SPEC 6)
+    assert estimate_rho(Matchings(3), 20, np.random.default_rng(0), 400) < 0.9
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="degree must be an integer >= 1"):
+            Matchings(bad)
 
 
 def test_erdos_renyi_p1_is_complete():
@@ -389,7 +429,9 @@ def test_rho_bad_samples():
 
 
 def test_make_generator_names():
-    assert GENERATOR_NAMES == ("erdos_renyi", "ring", "complete", "pairwise")
+    assert GENERATOR_NAMES == ("erdos_renyi", "ring", "complete", "pairwise", "matchings")
+    assert make_generator("matchings", degree=2).degree == 2
+    assert make_generator("erdos_renyi", mean_degree=4.0).p(21) == 0.2
     assert isinstance(make_generator("erdos_renyi"), ErdosRenyiMetropolis)
     assert make_generator("erdos_renyi").edge_prob == 0.5
     assert make_generator("erdos_renyi", edge_prob=0.2).edge_prob == 0.2

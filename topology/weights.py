@@ -27,6 +27,7 @@ __all__ = [
     "GENERATOR_NAMES",
     "Complete",
     "ErdosRenyiMetropolis",
+    "Matchings",
     "PairwiseGossip",
     "Ring",
     "WeightError",
@@ -132,17 +133,32 @@ class WeightGenerator(ABC):
 
 @dataclass(frozen=True)
 class ErdosRenyiMetropolis(WeightGenerator):
-    """A fresh Erdos-Renyi graph G(n, edge_prob) each call, with Metropolis-Hastings weights.
+    """A fresh Erdos-Renyi graph G(n, p) each call, with Metropolis-Hastings weights.
 
     Draws exactly ``n * (n - 1) // 2`` uniforms with a single ``rng.random`` call; edge
     ``(i, j)``, ``i < j``, is present iff its uniform (upper triangle, row-major order) is
-    ``< edge_prob``. This is the SPEC's default generator.
+    ``< p``. This is the SPEC's default generator, with p = ``edge_prob``.
+
+    ``mean_degree`` d > 0 caps p at d / (n - 1), an expected degree of d at most: the paper's
+    p = 1/2 gives each agent about n/2 neighbours, n^2/4 gossip messages a round, a cost that
+    grows as n^2. At n <= 2 d + 1 the cap does not bite (p stays ``edge_prob``, bit for bit);
+    above, the expected degree stays d whatever n. d = 0: no cap.
     """
 
     edge_prob: float = 0.5
+    mean_degree: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "edge_prob", _check_edge_prob(self.edge_prob))
+        d = self.mean_degree
+        if isinstance(d, bool) or not isinstance(d, numbers.Real) or not 0 <= d < math.inf:
+            raise ValueError(f"mean_degree must be a number >= 0 (0: no cap), got {d!r}")
+
+    def p(self, n: int) -> float:
+        """The edge probability over n agents."""
+        if self.mean_degree > 0 and n > 1:
+            return min(self.edge_prob, self.mean_degree / (n - 1))
+        return self.edge_prob
 
     def __call__(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return self.batch(n, 1, rng)[0]
@@ -154,9 +170,39 @@ class ErdosRenyiMetropolis(WeightGenerator):
         iu, ju = np.triu_indices(n, k=1)
         u = rng.random(count * iu.size).reshape(count, iu.size)
         adj = np.zeros((count, n, n), dtype=bool)
-        adj[:, iu, ju] = u < self.edge_prob
+        adj[:, iu, ju] = u < self.p(n)
         adj |= adj.transpose(0, 2, 1)
         return _metropolis(adj)
+
+
+@dataclass(frozen=True)
+class Matchings(WeightGenerator):
+    """The union of ``degree`` fresh random perfect matchings each call, with Metropolis
+    weights: every agent has at most ``degree`` neighbours whatever n (with an odd n, one
+    agent sits each matching out), and a round carries at most n ``degree`` gossip messages.
+    Random matchings are the communication pattern of randomized gossip (Boyd, Ghosh,
+    Prabhakar and Shah, "Randomized gossip algorithms", IEEE Trans. Inf. Theory 2006); their
+    union over a few draws is connected with high probability.
+
+    Each matching pairs the agents in the order of ``n`` uniforms (an argsort: ``n`` draws,
+    whatever the values), consecutive ones together: ``degree * n`` draws a call.
+    """
+
+    degree: int = 3
+
+    def __post_init__(self) -> None:
+        d = self.degree
+        if isinstance(d, bool) or not isinstance(d, numbers.Integral) or d < 1:
+            raise ValueError(f"degree must be an integer >= 1 (matchings a round), got {d!r}")
+
+    def __call__(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        n = _check_n(n)
+        adj = np.zeros((n, n), dtype=bool)
+        m = n - n % 2
+        for order in np.argsort(rng.random((self.degree, n)), axis=1, kind="stable"):
+            i, j = order[0:m:2], order[1:m:2]
+            adj[i, j] = adj[j, i] = True
+        return metropolis_weights(adj)
 
 
 @dataclass(frozen=True)
@@ -228,10 +274,11 @@ def _pair_from_index(n: int, k: int) -> tuple[int, int]:
 # Factory
 # --------------------------------------------------------------------------------------------
 
-GENERATOR_NAMES: tuple[str, ...] = ("erdos_renyi", "ring", "complete", "pairwise")
+GENERATOR_NAMES: tuple[str, ...] = ("erdos_renyi", "ring", "complete", "pairwise", "matchings")
 
 _PARAMS: dict[str, tuple[str, ...]] = {
-    "erdos_renyi": ("edge_prob",),
+    "erdos_renyi": ("edge_prob", "mean_degree"),
+    "matchings": ("degree",),
     "ring": (),
     "complete": (),
     "pairwise": (),
@@ -256,7 +303,8 @@ def _check_edge_prob(p: object) -> float:
 def make_generator(name: str, **params: object) -> WeightGenerator:
     """Build a weight generator by name.
 
-    Known names (``GENERATOR_NAMES``): ``"erdos_renyi"`` (param ``edge_prob``, default 0.5),
+    Known names (``GENERATOR_NAMES``): ``"erdos_renyi"`` (params ``edge_prob``, default 0.5,
+    and ``mean_degree``, default 0: no cap), ``"matchings"`` (param ``degree``, default 3),
     ``"ring"``, ``"complete"``, ``"pairwise"`` (no params).
 
     Raises ValueError for an unknown name, an unknown parameter, or a bad parameter value.
@@ -275,7 +323,10 @@ def make_generator(name: str, **params: object) -> WeightGenerator:
             f"it accepts {accepts} (known generators: {known})"
         )
     if name == "erdos_renyi":
-        return ErdosRenyiMetropolis(edge_prob=params.get("edge_prob", 0.5))  # type: ignore[arg-type]
+        return ErdosRenyiMetropolis(edge_prob=params.get("edge_prob", 0.5),  # type: ignore[arg-type]
+                                    mean_degree=params.get("mean_degree", 0.0))  # type: ignore[arg-type]
+    if name == "matchings":
+        return Matchings(degree=params.get("degree", 3))  # type: ignore[arg-type]
     if name == "ring":
         return Ring()
     if name == "complete":
@@ -400,7 +451,9 @@ def estimate_rho(
 def generator_from_config(cfg) -> WeightGenerator:
     """The run's configured generator: the one the topology service, the rho estimate and the
     fast path all use."""
-    params = {"edge_prob": cfg.edge_prob} if cfg.topology == "erdos_renyi" else {}
+    params = {"edge_prob": cfg.edge_prob, "mean_degree": cfg.mean_degree} \
+        if cfg.topology == "erdos_renyi" else {"degree": cfg.degree} \
+        if cfg.topology == "matchings" else {}
     return make_generator(cfg.topology, **params)
 
 
