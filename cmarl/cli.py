@@ -94,7 +94,11 @@ def build_parser(lab: bool = True) -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run the experiment and write a run directory")
     _config_args(p)
     p.add_argument("--out", metavar="DIR", help="run directory (default runs/<timestamp>)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar, no role logs")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress bar, no role logs, nothing on stdout")
+    p.add_argument("--print-ready", action="store_true",
+                   help="over Zenoh, print the line 'cmarl: ready endpoint=E run=R dir=D' "
+                        "once every role is up, even with --quiet (for scripts)")
     p.add_argument("--no-figures", action="store_true",
                    help="draw no figures at the end (`cmarl plot DIR` draws them any time)")
     p.add_argument("--secure", action="store_true",
@@ -333,7 +337,8 @@ def cmd_run(args) -> int:
 
             summary = run_zenoh(cfg, out, progress=bar, quiet=args.quiet, bound=bound,
                                 secure=args.secure, routers=args.routers,
-                                figures=not args.no_figures)
+                                figures=not args.no_figures,
+                                ready_line=args.print_ready or not args.quiet)
     finally:
         bar.close()
     summary["rho"] = rho

@@ -168,14 +168,16 @@ class Children:
 def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
               run_id: str | None = None, endpoint: str | None = None,
               bound: Bound | None = None, secure: bool = False,
-              role_checkpoints: bool = True, routers: int = 1, figures: bool = True) -> dict:
+              role_checkpoints: bool = True, routers: int = 1, figures: bool = True,
+              ready_line: bool | None = None) -> dict:
     """With ``secure``, DIR/secure/ gets the run's credentials (cmarl/secure.py), the router
     enforces its access control, and every role, this process included, is a client of it over
     mutual TLS with its own identity. ``role_checkpoints=False`` (for lab/supervision_bench.py):
     the environment and the topology keep no checkpoint, and their loss ends the run.
     ``routers`` > 1: that many routers meshed with each other (open runs), each role connected
     to all of them, each child listing them from a different one first (a client attaches to
-    the first it reaches)."""
+    the first it reaches). ``ready_line``: print "cmarl: ready endpoint=E run=R dir=D" on
+    stdout once every role is up (default: unless ``quiet``)."""
     if routers > 1 and secure:
         raise ConfigError("meshed routers are for open runs; a secure run has one router")
     game = game_from_config(cfg)
@@ -285,7 +287,9 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
             # every token was seen: all were up
             if not ready and (wanted <= seen_roles or recorder.complete):
                 ready = True
-                print(f"cmarl: ready endpoint={endpoint} run={run_id} dir={out_dir}", flush=True)
+                if (not quiet) if ready_line is None else ready_line:
+                    print(f"cmarl: ready endpoint={endpoint} run={run_id} dir={out_dir}",
+                          flush=True)
             if recorder.complete:
                 break  # the last row is in: whoever exits now has finished, not failed
             if recorder.last_row != last_row:

@@ -285,6 +285,19 @@ def test_a_diverging_zenoh_run_fails_fast_with_the_agents_reason(tmp_path):
     assert "every agent process failed" in r.stderr and "the learning diverged" in r.stderr
 
 
+def test_a_quiet_run_prints_nothing_and_print_ready_prints_only_the_ready_line(tmp_path):
+    base = [sys.executable, "-m", "cmarl.cli", "run", "--preset", "paper", "--steps", "200",
+            "--quiet", "--no-figures"]
+    quiet = subprocess.run([*base, "--out", str(tmp_path / "a")], capture_output=True,
+                           text=True, timeout=120, cwd=REPO)
+    assert quiet.returncode == 0 and quiet.stdout == "", quiet.stdout + quiet.stderr
+    ready = subprocess.run([*base, "--print-ready", "--out", str(tmp_path / "b")],
+                           capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert ready.returncode == 0, ready.stderr
+    (line,) = ready.stdout.splitlines()
+    assert re.fullmatch(r"cmarl: ready endpoint=tcp/127\.0\.0\.1:\d+ run=\S+ dir=\S+", line), line
+
+
 def test_a_first_agent_failure_before_ready_waits_for_the_others_to_follow(tmp_path):
     """Agents that share a bad config fail within moments of each other; before the run is
     ready the launcher took the first exit for the news and named one agent. It now waits a

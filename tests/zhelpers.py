@@ -48,7 +48,7 @@ class Launched:
         preset = [] if "--preset" in args else ["--preset", "paper"]
         self.proc = subprocess.Popen(
             [python, "-m", "cmarl.cli", "run", "--transport", "zenoh", "--quiet",
-             "--no-figures", "--out", out_dir, *preset, *args],
+             "--print-ready", "--no-figures", "--out", out_dir, *preset, *args],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=cwd,
             env=dict(os.environ, **(env or {})))
         self.timeout = timeout
