@@ -172,9 +172,6 @@ class _Seeds:
         self.S, self.n = S, n
         self.parts = [slice(k * n, (k + 1) * n) for k in range(S)]
 
-    def join(self, arrays):
-        return arrays[0] if self.S == 1 else np.concatenate(arrays)
-
     def state(self, state: State, k: int) -> State:
         part = self.parts[k]
         return State(*(getattr(state, f)[part] for f in State.__slots__))
@@ -209,21 +206,34 @@ def _loop(cfgs: list[Config], bgs: list, writers: list, mode: str, progress) -> 
     rows = np.arange(S * n)
     parts = seeds.parts
 
-    def psi_of(states):
-        return seeds.join([psi_at[s] for s in states])
+    if S == 1:  # one run: no lists to build and join a round (it is the common case)
+        view, rng1 = bg, env_rngs[0]
+
+        def psi_of(states):
+            return psi_at[states[0]]
+
+        def step(states, actions):
+            nxt, c, g = view.step(states[0], actions, rng1)
+            return (nxt,), c, g
+
+        def alternatives(states, actions):
+            return view.critic_alternatives(states[0], actions)
+    else:
+        def psi_of(states):
+            return np.concatenate([psi_at[s] for s in states])
+
+        def step(states, actions):
+            out = [g.step(s, actions[part], rng) for g, s, part, rng in
+                   zip(bgs, states, parts, env_rngs)]
+            return ([o[0] for o in out], np.concatenate([o[1] for o in out]),
+                    np.concatenate([o[2] for o in out]))
+
+        def alternatives(states, actions):
+            return np.concatenate([g.critic_alternatives(s, actions[part])
+                                   for g, s, part in zip(bgs, states, parts)])
 
     def act(theta, states):
         return sample(policy.forward(theta, psi_of(states))[0], uniforms.next(), policy.last)
-
-    def step(states, actions):
-        out = [g.step(s, actions[part], rng) for g, s, part, rng in
-               zip(bgs, states, parts, env_rngs)]
-        return ([o[0] for o in out], seeds.join([o[1] for o in out]),
-                seeds.join([o[2] for o in out]))
-
-    def alternatives(states, actions):
-        return seeds.join([g.critic_alternatives(s, actions[part])
-                           for g, s, part in zip(bgs, states, parts)])
 
     s0 = [g.game.initial_state(rng) for g, rng in zip(bgs, env_rngs)]
     a0 = act(state.theta, s0)
