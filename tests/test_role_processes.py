@@ -56,7 +56,9 @@ def test_a_role_that_cannot_start_fails_the_run_cleanly(tmp_path):
                        capture_output=True, text=True, timeout=120, cwd=REPO, env=env)
     assert r.returncode == 1
     err = r.stderr.strip().splitlines()
-    assert len(err) == 1 and "process exited with code" in err[0], r.stderr
+    # the first role to die is named, or every agent when all of them failed alike
+    assert len(err) == 1 and ("process exited with code" in err[0]
+                              or "every agent process failed" in err[0]), r.stderr
     assert "Traceback" not in r.stderr
     logs = "".join(f.read_text() for f in (out / "logs").iterdir())
     assert "cannot load Zenoh config" in logs
