@@ -306,20 +306,25 @@ def test_a_first_agent_failure_before_ready_waits_for_the_others_to_follow(tmp_p
     os.makedirs(tmp_path / "logs")
     (tmp_path / "logs" / "agent-0.log").write_text("cmarl agent: the learning diverged\n")
 
-    def start(code_after: str | None) -> dict:
-        code = "import sys, time; " + (f"time.sleep({code_after}); sys.exit(1)"
-                                       if code_after else "time.sleep(60)")
-        return {"agent": len(procs), "proc": subprocess.Popen([sys.executable, "-c", code])}
+    def start() -> dict:  # an agent that fails (exit 1) when its stdin is closed
+        code = "import sys; sys.stdin.read(); sys.exit(1)"
+        return {"agent": len(procs), "proc": subprocess.Popen([sys.executable, "-c", code],
+                                                              stdin=subprocess.PIPE)}
+
+    def fail(p: dict) -> None:
+        p["proc"].stdin.close()
 
     procs: list[dict] = []
-    procs.append(start("0"))
-    procs.append(start("0.5"))  # fails later than the first
+    procs.append(start())
+    procs.append(start())
+    fail(procs[0])
     procs[0]["proc"].wait()
-    assert not _all_failed(procs)  # not yet
+    assert not _all_failed(procs)  # the second is still running
+    fail(procs[1])  # it follows: the bounded wait sees it
     assert _all_failed(procs, within=30)
     assert _every_agent_failed(procs, str(tmp_path)).startswith(
         "every agent process failed; agent-0 exited with code 1: cmarl agent: the learning")
-    procs.append(start(None))  # one that goes on: the wait is bounded, and says no
+    procs.append(start())  # one that goes on: the wait is bounded, and says no
     try:
         t0 = time.monotonic()
         assert not _all_failed(procs, within=0.3)
@@ -327,6 +332,7 @@ def test_a_first_agent_failure_before_ready_waits_for_the_others_to_follow(tmp_p
     finally:
         procs[-1]["proc"].kill()
         procs[-1]["proc"].wait()
+        procs[-1]["proc"].stdin.close()
     procs[-1]["proc"] = subprocess.Popen([sys.executable, "-c", "pass"])  # exit 0: not failed
     procs[-1]["proc"].wait()
     assert not _all_failed(procs, within=30)
