@@ -32,7 +32,7 @@ class CheckpointMismatch(CheckpointError):
 LEARNER_KEYS = ("game", "policy", "mlp_hidden", "mlp_init", "alpha0", "alpha_exp", "alpha_t0",
                 "beta0", "beta_exp", "beta_t0", "gamma0", "gamma_exp", "gamma_t0", "theta_max",
                 "lambda_max", "dual", "pid_kp", "pid_kd", "pid_margin", "pid_i_margin",
-                "consensus", "trim_f")
+                "pid_smooth", "consensus", "trim_f")
 
 
 def learner_config(cfg) -> dict:

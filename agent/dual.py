@@ -15,6 +15,15 @@ Two rules, chosen by the config key ``dual``:
       lambda_eff = P_Lambda[ lambda_n^t + Kp (y_n^t - (b - pid_margin)) + Kd (y_n^t - y_n^{t-1}) ].
   With Kp = Kd = 0 and no margins it is the paper's rule.
 
+  With pid_smooth = s > 0 the P term acts on z_n, a first-order low-pass filter of y_n,
+      z_n^{t+1} = s z_n^t + (1 - s) y_n^{t+1},
+  instead of y_n itself (s = 0: z_n = y_n). The tracker's round-to-round noise, and the
+  agents' disagreement on it, which consensus leaves fresh each round, are averaged over about
+  1 / (1 - s) rounds, so that a gain Kp that damps the slow primal-dual swing no longer turns
+  lambda_eff into a switch. The filter is local: nothing more is gossiped. (Stooke et al.
+  filter the derivative input of their PID Lagrangian the same way; the P filter here follows
+  the same reasoning, for the noise of a distributed tracker.)
+
 Every quantity stays local: agent n sees its own costs, and only its neighbours' gossiped
 lambda_j and y_j. Nothing here is given J* or lambda*.
 """
@@ -33,23 +42,31 @@ class DualRule:
     kd: float = 0.0  # derivative gain on y_n^t - y_n^{t-1}
     margin: float = 0.0  # the P and D terms aim at b - margin
     i_margin: float = 0.0  # the integral term aims at b - i_margin
+    smooth: float = 0.0  # the P term's filter of y_n: z <- smooth z + (1 - smooth) y
 
     @staticmethod
     def from_config(cfg) -> "DualRule":
         if cfg.dual == "paper":
             return DualRule("paper", cfg.lambda_max)
         return DualRule("pid", cfg.lambda_max, cfg.pid_kp, cfg.pid_kd, cfg.pid_margin,
-                        cfg.pid_i_margin)
+                        cfg.pid_i_margin, cfg.pid_smooth)
 
-    def lagrangian_multiplier(self, multiplier: np.ndarray, tracker: np.ndarray,
-                              tracker_prev: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """The multiplier of step 1: lambda_n^t (paper) or lambda_eff (pid)."""
+    def lagrangian_multiplier(self, state, b: np.ndarray) -> np.ndarray:
+        """The multiplier of step 1 from ``state`` (agent/rule.py's State): lambda_n^t (paper)
+        or lambda_eff (pid), whose P term acts on the filtered tracker z_n^t."""
         if self.kind == "paper":
-            return multiplier
-        eff = multiplier + self.kp * (tracker - (b - self.margin))
+            return state.multiplier
+        eff = state.multiplier + self.kp * (state.tracker_smooth - (b - self.margin))
         if self.kd:
-            eff = eff + self.kd * (tracker - tracker_prev)
+            eff = eff + self.kd * (state.tracker - state.tracker_prev)
         return np.clip(eff, 0.0, self.lambda_max)  # P_Lambda
+
+    def smoothing_step(self, smoothed: np.ndarray, tracker: np.ndarray) -> np.ndarray:
+        """z^{t+1} = smooth z^t + (1 - smooth) y^{t+1}; y^{t+1} itself, bit for bit, when the
+        filter is off."""
+        if not self.smooth:
+            return tracker
+        return self.smooth * smoothed + (1.0 - self.smooth) * tracker
 
     def integral_step(self, mixed: np.ndarray, gamma: float, constraint_avg_before: np.ndarray,
                       b: np.ndarray) -> np.ndarray:

@@ -88,7 +88,7 @@ class Learner:
         self._pending = (self._state, x, t, theta, q_now, restart)
         s = self._state
         self._state = State(theta, s.critic, s.multiplier, s.constraint_avg, s.lagrangian_avg,
-                           s.tracker, s.tracker_prev)
+                           s.tracker, s.tracker_prev, s.tracker_smooth)
 
     def _settle(self) -> None:
         """The critic's steps of the round ``local`` began, once."""
@@ -155,7 +155,7 @@ class Learner:
         if self.dual.kind == "paper":
             return None
         s = self.state
-        return self.dual.lagrangian_multiplier(s.multiplier, s.tracker, s.tracker_prev, self.b)
+        return self.dual.lagrangian_multiplier(s, self.b)
 
     def finite(self) -> bool:
         """Whether everything it holds is still a finite number (a diverged run is not)."""
@@ -178,7 +178,7 @@ class Learner:
 
     def restore(self, arrays: dict) -> State:
         """The state saved by ``state_arrays``, checked against this learner's shapes; the
-        tracker restarts from the agent's own estimate, y_n := G_n (the agents in the market
+        tracker and its filter restart from the agent's own estimate, y_n := z_n := G_n (the agents in the market
         restarted theirs when it left or as it comes back, agent/dual.py, so sum y = sum G holds
         again with it). Raises ValueError naming what does not fit."""
         policy = str(arrays.get("policy", "linear_softmax"))
@@ -199,7 +199,7 @@ class Learner:
             if not np.all(np.isfinite(v)):
                 raise ValueError(f"{name} is not finite")
         L = np.float64(arrays["lagrangian_avg"])
-        return State(theta, critic, lam, g, L, g.copy(), g.copy())
+        return State(theta, critic, lam, g, L, g.copy(), g.copy(), g.copy())
 
 
 class FaultyLearner(Learner):

@@ -78,17 +78,19 @@ class State:
     lagrangian_avg: np.ndarray  # L_n, running estimate of its Lagrangian cost (N,)
     tracker: np.ndarray  # y_n^t (N, K)
     tracker_prev: np.ndarray  # y_n^{t-1} (N, K), for the derivative term
+    tracker_smooth: np.ndarray  # z_n^t (N, K): y_n low-pass filtered, for the P term
 
     @staticmethod
     def initial(theta: np.ndarray, critic_dim: int, n_constraints: int,
                 lambda_init: float) -> "State":
         """Agents at round 0: policy parameters ``theta`` (N, P), or (P,) for one agent without
-        the agent axis; w = 0, lambda = lambda_init, G = L = 0, y^0 = G^0 = 0."""
+        the agent axis; w = 0, lambda = lambda_init, G = L = 0, y^0 = z^0 = G^0 = 0."""
         n = theta.shape[:-1]
         k = n + (n_constraints,)
         return State(np.array(theta, dtype=float), np.zeros(n + (critic_dim,)),
                      np.full(k, float(lambda_init)), np.zeros(k),
-                     np.zeros(n) if n else np.float64(0.0), np.zeros(k), np.zeros(k))
+                     np.zeros(n) if n else np.float64(0.0), np.zeros(k), np.zeros(k),
+                     np.zeros(k))
 
 
 @dataclass(slots=True)
@@ -139,7 +141,7 @@ def critic_update(state: State, x: Transitions, t: int, steps: StepSizes, b: np.
     alpha, _beta, _gamma = steps.at(t)
     w, L, G = state.critic, state.lagrangian_avg, state.constraint_avg
     lam = state.multiplier if dual is None else \
-        dual.lagrangian_multiplier(state.multiplier, state.tracker, state.tracker_prev, b)
+        dual.lagrangian_multiplier(state, b)
     l = x.cost + _add(lam * (x.constraint_costs - b), axis=-1)  # (1) c + lambda . (g - b)
     q_next = _add(x.phi_next * w, axis=-1)  # Q(s^{t+1}, a^{t+1}; w^t)
     delta = l - L + q_next - q_now  # (4) average-cost TD error
@@ -147,7 +149,7 @@ def critic_update(state: State, x: Transitions, t: int, steps: StepSizes, b: np.
     critic = w + (alpha * delta)[..., None] * _pick(x.phi_alternatives, x.own)  # (6) w~
     constraint_avg = G + alpha * (x.constraint_costs - G)  # (7)
     return State(theta, critic, state.multiplier, constraint_avg, lagrangian_avg,
-                 state.tracker, state.tracker_prev), G
+                 state.tracker, state.tracker_prev, state.tracker_smooth), G
 
 
 def local_update(state: State, x: Transitions, t: int, steps: StepSizes, b: np.ndarray,
@@ -160,13 +162,13 @@ def local_update(state: State, x: Transitions, t: int, steps: StepSizes, b: np.n
 
 
 def restart_tracker(state: State, constraint_avg_before: np.ndarray) -> State:
-    """A change of the market restarts the tracking: y_n^t := G_n^t (and y_n^{t-1} too, so the
-    derivative restarts), in the round whose two steps saw different markets. Every agent of
+    """A change of the market restarts the tracking: y_n^t := G_n^t (and y_n^{t-1} and z_n^t
+    too, so the derivative and the filter restart), in the round whose two steps saw different markets. Every agent of
     that round sees the same two markets, so all restart together, and sum y = sum G holds
     again over the new market (a departed agent would otherwise take its y_n - G_n with it)."""
     g = constraint_avg_before
     return State(state.theta, state.critic, state.multiplier, state.constraint_avg,
-                 state.lagrangian_avg, g, g)
+                 state.lagrangian_avg, g, g, g)
 
 
 def shared(state: State) -> np.ndarray:
@@ -247,7 +249,7 @@ def consensus_update(local: State, constraint_avg_before: np.ndarray, t: int,
     """Step 11 of round t for every agent: mix [w~ | lambda^t | y^t] over the round-t
     neighbours, then the projected multiplier step with G_n^t (the integral term of ``dual``:
     P_Lambda[mixed + gamma_t (G_n^t - b)]) and the tracking step y^{t+1} = mixed y + G^{t+1} -
-    G^t.
+    G^t, and the filter of the tracker z^{t+1} = smooth z^t + (1 - smooth) y^{t+1}.
 
     ``weights`` (N, M) mixes ``vectors`` (M, D), the neighbours' ``shared`` rows in ascending
     id, agent n's own at column ``own[n]``; without ``vectors`` the M = N agents mix their own
@@ -273,4 +275,4 @@ def consensus_update(local: State, constraint_avg_before: np.ndarray, t: int,
     multiplier = dual.integral_step(lam, gamma, constraint_avg_before, b)
     tracker = tracking_step(y, local.constraint_avg, constraint_avg_before)
     return State(local.theta, critic, multiplier, local.constraint_avg, local.lagrangian_avg,
-                 tracker, local.tracker)
+                 tracker, local.tracker, dual.smoothing_step(local.tracker_smooth, tracker))

@@ -72,7 +72,7 @@ def baseline_consensus(local: State, constraint_before, gamma: float, b, dual: D
         multiplier = dual.integral_step(local.multiplier, gamma, constraint_before, b)
         tracker = G.copy()
     return State(local.theta, critic, multiplier, G, local.lagrangian_avg, tracker,
-                 local.tracker)
+                 local.tracker, dual.smoothing_step(local.tracker_smooth, tracker))
 
 
 # -- the random streams ---------------------------------------------------------------------------
@@ -241,7 +241,7 @@ def _loop(cfgs: list[Config], bgs: list, writers: list, mode: str, progress) -> 
 
     def row(r, evaluate):
         eff = None if dual.kind == "paper" else dual.lagrangian_multiplier(
-            state.multiplier, state.tracker, state.tracker_prev, b)  # the next round's step 1
+            state, b)  # the next round's step 1
         for k, part in enumerate(parts):
             tables = one.tables(state.theta[part], psi) if evaluate else None
             writers[k].write(r, ids, state.multiplier[part], state.critic[part], tables, exact,

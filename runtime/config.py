@@ -80,6 +80,8 @@ class Config:
     pid_kd: float = _f(0.0, "pid: derivative gain Kd on y_n^t - y_n^(t-1)")
     pid_margin: float = _f(0.0, "pid: the P and D terms aim at b - pid_margin")
     pid_i_margin: float = _f(0.0, "pid: the I term steps on G_n - (b - pid_i_margin)")
+    pid_smooth: float = _f(0.0, "pid: the P term acts on z_n <- s z_n + (1 - s) y_n, s = "
+                           "pid_smooth in [0, 1) (0: on y_n itself)")
     # -- consensus (agent/learner.py)
     consensus: str = _f("mean", "mixing rule: mean (the paper's weighted average) or trimmed "
                         "(W-MSR: per coordinate, drop up to trim_f neighbour values above and "
@@ -172,7 +174,7 @@ _STRUCTURED = {  # structured features and step sizes chosen for the Cournot gam
     "lambda_max": 25.0,
 }
 
-_TUNED = {
+_PID = {
     **_STRUCTURED,
     "steps": 30000,
     "beta0": 16.0,
@@ -182,6 +184,7 @@ _TUNED = {
     "pid_kp": 6000.0,
     "pid_margin": 0.003,
 }
+_TUNED = _PID
 
 PRESETS: dict[str, dict] = {
     # The seed's experiment as the paper specifies it: random features, paper step sizes, the
@@ -191,6 +194,10 @@ PRESETS: dict[str, dict] = {
     # distributed PID dual (agent/dual.py), from lambda = 0; nothing taken from the LP
     # (docs/results.md says how it was chosen and what it reaches).
     "tuned": _TUNED,
+    # The PID dual with the P term as a switch: Kp = 6000 on y_n aimed at b - 0.003, the I term
+    # at b, so that the P term carries the multiplier and the gossiped one stays near 3
+    # (docs/results.md section 1).
+    "pid": _PID,
     # A reference that is told the answer: the paper's dual started at lambda_init = 13.4, just
     # above the LP multiplier lambda* = 12.33. Kept to compare against; no learner knows it.
     "oracle": {**_STRUCTURED, "lambda_init": 13.4},
@@ -478,6 +485,8 @@ def validate(cfg: Config) -> Config:
         value = getattr(cfg, name)
         need(math.isfinite(value) and 0 <= value <= 1e6,
              f"{name} must be a finite number in [0, 1e6], got {value}")
+    need(math.isfinite(cfg.pid_smooth) and 0 <= cfg.pid_smooth < 1,
+         f"pid_smooth must be a number in [0, 1), got {cfg.pid_smooth}")
     need(cfg.consensus in CONSENSUS,
          f"consensus must be one of {', '.join(CONSENSUS)}, got {cfg.consensus!r}")
     need(1 <= cfg.trim_f <= 64, f"trim_f must lie in [1, 64], got {cfg.trim_f}")

@@ -22,13 +22,19 @@ B = np.array([0.75])
 PID = DualRule("pid", lambda_max=30.0, kp=2.0, kd=3.0, margin=0.1, i_margin=0.05)
 
 
+def _at(lam, y, y_prev, z=None) -> State:
+    """A state holding only what lagrangian_multiplier reads: lambda, y, y_prev and z (= y)."""
+    zero = np.zeros_like(lam)
+    return State(zero, zero, lam, zero, zero[..., 0], y, y_prev, y if z is None else z)
+
+
 def test_paper_rule_is_the_seed_step():
     """The paper's rule: step 1 uses lambda_n^t itself, and step 11 is
     P_Lambda[mixed + gamma (G^t - b)] on [0, lambda_max], row by row."""
     rule = DualRule.from_config(load_config("paper"))
     assert (rule.kind, rule.lambda_max) == ("paper", 30.0)
     lam, y, y_prev = np.array([[0.5]]), np.array([[5.0]]), np.array([[-5.0]])
-    assert rule.lagrangian_multiplier(lam, y, y_prev, B) is lam  # step 1 uses lambda_n^t
+    assert rule.lagrangian_multiplier(_at(lam, y, y_prev), B) is lam  # step 1 uses lambda_n^t
     rng = np.random.default_rng(0)
     for _ in range(200):
         n = int(rng.integers(1, 4))
@@ -42,12 +48,44 @@ def test_pid_multiplier_by_hand():
     """lambda_eff = P_Lambda[lambda + Kp (y - (b - margin)) + Kd (y - y_prev)], by hand."""
     lam, y, y_prev = np.array([[0.5]]), np.array([[0.8]]), np.array([[0.7]])
     # 0.5 + Kp (0.8 - (0.75 - 0.1)) + Kd (0.8 - 0.7) = 0.5 + 2 * 0.15 + 3 * 0.1 = 1.1
-    assert PID.lagrangian_multiplier(lam, y, y_prev, B)[0, 0] == pytest.approx(1.1, abs=1e-14)
+    assert PID.lagrangian_multiplier(_at(lam, y, y_prev), B)[0, 0] == pytest.approx(1.1,
+                                                                                  abs=1e-14)
     # below the target the P term pulls it down, and P_Lambda stops it at 0
-    assert PID.lagrangian_multiplier(lam, np.array([[0.3]]), np.array([[0.3]]), B)[0, 0] == 0.0
+    low = np.array([[0.3]])
+    assert PID.lagrangian_multiplier(_at(lam, low, low), B)[0, 0] == 0.0
     # and at lambda_max above
     small = DualRule("pid", lambda_max=1.0, kp=2.0, kd=3.0, margin=0.1)
-    assert small.lagrangian_multiplier(lam, y, y_prev, B)[0, 0] == 1.0
+    assert small.lagrangian_multiplier(_at(lam, y, y_prev), B)[0, 0] == 1.0
+
+
+def test_the_p_term_acts_on_the_filtered_tracker():
+    """With pid_smooth the P term reads z, not y (the D term still reads y - y_prev); the filter
+    z^{t+1} = s z^t + (1 - s) y^{t+1} by hand, and y itself, the same array, when it is off."""
+    smooth = DualRule("pid", lambda_max=30.0, kp=2.0, kd=3.0, margin=0.1, smooth=0.75)
+    lam, y, y_prev, z = (np.array([[v]]) for v in (0.5, 0.8, 0.7, 0.6))
+    # 0.5 + Kp (0.6 - 0.65) + Kd (0.8 - 0.7) = 0.5 - 0.1 + 0.3 = 0.7
+    assert smooth.lagrangian_multiplier(_at(lam, y, y_prev, z), B)[0, 0] == pytest.approx(
+        0.7, abs=1e-14)
+    # 0.75 * 0.6 + 0.25 * 0.8 = 0.65
+    assert smooth.smoothing_step(z, y)[0, 0] == pytest.approx(0.65, abs=1e-14)
+    assert PID.smoothing_step(z, y) is y  # off: z = y, bit for bit
+    with pytest.raises(ConfigError, match="pid_smooth must be a number in \\[0, 1\\)"):
+        load_config("tuned", None, {"pid_smooth": 1.0})
+    assert DualRule.from_config(load_config("tuned", None, {"pid_smooth": 0.9})).smooth == 0.9
+
+
+def test_one_round_moves_the_filter_and_a_restart_resets_it():
+    """Step 11 moves z to s z + (1 - s) y^{t+1}, from the new tracker; a change of the market
+    restarts z with y, at G^t."""
+    smooth = DualRule("pid", lambda_max=30.0, kp=2.0, margin=0.1, smooth=0.9)
+    state = one_state(z=(0.1,))
+    local, before = local_in_batch(state, tiny_transition(), T, PAPER_STEPS, B, math.inf, LIN,
+                                   smooth)
+    new = consensus_update(local, before, T, np.array([[1.0]]), PAPER_STEPS, B, smooth)
+    assert new.tracker_smooth[0, 0] == pytest.approx(0.9 * 0.1 + 0.1 * new.tracker[0, 0],
+                                                     abs=1e-15)
+    np.testing.assert_array_equal(local.tracker_smooth, [[0.1]])  # the input is not modified
+    np.testing.assert_array_equal(restart_tracker(local, before).tracker_smooth, before)
 
 
 def test_pid_integral_step_by_hand():
@@ -72,11 +110,12 @@ def test_dual_rules_act_row_by_row():
     b = np.array([0.75, 0.5])
     lam, y, y_prev, g = (rng.uniform(0, 3, (3, 2)) for _ in range(4))
     for rule in (PID, DualRule("paper", 2.0), DualRule("pid", 2.0, 5.0, 0.0, 0.2, 0.0)):
-        eff = rule.lagrangian_multiplier(lam, y, y_prev, b)
+        eff = rule.lagrangian_multiplier(_at(lam, y, y_prev), b)
         step = rule.integral_step(lam, 0.7, g, b)
         for n in range(3):
             r = slice(n, n + 1)
-            assert np.array_equal(eff[r], rule.lagrangian_multiplier(lam[r], y[r], y_prev[r], b))
+            assert np.array_equal(eff[r], rule.lagrangian_multiplier(
+                _at(lam[r], y[r], y_prev[r]), b))
             assert np.array_equal(step[r], rule.integral_step(lam[r], 0.7, g[r], b))
     track = tracking_step(lam, y, g)
     for n in range(3):
@@ -166,7 +205,7 @@ def _market(ids, y, G, G_new):
     n = len(ids)
     rows = lambda d: np.concatenate([d[i] for i in ids])[:, None]  # noqa: E731
     return State(np.zeros((n, 1)), np.zeros((n, 1)), np.zeros((n, 1)), rows(G_new),
-                 np.zeros(n), rows(y), rows(y)), rows(G)
+                 np.zeros(n), rows(y), rows(y), rows(y)), rows(G)
 
 
 def _track(n_rounds, ids, y, G, rng, gen, changes=None):

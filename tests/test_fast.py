@@ -108,7 +108,7 @@ def test_the_fast_path_draws_as_the_agents_do():
 
 
 PID = {"dual": "pid", "pid_kp": 40.0, "pid_kd": 300.0, "pid_margin": 0.01,
-       "pid_i_margin": 0.02}
+       "pid_i_margin": 0.02, "pid_smooth": 0.9}
 RULES = {
     "linear, paper dual": {},
     "linear, pid dual": PID,
@@ -194,7 +194,7 @@ def assert_same_metrics(dir_a, dir_b, tol=0.0):
     ("paper", {}),  # random features
     ("tuned", {}),  # structured features, projections, offsets, the PID dual
     ("tuned", {"topology": "pairwise", "lambda_init": 5.0, "game.noise": 0.1, "agents": 3,
-               "pid_kd": 500.0, "pid_i_margin": 0.002}),
+               "pid_kd": 500.0, "pid_i_margin": 0.002, "pid_smooth": 0.95}),
     ("oracle", {}),  # the paper's dual on structured features
     # the wireless game (K = 2) through the view derived from its per-agent calls
     ("wireless-tuned", {"agents": 3, "game.q": [0.4, 0.9], "game.b": [0.5, 0.12],

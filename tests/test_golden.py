@@ -23,6 +23,7 @@ CASES = {  # folder: (preset, steps)
     "paper-seed7-3000": ("paper", 3000),
     "oracle-seed7-1000": ("oracle", 1000),  # recorded when this was the tuned preset
     "paper-seed7-1000": ("paper", 1000),
+    "pid-seed7-1000": ("pid", 1000),  # recorded when these were the tuned preset's values
 }
 
 
@@ -36,8 +37,8 @@ def read(path, mode="rb"):
         return fh.read()
 
 
-# Keys the summary gained after the files were recorded: checked by value, then left out of the
-# comparison with the recording
+# Keys the summary gained after the first files were recorded: checked by value, then left out of
+# the comparison with the recording (the files recorded later hold them)
 ADDED = {"game": "cournot", "evaluation": "exact"}
 
 
@@ -45,9 +46,7 @@ def summary_of(path):
     path = str(path)
     s = json.loads(read(os.path.join(path, "summary.json"), "r"))
     for k, v in ADDED.items():
-        if path.startswith(GOLDEN):
-            assert k not in s
-        else:
+        if k in s or not path.startswith(GOLDEN):
             assert s.pop(k) == v, k
     return {k: v for k, v in s.items() if k not in UNTIMED}
 
@@ -91,7 +90,7 @@ def assert_same_run(out, name):
     assert close(summary_of(out), summary_of(gold))
 
 
-@pytest.mark.parametrize("name", ["paper-seed7-3000", "oracle-seed7-1000"])
+@pytest.mark.parametrize("name", ["paper-seed7-3000", "oracle-seed7-1000", "pid-seed7-1000"])
 def test_loopback_run_is_golden(tmp_path, name):
     from cmarl.loopback_run import run_loopback
 
@@ -125,7 +124,7 @@ def rows(path):
         return list(csv.reader(fh))
 
 
-@pytest.mark.parametrize("name", ["paper-seed7-3000", "oracle-seed7-1000"])
+@pytest.mark.parametrize("name", ["paper-seed7-3000", "oracle-seed7-1000", "pid-seed7-1000"])
 def test_fast_path_is_golden_to_1e9(tmp_path, name):
     from lab.fast import run_fast
 

@@ -42,11 +42,11 @@ PAPER = DualRule("paper", 30.0)
 
 
 def one_state(theta=(0.5, -0.25), critic=(1.0, 2.0, -1.0), lam=(0.5,), G=(0.2,), L=0.1,
-              y=(0.3,), y_prev=(0.25,)) -> State:
-    """One agent's state (N = 1) from its 1-D rows."""
+              y=(0.3,), y_prev=(0.25,), z=None) -> State:
+    """One agent's state (N = 1) from its 1-D rows; the filtered tracker z is y unless given."""
     row = lambda v: np.array(v, dtype=float)[None]  # noqa: E731
     return State(row(theta), row(critic), row(lam), row(G), np.array([float(L)]), row(y),
-                 row(y_prev))
+                 row(y_prev), row(y if z is None else z))
 
 
 def one_transition(cost=2.0, g=(0.9,), alts=((1.0, 0.5, 0.0), (0.5, 0.0, 1.0)),
@@ -728,7 +728,7 @@ def test_projections_hold_on_random_inputs():
         scale = 10.0 ** rng.integers(-3, 6)
         st = State(rng.uniform(-theta_max, theta_max, (n, d)), rng.normal(size=(n, 2)) * scale,
                    rng.uniform(0, 3, (n, 1)), rng.random((n, 1)), rng.normal(size=n),
-                   rng.random((n, 1)), rng.random((n, 1)))
+                   rng.random((n, 1)), rng.random((n, 1)), rng.random((n, 1)))
         x = Transitions(rng.normal(size=n) * scale, rng.random((n, 1)),
                         rng.normal(size=(n, A, 2)), rng.normal(size=(n, 2)),
                         rng.normal(size=(n, A, d)) * scale, rng.integers(A, size=n))

@@ -142,7 +142,7 @@ def test_consensus_update_trims_when_asked():
     n, dc = 4, 3
     lam = np.array([[1.0], [1.1], [0.9], [30.0]])  # agent 3 lies
     local = State(rng.normal(size=(n, 2)), rng.normal(size=(n, dc)), lam, rng.random((n, 1)),
-                  rng.normal(size=n), rng.random((n, 1)), rng.random((n, 1)))
+                  rng.normal(size=n), rng.random((n, 1)), rng.random((n, 1)), rng.random((n, 1)))
     before = rng.random((n, 1))
     W = np.full((n, n), 0.25)
     b, rule = np.array([0.75]), DualRule("paper", 30.0)
