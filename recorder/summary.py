@@ -26,6 +26,8 @@ def finish_run(cfg: Config, out_dir: str, game, bound: Bound, metrics, wall: flo
     final = metrics.final
     lams = final["multipliers"]
     J, G = final["J"], final["G"]
+    market = sorted(int(x) for x in (final.get("ids") or live))
+    bound = final_bound(cfg, game, bound, market)
     summary = {
         "steps": cfg.steps,
         "agents": cfg.agents,
@@ -42,6 +44,7 @@ def finish_run(cfg: Config, out_dir: str, game, bound: Bound, metrics, wall: flo
         "lambda_spread": multiplier_spread(lams),
         "lp_bound": None if bound is None else
         {"J_star": bound.j_star, "lambda_star": [float(x) for x in bound.lambda_star]},
+        "lp_market": market,  # the agents whose LP bound judges the final J: the last row's
         "J_over_J_star": None if J is None or bound is None or bound.j_star == 0
         else J / bound.j_star,
         "steps_per_s": cfg.steps / wall if wall > 0 else None,
@@ -77,6 +80,21 @@ def finish_run(cfg: Config, out_dir: str, game, bound: Bound, metrics, wall: flo
     return summary
 
 
+def final_bound(cfg: Config, game, bound: Bound, market) -> Bound | None:
+    """The LP bound of the market the run ended with: ``bound`` (the starting market's) when
+    that is the market of agents 0..agents-1, else the LP of ``market``, or None where that
+    market has no bound (its constraint infeasible, or no tables)."""
+    if bound is None or list(market) == list(range(cfg.agents)) or not market:
+        return bound
+    from environment.evaluation import bound_key, lp_bound
+    from runtime.config import ConfigError
+
+    try:
+        return lp_bound(game, members=tuple(market), key=bound_key(cfg))
+    except ConfigError:
+        return None
+
+
 def finish_recorded_run(cfg: Config, out_dir: str, game, bound: Bound, recorder, wall: float,
                         extra: dict | None = None, figures: bool = True) -> dict:
     """finish_run for a Zenoh run, from what its recorder saw: who reported the last row,
@@ -85,6 +103,13 @@ def finish_recorded_run(cfg: Config, out_dir: str, game, bound: Bound, recorder,
     return finish_run(cfg, out_dir, game, bound, recorder, wall, transport="zenoh",
                       live=recorder.final["ids"], events=events,
                       dropped=sum(recorder.dropped.values()), extra=extra, figures=figures)
+
+
+def _market_note(s: dict) -> str:
+    market = s.get("lp_market")
+    if market is None or market == list(range(s["agents"])):
+        return ""
+    return f" (of the final market: agents {', '.join(map(str, market))})"
 
 
 def print_summary(s: dict, out: str, figures: bool = True) -> None:
@@ -103,7 +128,8 @@ def print_summary(s: dict, out: str, figures: bool = True) -> None:
         ("agents live at the end", ", ".join(map(str, s["live_agents"]))),
         (f"{kind} J (final joint policy)", f(s["J"]) + (f" +- {mc['J_ci95']:.2g}{ci}" if mc
                                                         else "")),
-        ("LP bound J*", f(lp["J_star"]) if lp else "none (no tables to solve it on)"),
+        ("LP bound J*", (f(lp["J_star"]) + _market_note(s)) if lp else
+         "none (no tables to solve it on, or an infeasible final market)"),
         ("J / J*", f(s.get("J_over_J_star"), ".4f")),
         (f"{kind} G", each(s.get("G")) + (" +- " + each(mc["G_ci95"], ".2g") if mc else "")),
         ("G - b", each(s.get("G_minus_b"), "+.5f")),

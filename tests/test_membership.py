@@ -43,6 +43,14 @@ def test_an_agent_that_dies_is_dropped_and_the_survivors_agree(tmp_path):
     final = lambdas(body[-1])
     assert max(final.values()) - min(final.values()) < 5e-3
     assert 2 not in run.topology.members
+    # the final J is judged against the LP of the market it is J of: the four survivors'
+    from environment.evaluation import lp_bound
+
+    four, five = lp_bound(run.game, members=(0, 1, 3, 4)), lp_bound(run.game)
+    assert four.j_star != five.j_star
+    assert s["lp_market"] == [0, 1, 3, 4] and s["lp_bound"]["J_star"] == four.j_star
+    assert s["J_over_J_star"] == s["J"] / four.j_star
+    assert s["lp_bound"]["lambda_star"] == [float(x) for x in four.lambda_star]
 
 
 def test_a_fault_is_deterministic_too(tmp_path):
