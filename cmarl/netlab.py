@@ -56,6 +56,32 @@ def _run(*argv: str) -> str:
     return r.stdout
 
 
+STOP_GRACE_S = 5.0  # what a role may take to checkpoint on SIGTERM before SIGKILL
+
+
+def stop(procs, grace: float = STOP_GRACE_S) -> None:
+    """SIGCONT and SIGTERM to each of ``procs`` still running (a stopped process takes its
+    TERM when it goes on), then SIGKILL to those not gone ``grace`` seconds later; each
+    reaped. By the pids started, never by name."""
+    import signal
+    import time
+
+    running = [p for p in procs if p.poll() is None]
+    for p in running:
+        for sig in (signal.SIGCONT, signal.SIGTERM):
+            try:
+                p.send_signal(sig)
+            except ProcessLookupError:
+                pass
+    deadline = time.monotonic() + grace
+    for p in running:
+        try:
+            p.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
 class NetLab:
     def __init__(self, tag: str | None = None):
         self.tag = tag or uuid.uuid4().hex[:6]
@@ -150,14 +176,11 @@ class NetLab:
             raise NetLabError(f"the relay on {host} did not start: {line.strip()}")
         return proc
 
-    def close(self) -> None:
+    def close(self, grace: float = STOP_GRACE_S) -> None:
+        """End every process it started, by pid: SIGTERM first, so that a role writes its exit
+        checkpoint, then SIGKILL for any still running after ``grace`` seconds in all."""
+        stop(self.procs, grace)
         for proc in self.procs:
-            if proc.poll() is None:
-                try:
-                    proc.kill()  # by the pid we started; SIGKILL also ends a stopped process
-                except ProcessLookupError:
-                    pass
-                proc.wait()
             for stream in (proc.stdout, proc.stderr):
                 if stream:
                     stream.close()
@@ -248,10 +271,16 @@ class NetRun:
         return self.agents[n]
 
     def kill_agent(self, n: int) -> None:
+        """The crash fault: SIGKILL, by its pid; it writes nothing on the way out."""
         p = self.agents[n]
         if p.poll() is None:
-            p.kill()  # by its pid
+            p.kill()
             p.wait()
+
+    def stop_agent(self, n: int, grace: float = STOP_GRACE_S) -> None:
+        """An agent ended as an operator would: SIGTERM (it writes its exit checkpoint), and
+        SIGKILL only if it is still there after ``grace`` seconds."""
+        stop([self.agents[n]], grace)
 
     def rows(self) -> list[list[str]]:
         try:
@@ -332,8 +361,8 @@ class Soak:
         for item in [p for p in self.pending if p[0] <= now]:
             self.pending.remove(item)
             _, action, n = item
-            if action == "restart":
-                run.kill_agent(n)
+            if action == "restart":  # after kill -9 (gone already) or SIGSTOP
+                run.stop_agent(n)
                 run.start_agent(n)
                 self.frozen.discard(n)
                 self._note(now, "restart", n)
@@ -343,7 +372,7 @@ class Soak:
                 self._note(now, "heal loss", n)
             elif action == "reconnect":  # healed: it was dropped, so it restarts
                 self.run.lab.heal(f"agent-{n}")
-                run.kill_agent(n)
+                run.stop_agent(n)
                 run.start_agent(n)
                 self.frozen.discard(n)
                 self._note(now, "heal cut, restart", n)
@@ -478,7 +507,7 @@ def _netrun(args, cfg, loss, latency, cuts, started) -> int:
             for due, n in [h for h in healed if h[0] <= now]:
                 healed.remove((due, n))
                 lab.heal(f"agent-{n}")
-                run.kill_agent(n)
+                run.stop_agent(n)
                 run.start_agent(n)
                 print(f"round {run.last_round()}: healed agent {n}, restarted", flush=True)
             if soak is not None and run.last_round() >= 0:

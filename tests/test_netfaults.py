@@ -122,3 +122,40 @@ def test_a_cut_off_agent_is_dropped_the_others_go_on_and_it_rejoins(tmp_path):
     assert join["round"] > leave["round"]
     assert s["live_agents"] == [0, 1, 2, 3, 4] and s["metrics_rows"] == 3000 // 10 + 1
     assert s["lambda_spread"] < 5e-3
+
+
+CHILD = """
+import signal, sys, time
+def on_term(*_):
+    open(sys.argv[1], "w").write("checkpoint")
+    sys.exit(0)
+signal.signal(signal.SIGTERM, on_term if sys.argv[2] == "writes" else signal.SIG_IGN)
+print("ready", flush=True)
+while True:
+    time.sleep(1)
+"""
+
+
+def test_the_lab_ends_its_processes_with_term_then_kill(tmp_path):
+    """NetLab.close (and NetRun.stop_agent, through the same ``stop``): a role that handles
+    SIGTERM writes its exit file, one that is stopped (SIGSTOP) takes its TERM when continued,
+    and one that ignores TERM is killed once the grace is over; all reaped."""
+    import signal
+    import sys
+
+    lab = NetLab()
+    kinds = ("writes", "writes", "ignores")
+    for i, kind in enumerate(kinds):
+        p = subprocess.Popen([sys.executable, "-c", CHILD, str(tmp_path / f"exit-{i}"), kind],
+                             stdout=subprocess.PIPE)
+        lab.procs.append(p)
+        assert p.stdout.readline() == b"ready\n"  # its handler is in place
+    os.kill(lab.procs[1].pid, signal.SIGSTOP)
+    procs = list(lab.procs)
+    started = time.monotonic()
+    lab.close(grace=3.0)
+    assert (tmp_path / "exit-0").read_text() == "checkpoint"
+    assert (tmp_path / "exit-1").read_text() == "checkpoint"
+    assert not (tmp_path / "exit-2").exists()
+    assert [p.returncode for p in procs] == [0, 0, -signal.SIGKILL]
+    assert time.monotonic() - started < 30.0
