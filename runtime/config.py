@@ -184,15 +184,24 @@ _PID = {
     "pid_kp": 6000.0,
     "pid_margin": 0.003,
 }
-_TUNED = _PID
+_TUNED = {
+    **_PID,
+    "steps": 20000,
+    "beta0": 48.0,
+    "pid_kp": 1000.0,
+    "pid_margin": 0.0005,
+    "pid_i_margin": 0.0005,
+    "pid_smooth": 0.99,
+}
 
 PRESETS: dict[str, dict] = {
     # The seed's experiment as the paper specifies it: random features, paper step sizes, the
     # paper's projected dual step.
     "paper": {},
     # What `cmarl run` does by default: the paper's method with structured features and the
-    # distributed PID dual (agent/dual.py), from lambda = 0; nothing taken from the LP
-    # (docs/results.md says how it was chosen and what it reaches).
+    # distributed PID dual (agent/dual.py), from lambda = 0; nothing taken from the LP. Its P
+    # term acts on the filtered tracker and aims where the I term does, so that it vanishes at
+    # the steady state and the gossiped multiplier carries it (docs/results.md section 8).
     "tuned": _TUNED,
     # The PID dual with the P term as a switch: Kp = 6000 on y_n aimed at b - 0.003, the I term
     # at b, so that the P term carries the multiplier and the gossiped one stays near 3
@@ -224,9 +233,9 @@ PRESETS: dict[str, dict] = {
         "dual": "pid",
         "pid_kp": 20.0,
     },
-    # The tuned preset with the neural policy of agent/policy.py: a smaller actor step (its
+    # The `pid` preset with the neural policy of agent/policy.py: a smaller actor step (its
     # score has 32 x 102 coordinates against the linear policy's 100; docs/results.md section 7).
-    "mlp-tuned": {**_TUNED, "policy": "mlp_softmax", "beta0": 4.0},
+    "mlp-tuned": {**_PID, "policy": "mlp_softmax", "beta0": 4.0},
 }
 _GAME_PRESETS = {"cournot": "tuned", "wireless": "wireless-tuned"}
 
