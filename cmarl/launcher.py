@@ -319,8 +319,7 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
                     count[role] += 1
                     why = f"exited with code {code}"
                     if role.startswith("router"):  # it cannot say so; the others do, resumed
-                        restarts.append({"role": role, "round": max(recorder.last_row, 0),
-                                         "reason": why})
+                        recorder.note_restart(role, max(recorder.last_row, 0), why)
                     if not quiet:
                         print(f"cmarl: the {role} process {why} at round {recorder.last_row}; "
                               f"restarting it", file=sys.stderr, flush=True)

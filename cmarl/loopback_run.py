@@ -87,8 +87,8 @@ class LoopbackRun:
         if away:
             self.bus.run(max_deliveries=away)
         new = {"env": self._env, "topology": self._topology, "recorder": self._recorder}[role]()
-        if role == "env":  # the loopback summary reads the environment's events (over Zenoh
-            new.clock, new.events = old.clock, old.events  # the recorder keeps them)
+        if role == "env":
+            new.clock = old.clock
         setattr(self, role, new)
         new.start()
 
@@ -141,9 +141,10 @@ class LoopbackRun:
             raise RuntimeError(f"the loopback run stopped at round {self.recorder.last_row} of "
                                f"{self.cfg.steps}{why}")
         dropped = sum(sum(r.dropped.values()) for r in self.roles())
+        events = [(e["round"], e["agent"], e["event"], e["reason"]) for e in self.recorder.events]
         return finish_run(self.cfg, self.out_dir, self.game, self.bound, self.recorder, self.wall,
                           transport="loopback", live=self.recorder.final["ids"],
-                          events=self.env.events, dropped=dropped, figures=figures)
+                          events=events, dropped=dropped, figures=figures)
 
 
 def run_loopback(cfg: Config, out_dir: str, progress=None, quiet: bool = False,

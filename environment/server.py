@@ -15,6 +15,7 @@ goes on exactly as if nothing had happened.
 from __future__ import annotations
 
 import time
+from collections import deque
 
 import numpy as np
 
@@ -25,6 +26,8 @@ from runtime.messages import TICK_EVERY, Action, Event, Observation, Restart, Ti
 from runtime.role import Role, TokenGrace
 from runtime.seeds import ROLE_ENV, generator_at, role_rng
 from runtime.transport import Transport
+
+RECENT_EVENTS = 1000
 
 
 class EnvironmentServer(Role):
@@ -62,7 +65,9 @@ class EnvironmentServer(Role):
         self.s = None
         self.actions: dict[int, int] = {}
         self.step_started = 0.0
-        self.events: list[tuple[int, int, str, str]] = []
+        # the latest events it announced, for its log and tests: the run's record of them is the
+        # recorder's (summary.json), so this one is bounded
+        self.events: deque[tuple[int, int, str, str]] = deque(maxlen=RECENT_EVENTS)
         self.state_log = StateLog(checkpoint, self.KIND) if checkpoint else None
         self.last = None  # (members, actions, costs, g) of the step that led to s^k
         self.fresh: set[int] = set()  # admitted at step k with a first observation

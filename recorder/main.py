@@ -61,6 +61,7 @@ def main(args) -> int:
         summary = finish_recorded_run(cfg, args.out, game, bound, role, wall, extra=extra)
         if role.state_log is not None:
             role.state_log.remove()  # the run is complete: a new run may reuse its id
+            role.history.remove()
         role.log(f"run complete: J = {summary['J']:.6g}, G - b = {summary['G_minus_b']}, "
                  f"live {summary['live_agents']}, {summary['steps_per_s']:.0f} rounds/s")
     return 0

@@ -7,8 +7,10 @@ write the same bytes. Each row is written with a single write and flushed: a cra
 rows only.
 
 With a checkpoint path (a recorder in its own process), it saves what it knows of the run besides
-metrics.csv (the market, the events, the restarts) whenever that changes, and a recorder started on that
-file continues metrics.csv where it ends. The agents send their recent reports again when they
+metrics.csv (the market, the events, the restarts) whenever that changes, and a recorder started on
+that file continues metrics.csv where it ends. The events and restarts are appended to a log of
+their own beside it, one line each, so that a save costs the same at the ten-thousandth event as
+at the first. The agents send their recent reports again when they
 see it come back, and the environment starts no step while it is away: no row is lost.
 
 The recorder is an observer, not a learner: it sees what agents publish for measurement
@@ -23,7 +25,7 @@ import time
 import numpy as np
 
 from runtime.config import Config, max_agents
-from runtime.files import StateFileError, StateLog, fields_of
+from runtime.files import AppendLog, StateFileError, StateLog, fields_of
 from runtime.keys import Keys
 from runtime.messages import TICK_SLACK, Document, Event, Report, Restart, Tick
 from runtime.role import Role, TokenGrace
@@ -56,6 +58,8 @@ class Recorder(Role):
         saved = rec.state_log.load(keys.run_id) if rec.state_log else None
         if saved is not None:
             rec._restore(saved, checkpoint)
+        elif rec.history is not None:
+            rec.history.remove()  # a new run: no events of another run's
         return rec
 
     def __init__(self, transport: Transport, keys: Keys, out_dir: str, max_agents: int,
@@ -83,6 +87,7 @@ class Recorder(Role):
         self.tick_round = 0
         self.metrics: MetricsFile | None = None  # opened by start()
         self.state_log = StateLog(checkpoint, self.KIND) if checkpoint else None
+        self.history = AppendLog(checkpoint + ".events") if checkpoint else None
         self.resumed = False
         self.first_row = -1
         self.restart_reason = ""  # why we were restarted, as our supervisor tells it
@@ -98,7 +103,19 @@ class Recorder(Role):
             "run": self.keys.run_id, "steps": self.steps, "market": sorted(self.market),
             "joined_at": {str(n): r for n, r in self.joined_at.items()},
             "tick_round": self.tick_round, "latest_report": self.latest_report,
-            "events": self.events, "restarts": self.restarts, "last_eval": self.last_eval})
+            "last_eval": self.last_eval})
+
+    def _remember(self, kind: str, entry: dict) -> None:
+        """An event or a restart: kept, and appended to the checkpoint's log of them."""
+        (self.events if kind == "event" else self.restarts).append(entry)
+        if self.history is not None:
+            self.history.append({"kind": kind, **entry})
+
+    def note_restart(self, role: str, round_: int, reason: str) -> None:
+        """A restart the recorder learns of other than by a message (the router's, from the
+        launcher that restarted it)."""
+        self._remember("restart", {"role": role, "round": int(round_), "reason": reason})
+        self._save()
 
     def _restore(self, doc: dict, path: str) -> None:
         with fields_of(path):
@@ -107,11 +124,18 @@ class Recorder(Role):
             self.market = {int(n) for n in doc["market"]}
             self.joined_at = {int(n): int(r) for n, r in doc["joined_at"].items()}
             self.tick_round, self.latest_report = int(doc["tick_round"]), int(doc["latest_report"])
-            self.events = [{"round": int(e["round"]), "agent": int(e["agent"]),
-                            "event": str(e["event"]), "reason": str(e["reason"])}
-                           for e in doc["events"]]
-            self.restarts = [{"role": str(r["role"]), "round": int(r["round"]),
-                              "reason": str(r["reason"])} for r in doc["restarts"]]
+        log = self.history.path
+        with fields_of(log):
+            for e in self.history.load():
+                if e["kind"] == "event":
+                    self.events.append({"round": int(e["round"]), "agent": int(e["agent"]),
+                                        "event": str(e["event"]), "reason": str(e["reason"])})
+                elif e["kind"] == "restart":
+                    self.restarts.append({"role": str(e["role"]), "round": int(e["round"]),
+                                          "reason": str(e["reason"])})
+                else:
+                    raise StateFileError(f"{log} holds a record of kind {e['kind']!r}")
+        with fields_of(path):
             last = doc["last_eval"]
             self.last_eval = None if last is None else (
                 int(last[0]), float(last[1]), [float(g) for g in last[2]])
@@ -144,8 +168,8 @@ class Recorder(Role):
             raise StateFileError(str(exc)) from None
         self.first_row = self.last_row  # a resumed recorder times the rounds it saw
         if self.resumed:
-            self.restarts.append({"role": "recorder", "round": self.last_row,
-                                  "reason": self.restart_reason or "resumed"})
+            self._remember("restart", {"role": "recorder", "round": self.last_row,
+                                       "reason": self.restart_reason or "resumed"})
             self.log(f"resumes after row {self.last_row} of {self.out_dir}/metrics.csv")
         self._save()
         t = self.transport
@@ -166,6 +190,7 @@ class Recorder(Role):
             self.metrics.close()
         if self.state_log is not None:
             self.state_log.close()
+            self.history.close()
 
     def on_stop(self, key: str, payload: bytes) -> None:
         super().on_stop(key, payload)
@@ -182,8 +207,8 @@ class Recorder(Role):
             return self.drop("event of a step past the run's end", f"step {msg.round}")
         if len(self.events) >= MAX_EVENTS:
             return self.drop(f"event beyond the {MAX_EVENTS} a run keeps")
-        self.events.append({"round": msg.round, "agent": msg.agent, "event": msg.what,
-                            "reason": msg.reason[:MAX_REASON]})
+        self._remember("event", {"round": msg.round, "agent": msg.agent, "event": msg.what,
+                                 "reason": msg.reason[:MAX_REASON]})
         self._save()
 
     def on_restart(self, key: str, payload: bytes) -> None:
@@ -196,8 +221,8 @@ class Recorder(Role):
             return self.drop("restart at a step past the run's end", f"step {msg.round}")
         if len(self.restarts) >= MAX_EVENTS:
             return self.drop(f"restart beyond the {MAX_EVENTS} a run keeps")
-        self.restarts.append({"role": msg.role, "round": msg.round,
-                              "reason": msg.reason[:MAX_REASON]})
+        self._remember("restart", {"role": msg.role, "round": msg.round,
+                                   "reason": msg.reason[:MAX_REASON]})
         self._save()
 
     def on_tick(self, key: str, payload: bytes) -> None:

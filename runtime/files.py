@@ -103,6 +103,56 @@ def fields_of(path: str):
         raise StateFileError(f"{path} is missing or has bad fields: {exc!r}") from None
 
 
+class AppendLog:
+    """Records that only grow (a recorder's events and restarts), one JSON line each, appended
+    to ``path``, so that a save costs the new record and not all of them (a StateLog line
+    holding every event would make a run of E events write O(E^2) bytes). ``load`` returns
+    every complete line and drops a torn last one, rewriting the file without it so that the
+    next append starts on a line of its own."""
+
+    def __init__(self, path: str):
+        self.path = path
+        self.fd: int | None = None
+
+    def load(self) -> list[dict]:
+        try:
+            with open(self.path, "rb") as fh:
+                data = fh.read()
+        except FileNotFoundError:
+            return []
+        except OSError as exc:
+            raise StateFileError(f"{self.path} is not a readable log: {exc}") from None
+        out, kept = [], 0
+        for line in data.split(b"\n"):
+            try:
+                doc = json.loads(line)
+            except (ValueError, RecursionError):
+                break  # a torn last line, and nothing after it is trusted
+            if not isinstance(doc, dict):
+                raise StateFileError(f"{self.path} holds a record that is not an object")
+            out.append(doc)
+            kept += len(line) + 1
+        if kept != len(data):
+            atomic_write(self.path, data[:kept], durable=False)
+        return out
+
+    def append(self, record: dict) -> None:
+        if self.fd is None:
+            self.fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        os.write(self.fd, (json.dumps(record, separators=(",", ":"), default=_jsonable)
+                           + "\n").encode())
+
+    def close(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+    def remove(self) -> None:
+        self.close()
+        if os.path.exists(self.path):
+            os.unlink(self.path)
+
+
 class StateLog:
     """A role's checkpoint taken as often as every step: one JSON line per save, appended to
     ``path``; the last complete line is the state (a kill mid-write, or a power loss, can leave a

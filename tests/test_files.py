@@ -49,3 +49,62 @@ def test_a_state_log_reads_its_last_complete_line(tmp_path):
         StateLog(path, "env").load("x")
     with pytest.raises(StateFileError, match="is not a topology checkpoint"):
         StateLog(path, "topology").load("r")
+
+
+def test_an_append_log_keeps_whole_lines_and_drops_a_torn_tail(tmp_path):
+    """AppendLog: records come back in order; a torn last line (a kill mid-write) is dropped
+    and cut from the file, so the next record starts a line of its own."""
+    from runtime.files import AppendLog
+
+    path = str(tmp_path / "x.events")
+    log = AppendLog(path)
+    assert log.load() == []
+    for i in range(3):
+        log.append({"i": i})
+    log.close()
+    with open(path, "ab") as fh:
+        fh.write(b'{"i": 3, "tor')  # a write cut short
+    again = AppendLog(path)
+    assert again.load() == [{"i": 0}, {"i": 1}, {"i": 2}]
+    again.append({"i": 4})
+    again.close()
+    assert AppendLog(path).load() == [{"i": 0}, {"i": 1}, {"i": 2}, {"i": 4}]
+
+
+def test_a_recorders_save_costs_the_same_at_the_thousandth_event(tmp_path):
+    """The recorder's checkpoint line holds no event: events and restarts go one line each to
+    its log beside it (10^4 events no longer write O(E^2) bytes), and a recorder started on
+    the files gets every one back."""
+    from environment import game_from_config
+    from recorder.recorder import Recorder
+    from runtime.config import load_config
+    from runtime.keys import Keys
+    from runtime.loopback import LoopbackBus, LoopbackTransport
+    from runtime.messages import Event, Restart
+
+    cfg = load_config("paper", None, {"steps": 100000})
+    game, keys = game_from_config(cfg), Keys("run-x")
+    path = str(tmp_path / "recorder.jsonl")
+
+    def recorder():
+        return Recorder.from_config(cfg, game, LoopbackTransport(LoopbackBus()), keys,
+                                    str(tmp_path / "out"), checkpoint=path)
+
+    rec = recorder()
+    rec.start()
+    sizes = []
+    for i in range(1000):
+        rec.on_event("", Event(i, i % 5, "leave" if i % 2 else "join", f"reason {i}").encode())
+        with open(path, "rb") as fh:
+            sizes.append(len(fh.read().splitlines()[-1]))
+    rec.on_restart("", Restart("env", 7, "exited with code -9").encode())
+    rec.close()
+    assert max(sizes) - min(sizes) <= 8  # the counters' digits, not the events
+    again = recorder()
+    assert again.events == rec.events and len(again.events) == 1000
+    assert again.events[999] == {"round": 999, "agent": 4, "event": "leave",
+                                 "reason": "reason 999"}
+    assert again.restarts == [{"role": "env", "round": 7, "reason": "exited with code -9"}]
+    again.start()  # its own restart goes to the log too
+    again.close()
+    assert [r["role"] for r in recorder().restarts] == ["env", "recorder"]
