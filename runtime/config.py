@@ -213,8 +213,9 @@ PRESETS: dict[str, dict] = {
     # The wireless game (K = 2) with the seed's step sizes and the paper's dual.
     "wireless-paper": {"game": "wireless"},
     # What `cmarl run --set game=wireless` does: step sizes chosen for that game and the PID
-    # dual, from lambda = 0, nothing taken from the LP (docs/results.md section 6: 4 of 5 seeds
-    # within 5 % of J* with both constraints met at 2 x 10^5 rounds).
+    # dual with its P term on the filtered tracker, from lambda = 0, nothing taken from the LP
+    # (docs/results.md section 6: 5 of 5 seeds within 5 % of J* with both constraints met at
+    # 2 x 10^5 rounds).
     "wireless-tuned": {
         "game": "wireless",
         "steps": 200000,
@@ -232,6 +233,7 @@ PRESETS: dict[str, dict] = {
         "lambda_max": 10.0,
         "dual": "pid",
         "pid_kp": 20.0,
+        "pid_smooth": 0.99,
     },
     # The `pid` preset with the neural policy of agent/policy.py: a smaller actor step (its
     # score has 32 x 102 coordinates against the linear policy's 100; docs/results.md section 7).
