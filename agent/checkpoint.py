@@ -35,9 +35,16 @@ LEARNER_KEYS = ("game", "policy", "mlp_hidden", "mlp_init", "alpha0", "alpha_exp
                 "pid_smooth", "consensus", "trim_f")
 
 
+# Learner keys added after checkpoints existed, with the value that means the rule as it was:
+# left out at that value, so that a checkpoint saved before they existed still matches.
+LATER_KEYS = {"pid_smooth": 0.0}
+
+
 def learner_config(cfg) -> dict:
     """The keys of ``cfg`` that shape the learner, as load_config takes them."""
-    return {k: v for k, v in cfg.to_dict().items() if k in LEARNER_KEYS or k.startswith("game.")}
+    return {k: v for k, v in cfg.to_dict().items()
+            if (k in LEARNER_KEYS or k.startswith("game.")) and
+            not (k in LATER_KEYS and v == LATER_KEYS[k])}
 
 
 def fingerprint(cfg) -> str:

@@ -74,12 +74,20 @@ def stop(procs, grace: float = STOP_GRACE_S) -> None:
             except ProcessLookupError:
                 pass
     deadline = time.monotonic() + grace
-    for p in running:
-        try:
-            p.wait(timeout=max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+    try:
+        for p in running:
+            try:
+                p.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+    finally:  # on every way out (a second Ctrl-C included): none is left running
+        for p in running:
+            if p.poll() is None:
+                try:
+                    p.kill()
+                except ProcessLookupError:
+                    pass
+                p.wait()
 
 
 class NetLab:
@@ -536,8 +544,9 @@ def _netrun(args, cfg, loss, latency, cuts, started) -> int:
         print(f"soak: {len(soak.faults)} faults, {len(rows)} rows of "
               f"{s['soak']['rows_expected']}, {len(short)} rows missing an agent, final "
               f"spread {s['lambda_spread']:.2e}")
+    ratio = s.get("J_over_J_star")
     print(f"{s['steps']} rounds, {s['steps_per_s']:.1f} rounds/s, J/J* "
-          f"{s['J_over_J_star']:.4f}, live {s['live_agents']}, events "
+          f"{'-' if ratio is None else format(ratio, '.4f')}, live {s['live_agents']}, events "
           + ", ".join(f"{e['event']} {e['agent']}@{e['round']}" for e in s["events"]))
     return code
 

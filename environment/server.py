@@ -68,6 +68,7 @@ class EnvironmentServer(Role):
         # the latest events it announced, for its log and tests: the run's record of them is the
         # recorder's (summary.json), so this one is bounded
         self.events: deque[tuple[int, int, str, str]] = deque(maxlen=RECENT_EVENTS)
+        self.recorder_lost = None  # the step at which the recorder's token went
         self.state_log = StateLog(checkpoint, self.KIND) if checkpoint else None
         self.last = None  # (members, actions, costs, g) of the step that led to s^k
         self.fresh: set[int] = set()  # admitted at step k with a first observation
@@ -159,6 +160,16 @@ class EnvironmentServer(Role):
         topology service is up (agents would wait for weights past the round deadline)."""
         role = key.rsplit("/", 1)[-1]
         (self.roles_live.add if alive else self.roles_live.discard)(role)
+        if role == "recorder":
+            if not alive and self.recorder_lost is None:
+                self.recorder_lost = self.k
+            elif alive and self.recorder_lost is not None:
+                # the events of the steps it may have missed (those since its token went, and
+                # the step before, which its loss may have overtaken) go to it again: it keeps
+                # the ones it has not seen
+                for e in [e for e in self.events if e[0] >= self.recorder_lost - 1]:
+                    self.transport.put(self.keys.event, Event(*e).encode())
+                self.recorder_lost = None
         if alive and not self.started and self._ready():
             self._begin()
         elif alive and role == "topology" and self.started and not self.finished:

@@ -39,6 +39,8 @@ def times_to_target(run_dir: str, levels=LEVELS, tol: float = TOL) -> dict:
     b = np.asarray(s["b"], dtype=float)
     g_cols = [c for c in cols if c == "G" or c.startswith("G_")]
     gb = np.max(np.abs(np.stack([cols[c][ev] - b[k] for k, c in enumerate(g_cols)])), axis=0)
+    if not s.get("lp_bound"):
+        raise ValueError("its summary has no LP bound to judge J against")
     j_star = s["lp_bound"]["J_star"]
     gap = cols["J"][ev] - j_star
     rounds = cols["round"][ev].astype(int)

@@ -36,6 +36,7 @@ from .metrics import MetricsFile, multiplier_spread
 
 MAX_EVENTS = 100_000  # joins and leaves a run keeps (summary.json); further ones are counted
 MAX_REASON = 200  # characters of an event's reason kept
+RESENT_EVENTS = 1000  # the latest events an event sent again is matched against
 STATUS_EVENTS = 100  # the last events a status document carries
 
 
@@ -125,8 +126,14 @@ class Recorder(Role):
             self.joined_at = {int(n): int(r) for n, r in doc["joined_at"].items()}
             self.tick_round, self.latest_report = int(doc["tick_round"]), int(doc["latest_report"])
         log = self.history.path
+        with fields_of(path):  # a checkpoint of an earlier cmarl held them in its state line
+            older = [{"kind": "event", **e} for e in doc.get("events", [])] + \
+                [{"kind": "restart", **r} for r in doc.get("restarts", [])]
         with fields_of(log):
-            for e in self.history.load():
+            records = self.history.load()
+            for e in older if older and not records else []:
+                self.history.append(e)
+            for e in records or older:
                 if e["kind"] == "event":
                     self.events.append({"round": int(e["round"]), "agent": int(e["agent"]),
                                         "event": str(e["event"]), "reason": str(e["reason"])})
@@ -205,10 +212,13 @@ class Recorder(Role):
             return self.drop("event of an id beyond max_agents")
         if msg.round > self.steps + 1:
             return self.drop("event of a step past the run's end", f"step {msg.round}")
+        entry = {"round": msg.round, "agent": msg.agent, "event": msg.what,
+                 "reason": msg.reason[:MAX_REASON]}
+        if entry in self.events[-RESENT_EVENTS:]:
+            return  # the environment's again, after we were away: we have it
         if len(self.events) >= MAX_EVENTS:
             return self.drop(f"event beyond the {MAX_EVENTS} a run keeps")
-        self._remember("event", {"round": msg.round, "agent": msg.agent, "event": msg.what,
-                                 "reason": msg.reason[:MAX_REASON]})
+        self._remember("event", entry)
         self._save()
 
     def on_restart(self, key: str, payload: bytes) -> None:

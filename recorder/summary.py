@@ -86,9 +86,17 @@ def final_bound(cfg: Config, game, bound: Bound, market) -> Bound | None:
     market has no bound (its constraint infeasible, or no tables)."""
     if bound is None or list(market) == list(range(cfg.agents)) or not market:
         return bound
-    from environment.evaluation import bound_key, lp_bound
+    import sys
+
+    from environment.evaluation import _read_bound, bound_cache_path, bound_key, lp_bound
     from runtime.config import ConfigError
 
+    if getattr(game, "lp_bound", None) is None and game.n_states >= 256:
+        path = bound_cache_path(game, tuple(market), bound_key(cfg))
+        if path is None or _read_bound(path) is None:
+            print(f"cmarl: solving the LP of the final market (agents "
+                  f"{', '.join(map(str, market))}) to judge J; a game this size may take minutes",
+                  file=sys.stderr, flush=True)
     try:
         return lp_bound(game, members=tuple(market), key=bound_key(cfg))
     except ConfigError:

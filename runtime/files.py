@@ -122,25 +122,37 @@ class AppendLog:
             return []
         except OSError as exc:
             raise StateFileError(f"{self.path} is not a readable log: {exc}") from None
-        out, kept = [], 0
-        for line in data.split(b"\n"):
+        lines = data.split(b"\n")
+        tail = lines.pop()  # what follows the last newline: b"" when the log is whole
+        out = []
+        for i, line in enumerate(lines):
             try:
                 doc = json.loads(line)
             except (ValueError, RecursionError):
-                break  # a torn last line, and nothing after it is trusted
+                raise StateFileError(f"{self.path} is damaged at line {i + 1}: not a record"
+                                     ) from None
             if not isinstance(doc, dict):
                 raise StateFileError(f"{self.path} holds a record that is not an object")
             out.append(doc)
-            kept += len(line) + 1
-        if kept != len(data):
-            atomic_write(self.path, data[:kept], durable=False)
+        if tail:
+            try:  # a record whose newline was not written yet is whole; a torn one is not
+                doc = json.loads(tail)
+            except (ValueError, RecursionError):
+                doc = None
+            if isinstance(doc, dict):
+                out.append(doc)
+                data += b"\n"
+            else:
+                data = data[:len(data) - len(tail)]
+            atomic_write(self.path, data, durable=False)
         return out
 
     def append(self, record: dict) -> None:
         if self.fd is None:
             self.fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-        os.write(self.fd, (json.dumps(record, separators=(",", ":"), default=_jsonable)
-                           + "\n").encode())
+        line = (json.dumps(record, separators=(",", ":"), default=_jsonable) + "\n").encode()
+        while line:  # a short write (a full disk) must not leave a line glued to the next
+            line = line[os.write(self.fd, line):]
 
     def close(self) -> None:
         if self.fd is not None:

@@ -75,3 +75,19 @@ def test_a_checkpoint_of_another_policy_or_size_or_a_damaged_one_says_so(tmp_pat
     with pytest.raises(ckpt.CheckpointError, match="not a readable checkpoint"):
         ckpt.load(str(tmp_path), 2, Learner(2, mlp, game_from_config(mlp)))
     assert ckpt.load(str(tmp_path), 3, Learner(3, mlp, game_from_config(mlp))) is None
+
+
+def test_a_key_added_later_leaves_the_fingerprint_of_the_rule_it_keeps():
+    """pid_smooth = 0 is the rule as it was before the key existed: left out of the learner
+    keys there, so that checkpoints saved before it still match; any other value counts."""
+    import hashlib
+    import json
+
+    old = load_config("pid")
+    before = {k: v for k, v in ckpt.learner_config(old).items()}
+    assert "pid_smooth" not in before and "pid_kp" in before
+    assert ckpt.fingerprint(old) == hashlib.sha256(
+        json.dumps(before, sort_keys=True).encode()).hexdigest()[:16]
+    assert ckpt.learner_config(load_config("tuned"))["pid_smooth"] == 0.99
+    assert ckpt.fingerprint(load_config("pid", None, {"pid_smooth": 0.5})) != \
+        ckpt.fingerprint(old)

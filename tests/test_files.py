@@ -69,6 +69,22 @@ def test_an_append_log_keeps_whole_lines_and_drops_a_torn_tail(tmp_path):
     again.append({"i": 4})
     again.close()
     assert AppendLog(path).load() == [{"i": 0}, {"i": 1}, {"i": 2}, {"i": 4}]
+    # a whole record whose newline was not written is kept, and the next starts a line
+    with open(path, "ab") as fh:
+        fh.write(b'{"i": 5}')
+    third = AppendLog(path)
+    assert third.load()[-1] == {"i": 5}
+    third.append({"i": 6})
+    third.close()
+    assert [d["i"] for d in AppendLog(path).load()] == [0, 1, 2, 4, 5, 6]
+    # a damaged line before others is not silently cut away with them
+    with open(path, "rb") as fh:
+        lines = fh.read().split(b"\n")
+    lines[1] = b"{garbage"
+    with open(path, "wb") as fh:
+        fh.write(b"\n".join(lines))
+    with pytest.raises(StateFileError, match="damaged at line 2"):
+        AppendLog(path).load()
 
 
 def test_a_recorders_save_costs_the_same_at_the_thousandth_event(tmp_path):
@@ -108,3 +124,34 @@ def test_a_recorders_save_costs_the_same_at_the_thousandth_event(tmp_path):
     again.start()  # its own restart goes to the log too
     again.close()
     assert [r["role"] for r in recorder().restarts] == ["env", "recorder"]
+
+
+def test_a_recorder_checkpoint_of_an_earlier_cmarl_keeps_its_events(tmp_path):
+    """A state line that holds the events and restarts itself (as cmarl wrote them before
+    their log of their own) resumes with them, and they go to the log from then on."""
+    import json
+
+    from environment import game_from_config
+    from recorder.recorder import Recorder
+    from runtime.config import load_config
+    from runtime.keys import Keys
+    from runtime.loopback import LoopbackBus, LoopbackTransport
+
+    cfg = load_config("paper", None, {"steps": 1000})
+    path = tmp_path / "recorder.jsonl"
+    events = [{"round": 5, "agent": 2, "event": "leave", "reason": "x"}]
+    restarts = [{"role": "env", "round": 4, "reason": "exited"}]
+    path.write_text(json.dumps({
+        "kind": "cmarl-recorder", "version": 1, "run": "run-x", "steps": 1000,
+        "market": [0, 1, 3, 4], "joined_at": {"0": -1}, "tick_round": 6, "latest_report": 6,
+        "events": events, "restarts": restarts, "last_eval": None}) + "\n")
+
+    def recorder():
+        return Recorder.from_config(cfg, game_from_config(cfg), LoopbackTransport(LoopbackBus()),
+                                    Keys("run-x"), str(tmp_path / "out"), checkpoint=str(path))
+
+    rec = recorder()
+    assert rec.events == events and rec.restarts == restarts
+    rec.close()
+    again = recorder()
+    assert again.events == events and again.restarts == restarts  # once each, from the log

@@ -205,3 +205,35 @@ def test_a_checkpoint_of_another_run_is_refused_with_a_reason(tmp_path):
         TopologyService.from_config(cfg, t, Keys("mine"), checkpoint=str(tmp_path / "topology.jsonl"))
     with pytest.raises(StateFileError, match="is not a cmarl-topology checkpoint"):
         TopologyService.from_config(cfg, t, Keys("mine"), checkpoint=path)
+
+
+def test_a_leave_while_the_recorder_is_away_reaches_the_summary(tmp_path):
+    """An agent dies while the recorder is down: the environment announces the leave to
+    nobody, and again when the recorder's token comes back; the resumed recorder keeps it,
+    once, and the events it had already are not taken twice."""
+    from cmarl.loopback_run import LoopbackRun
+
+    cfg = load_config("paper", None, {"steps": 800, "seed": 9})
+    run = LoopbackRun(cfg, str(tmp_path / "run"), quiet=True,
+                      checkpoints=str(tmp_path / "checkpoints"))
+    run.start()
+    run.advance(300)
+    first = next(a for a in run.agents if a.id == 1)
+    first.transport.close()  # a leave the recorder hears, in the step it then dies
+    first.finished = True
+    while not run.recorder.events:
+        run.bus.run(max_deliveries=1)
+    old = run.recorder
+    old.close()
+    old.transport.close()  # the recorder dies
+    victim = next(a for a in run.agents if a.id == 3)
+    victim.transport.close()  # and agent 3 too, while it is away
+    victim.finished = True
+    run.bus.run(max_deliveries=200)
+    assert any(e[1] == 3 and e[2] == "leave" for e in run.env.events)
+    run.recorder = run._recorder()
+    run.recorder.start()
+    run.advance()
+    s = run.finish(figures=False)
+    assert [(e["agent"], e["event"]) for e in s["events"]] == [(1, "leave"), (3, "leave")]
+    assert s["live_agents"] == [0, 2, 4]
