@@ -94,7 +94,9 @@ def test_a_new_agent_joins_a_running_experiment(tmp_path):
 def test_an_agent_restarted_with_its_id_resumes_from_its_checkpoint(tmp_path, policy):
     """Killed, its leave seen, restarted with its id: back from its checkpoint (a neural
     policy's parameters as well as the paper's), it rejoins and the multipliers agree again."""
-    steps = 2500
+    # the run must outlast two agent start-ups after the kill (the refused one and the one that
+    # rejoins): a few seconds each idle, over 20 s each under load (seen), at 100 rounds/s
+    steps = 5000
     out = str(tmp_path / "run")
     run = Launched(out, "--steps", str(steps), "--set", "checkpoint_every=200", "--set",
                    f"policy={policy}")
