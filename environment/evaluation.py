@@ -459,12 +459,14 @@ def bound_key(cfg: Config) -> tuple:
     return cfg.game, cfg.game_params, cfg.agents
 
 
-def slow_bound(cfg: Config, game) -> bool:
-    """Whether ``run_bound`` will solve a generic LP of a game with many states (wireless at
-    N = 5: minutes), rather than read it from the cache or solve a small one."""
+def slow_bound(cfg: Config, game, members=None) -> bool:
+    """Whether ``lp_bound`` of the market ``members`` (default the whole, as ``run_bound``
+    solves it) will solve a generic LP of a game with many states (wireless at N = 5:
+    minutes), rather than read it from the cache or solve a small one."""
     if getattr(game, "lp_bound", None) is not None or getattr(game, "joint_model", None) is None:
         return False
-    path = bound_cache_path(game, tuple(range(game.n_agents)), bound_key(cfg))
+    members = tuple(range(game.n_agents)) if members is None else tuple(members)
+    path = bound_cache_path(game, members, bound_key(cfg))
     return game.n_states >= 256 and (path is None or _read_bound(path) is None)
 
 

@@ -88,15 +88,13 @@ def final_bound(cfg: Config, game, bound: Bound, market) -> Bound | None:
         return bound
     import sys
 
-    from environment.evaluation import _read_bound, bound_cache_path, bound_key, lp_bound
+    from environment.evaluation import bound_key, lp_bound, slow_bound
     from runtime.config import ConfigError
 
-    if getattr(game, "lp_bound", None) is None and game.n_states >= 256:
-        path = bound_cache_path(game, tuple(market), bound_key(cfg))
-        if path is None or _read_bound(path) is None:
-            print(f"cmarl: solving the LP of the final market (agents "
-                  f"{', '.join(map(str, market))}) to judge J; a game this size may take minutes",
-                  file=sys.stderr, flush=True)
+    if slow_bound(cfg, game, market):
+        print(f"cmarl: solving the LP of the final market (agents "
+              f"{', '.join(map(str, market))}) to judge J; a game this size may take minutes",
+              file=sys.stderr, flush=True)
     try:
         return lp_bound(game, members=tuple(market), key=bound_key(cfg))
     except ConfigError:
