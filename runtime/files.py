@@ -103,16 +103,30 @@ def fields_of(path: str):
         raise StateFileError(f"{path} is missing or has bad fields: {exc!r}") from None
 
 
-class AppendLog:
+class _AppendedFile:
+    """A file a role appends to through one descriptor, opened on first use."""
+
+    def __init__(self, path: str):
+        self.path = path
+        self.fd: int | None = None
+
+    def close(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+    def remove(self) -> None:
+        self.close()
+        if os.path.exists(self.path):
+            os.unlink(self.path)
+
+
+class AppendLog(_AppendedFile):
     """Records that only grow (a recorder's events and restarts), one JSON line each, appended
     to ``path``, so that a save costs the new record and not all of them (a StateLog line
     holding every event would make a run of E events write O(E^2) bytes). ``load`` returns
     every complete line and drops a torn last one, rewriting the file without it so that the
     next append starts on a line of its own."""
-
-    def __init__(self, path: str):
-        self.path = path
-        self.fd: int | None = None
 
     def load(self) -> list[dict]:
         try:
@@ -154,18 +168,8 @@ class AppendLog:
         while line:  # a short write (a full disk) must not leave a line glued to the next
             line = line[os.write(self.fd, line):]
 
-    def close(self) -> None:
-        if self.fd is not None:
-            os.close(self.fd)
-            self.fd = None
 
-    def remove(self) -> None:
-        self.close()
-        if os.path.exists(self.path):
-            os.unlink(self.path)
-
-
-class StateLog:
+class StateLog(_AppendedFile):
     """A role's checkpoint taken as often as every step: one JSON line per save, appended to
     ``path``; the last complete line is the state (a kill mid-write, or a power loss, can leave a
     torn last line: it is skipped, and the line before it holds the previous state).
@@ -174,8 +178,8 @@ class StateLog:
     for every step; an append costs a few microseconds)."""
 
     def __init__(self, path: str, kind: str, compact_every: int = 1000):
-        self.path, self.kind, self.compact_every = path, kind, compact_every
-        self.fd: int | None = None
+        super().__init__(path)
+        self.kind, self.compact_every = kind, compact_every
         self.lines = 0
 
     def save(self, state: dict) -> None:
@@ -189,11 +193,6 @@ class StateLog:
             return
         os.write(self.fd, line)
         self.lines += 1
-
-    def close(self) -> None:
-        if self.fd is not None:
-            os.close(self.fd)
-            self.fd = None
 
     def load(self, run: str) -> dict | None:
         """The last state saved at ``path`` (None if there is none), checked to be this log's
@@ -223,8 +222,3 @@ class StateLog:
             raise StateFileError(f"{self.path} belongs to run {doc.get('run')!r}, not {run!r}: "
                                  f"remove it or choose another run id")
         return doc
-
-    def remove(self) -> None:
-        self.close()
-        if os.path.exists(self.path):
-            os.unlink(self.path)
