@@ -125,14 +125,14 @@ def test_a_cut_off_agent_is_dropped_the_others_go_on_and_it_rejoins(tmp_path):
 
 
 CHILD = """
-import signal, sys, time
+import signal, sys
 def on_term(*_):
     open(sys.argv[1], "w").write("checkpoint")
     sys.exit(0)
 signal.signal(signal.SIGTERM, on_term if sys.argv[2] == "writes" else signal.SIG_IGN)
 print("ready", flush=True)
 while True:
-    time.sleep(1)
+    signal.pause()  # until a signal: it waits on nothing else
 """
 
 
