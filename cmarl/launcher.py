@@ -109,8 +109,9 @@ def stop_process(proc: subprocess.Popen, grace: float = 5.0) -> None:
 class Children:
     """Child processes, ended by their pid and nothing else."""
 
-    def __init__(self, out_dir: str):
+    def __init__(self, out_dir: str, env: dict | None = None):
         self.out_dir = out_dir
+        self.env = dict(env or {})  # set in every child's environment
         self.procs: list[dict] = []
         os.makedirs(os.path.join(out_dir, "logs"), exist_ok=True)
 
@@ -126,7 +127,8 @@ class Children:
             start_new_session=True,  # a terminal's Ctrl-C reaches the launcher, which stops us
             # whom to outlive never: a child that finds another parent (we were SIGKILLed,
             # even before it started looking) ends itself
-            env=dict(os.environ, CMARL_PARENT_PID=str(os.getpid()), **(env or {})),
+            env={**os.environ, "CMARL_PARENT_PID": str(os.getpid()), **self.env,
+                 **(env or {})},
         )
         log.close()
         self.procs.append({"role": role, "agent": agent, "pid": proc.pid, "proc": proc})
@@ -163,6 +165,22 @@ class Children:
                     p["proc"].wait(timeout=5.0)
                 except subprocess.TimeoutExpired:
                     pass
+
+
+# Above this many agents the roles of `cmarl run` are clients of the router rather than peers
+# (unless CMARL_ZENOH_MODE says which): peers link every pair of processes, and at 50 agents on
+# this 2-core machine their mesh was not made within a role's 30 s connect timeout, while
+# clients ran 100 agents; at 20 the two ran at the same speed (docs/speed.md).
+PEER_MESH_MAX = 20
+
+
+def zenoh_mode(cfg: Config) -> str:
+    """The Zenoh mode of a run's roles: CMARL_ZENOH_MODE if set, else peers for up to
+    PEER_MESH_MAX agents and clients above."""
+    mode = os.environ.get("CMARL_ZENOH_MODE")
+    if mode:
+        return mode  # runtime/shell.py refuses any other value than peer or client
+    return "peer" if cfg.agents <= PEER_MESH_MAX else "client"
 
 
 def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
@@ -225,7 +243,7 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         stop["why"] = signal.Signals(signum).name
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    children = Children(out_dir)
+    children = Children(out_dir, env={"CMARL_ZENOH_MODE": zenoh_mode(cfg)})
     transport = None
     recorder = None
     try:
@@ -247,7 +265,7 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
                                      str(n), "--checkpoint-dir", ckpt_dir,
                                      *identity(f"agent-{n}")], agent=n)
         # this process is a role too (the recorder): the same mode as the others
-        mode = "client" if os.environ.get("CMARL_ZENOH_MODE") == "client" else "peer"
+        mode = "client" if zenoh_mode(cfg) == "client" else "peer"
         conf = make_config(mode, endpoints, ["tcp/127.0.0.1:0"] if mode == "peer" else [],
                            cfg.lease_ms)
         if secure:  # this process is the recorder, and the one identity that may stop the run
