@@ -273,3 +273,39 @@ def test_an_id_file_is_read_only_when_no_id_is_given(tmp_path):
               "--run", "r", "--connect-timeout", "1", cwd=tmp_path)
     assert p.returncode == 1 and "must hold an agent id" not in p.stderr, p.stderr
     assert "Traceback" not in p.stderr
+
+
+def test_large_runs_use_clients_of_the_router_unless_told(monkeypatch):
+    """cmarl/launcher.zenoh_mode: peers up to PEER_MESH_MAX agents, clients above (a mesh of
+    50 peers is not made within the connect timeout here); CMARL_ZENOH_MODE wins either way."""
+    from cmarl.launcher import PEER_MESH_MAX, zenoh_mode
+
+    monkeypatch.delenv("CMARL_ZENOH_MODE", raising=False)
+    small = load_config("paper", None, {"agents": PEER_MESH_MAX})
+    large = load_config("paper", None, {"agents": PEER_MESH_MAX + 1,
+                                        "game.cournot.b": 5.0})
+    assert (zenoh_mode(small), zenoh_mode(large)) == ("peer", "client")
+    monkeypatch.setenv("CMARL_ZENOH_MODE", "peer")
+    assert zenoh_mode(large) == "peer"
+    monkeypatch.setenv("CMARL_ZENOH_MODE", "client")
+    assert zenoh_mode(small) == "client"
+
+
+def test_scale_bench_refuses_bad_sizes_and_draws_its_figure(tmp_path):
+    """lab/scale_bench: bad sizes are one line and exit 2; --figure draws earlier results."""
+    from lab import scale_bench
+
+    from zhelpers import REPO
+
+    bad = subprocess.run([sys.executable, "-m", "lab.scale_bench", "--sizes", "5,x"],
+                         capture_output=True, text=True, cwd=REPO)
+    assert bad.returncode == 2 and "lab.scale_bench:" in bad.stderr
+    assert "Traceback" not in bad.stderr
+    one = {"agents": 5, "agent_rounds_per_s": 700.0, "cpu_ms_per_agent_round": 2.0,
+           "cpu_ms_per_agent_round_by_role": {"agent": 1.5}}
+    src = tmp_path / "r.json"
+    src.write_text(json.dumps([one, {**one, "agents": 100, "agent_rounds_per_s": 200.0}]))
+    png = tmp_path / "scale.png"
+    assert scale_bench.main(["--figure", str(png), "--from", f"client={src}"]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert scale_bench.main(["--figure", str(png), "--from", f"x={tmp_path}/none"]) == 2
