@@ -44,12 +44,7 @@ os.environ.setdefault("ZENOH_RUNTIME", SMALL_RUNTIME)
 # to the same peer), as long as the round deadline, and its peers' tokens only go after it. We
 # switch lingering off on our process's TCP sockets: close() returns at once and the kernel
 # still sends what is queued, and the FIN, on its own.
-# Seconds between scans of the process's sockets for new links: often while a session makes
-# its links, then seldom (each scan reads every descriptor of the process: at 4 a second it
-# was a third of an idle role's CPU, which 100 processes on 2 cores pay 100 times).
-UNLINGER_EVERY = 0.25
-UNLINGER_SETTLED_EVERY = 1.0
-UNLINGER_FAST_FOR = 15.0  # seconds of fast scans after the first session opens
+UNLINGER_EVERY = 0.25  # seconds between scans of the process's sockets for new links
 _unlinger_started = False
 _unlinger_lock = threading.Lock()
 
@@ -105,12 +100,8 @@ def clear_tcp_linger(seen: set) -> int:
     return cleared
 
 
-def unlinger_zenoh_sockets(every: float = UNLINGER_EVERY,
-                           settled_every: float = UNLINGER_SETTLED_EVERY,
-                           fast_for: float = UNLINGER_FAST_FOR) -> None:
-    """Start (once per process) the thread that keeps SO_LINGER off on Zenoh's TCP sockets:
-    every ``every`` seconds for ``fast_for`` seconds, then every ``settled_every``, and at once
-    again for ``fast_for`` seconds whenever a scan finds a new link."""
+def unlinger_zenoh_sockets(every: float = UNLINGER_EVERY) -> None:
+    """Start (once per process) the thread that keeps SO_LINGER off on Zenoh's TCP sockets."""
     global _unlinger_started
     with _unlinger_lock:
         if _unlinger_started:
@@ -119,11 +110,9 @@ def unlinger_zenoh_sockets(every: float = UNLINGER_EVERY,
 
     def run():
         seen: set = set()
-        fast_until = time.monotonic() + fast_for
         while True:
-            if clear_tcp_linger(seen):
-                fast_until = time.monotonic() + fast_for  # links are being made: more may come
-            time.sleep(every if time.monotonic() < fast_until else settled_every)
+            clear_tcp_linger(seen)
+            time.sleep(every)  # new links appear at any time: look again
 
     threading.Thread(target=run, daemon=True, name="cmarl-unlinger").start()
 
@@ -227,13 +216,6 @@ def _accepts_tcp(endpoint: str) -> bool:
         return False
 
 
-# Seconds between the ticker's wake-ups of a pump that has had no sample meanwhile: how late a
-# role's clock-driven work (deadlines, grace periods, the parent check) may run. Each wake-up
-# costs a put and two thread switches (about 0.25 ms here); at 20 a second they were half of an
-# idle role's CPU. Messages and callbacks wake the pump at once whatever this is.
-TICK = 0.1
-
-
 class _Handle(Closeable):
     def __init__(self, undeclare):
         self._undeclare = undeclare
@@ -254,11 +236,11 @@ class ZenohTransport(Transport):
     samples arrive through one FIFO channel that the role's thread reads itself, so that the
     frequent messages cost no thread hop (SPEC 6). Everything else (liveliness, queries, rare
     keys) comes through callbacks, which queue their work and wake the channel with an empty
-    sample on ``<inbox>/wake``; a ticker thread does the same every ``tick`` seconds in which no
-    inbox sample came, so that deadlines and signals are served while no message arrives.
+    sample on ``<inbox>/wake``; a ticker thread does the same every ``tick`` seconds so that
+    deadlines and signals are served while no message arrives.
     """
 
-    def __init__(self, session: zenoh.Session, inbox: str | None = None, tick: float = TICK,
+    def __init__(self, session: zenoh.Session, inbox: str | None = None, tick: float = 0.05,
                  stopped=None):
         self.session = session
         self.stopped = stopped  # the process's signal flag: long waits give up on it
@@ -291,7 +273,6 @@ class ZenohTransport(Transport):
         self._wake_failing = False
         self._ticker_restarted = False
         self._pumps = 0  # the ticker's health is looked at every 32nd pump
-        self._samples = 0  # inbox samples received: the ticker wakes only a pump that had none
         self._main = None  # whether pump runs on the main thread (signals end its waits)
         self._ticker = threading.Thread(target=self._tick, args=(self._tick_every,), daemon=True,
                                         name="cmarl-ticker")
@@ -305,12 +286,9 @@ class ZenohTransport(Transport):
         return t
 
     def _tick(self, every: float) -> None:
-        seen = self._samples
         while not self._ticker_stop.wait(every):
             try:
-                if self._samples == seen:  # no sample woke the pump since the last tick
-                    self._wake()
-                seen = self._samples
+                self._wake()
             except BaseException:  # nothing may end the one thread that bounds pump's wait
                 self._wake_failing = True
 
@@ -488,8 +466,8 @@ class ZenohTransport(Transport):
         until a sample or a wake-up arrives; without an inbox, up to ``timeout`` on the queue).
         Returns how many handlers ran.
 
-        Every wait is bounded. The inbox wait ends at the ticker's next wake-up (within two
-        ``tick``s); a ticker found dead (looked at every 32nd pump) is started again, and while
+        Every wait is bounded. The inbox wait ends at the ticker's next wake-up (every ``tick``
+        seconds); a ticker found dead (looked at every 32nd pump) is started again, and while
         its wake-ups fail the wait polls for ``timeout`` instead. On the main thread a SIGTERM or SIGINT ends the
         wait within Zenoh's signal check (0.1 s) whatever else has failed (``Interrupted``,
         raised by runtime/shell.py's handler)."""
@@ -533,7 +511,6 @@ class ZenohTransport(Transport):
         key = str(sample.key_expr)
         if key == self._wake_key:
             return 0
-        self._samples += 1
         handlers = self._routes.get(key)
         if handlers is None:
             handlers = [h for expr, h in self._hot_handlers if key_matches(expr, key)]

@@ -282,32 +282,3 @@ def test_a_pump_whose_ticker_fails_still_ends_on_sigterm(router, case):
     assert out.startswith("stopped SIGTERM") and took < 3.0, out
     if case == "dead-ticker":  # found dead and started again, said once
         assert err.count("ticker thread died; started again") == 1
-
-
-def test_the_ticker_wakes_only_a_pump_that_had_no_sample():
-    """ZenohTransport._tick: a tick in which an inbox sample came wakes nobody (the pump ran
-    anyway); the next tick without one wakes the pump, so its wait stays within two ticks."""
-    import runtime.zenoh_transport as zt
-
-    class Clock:  # the stop event's wait: one call per tick, running ``script`` in between
-        def __init__(self, script):
-            self.script = list(script)
-
-        def wait(self, every):
-            if not self.script:
-                return True  # stopped
-            self.script.pop(0)()
-            return False
-
-    t = zt.ZenohTransport.__new__(zt.ZenohTransport)
-    t._samples, wakes = 0, []
-    t._wake = lambda: wakes.append(t._samples)
-
-    def sample():
-        t._samples += 1
-
-    quiet = lambda: None  # noqa: E731
-    t._ticker_stop = Clock([quiet, sample, sample, quiet, quiet, sample, quiet])
-    t._tick(0.1)
-    # a tick wakes the pump unless a sample came since the one before
-    assert wakes == [0, 2, 2, 3]
