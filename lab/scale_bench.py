@@ -234,7 +234,7 @@ def main(argv=None) -> int:
         try:
             series = {}
             for src in args.sources:
-                label, _, path = src.partition("=")
+                label, _, path = src.rpartition("=")
                 with open(path) as fh:
                     series[label] = json.load(fh)
             if not series:
