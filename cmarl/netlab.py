@@ -311,12 +311,9 @@ class NetRun:
             return set()
         if len(lines) < 2:
             return set()
-        out = set()
-        for name, cell in zip(lines[0].split(","), lines[-1].split(",")):
-            parts = name.split("_")
-            if parts[0] == "lambda" and len(parts) in (2, 3) and parts[1].isdigit() and cell:
-                out.add(int(parts[1]))
-        return out
+        from recorder.metrics import agents_listed
+
+        return agents_listed(lines[0].split(","), lines[-1].split(","))
 
     def failed(self) -> str | None:
         """Why the run cannot go on: a core role that exited early."""
@@ -437,6 +434,14 @@ class Soak:
         return out
 
 
+def rows_missing_an_agent(header: list[str], rows: list[list[str]]) -> list[str]:
+    """The rounds of metrics.csv rows whose ``live`` count differs from the agents they list:
+    data lost without a word."""
+    from recorder.metrics import agents_listed
+
+    return [r[0] for r in rows if int(r[1]) != len(agents_listed(header, r))]
+
+
 def main(argv=None) -> int:
     """`python3 -m cmarl.netlab`: one run across simulated hosts, with faults from the start
     (--loss AGENT:P, --latency AGENT:MS) or at a round (--cut AGENT:ROUND:SECONDS, healed and
@@ -534,9 +539,9 @@ def _netrun(args, cfg, loss, latency, cuts, started) -> int:
 
         s["faults"] = soak.effects(s["events"])
         rows = run.rows()
-        header = open(os.path.join(args.out, "metrics.csv")).readline().strip().split(",")
-        lam = [i for i, h in enumerate(header) if h.startswith("lambda_") and h[7:].isdigit()]
-        short = [r[0] for r in rows if int(r[1]) != sum(1 for i in lam if r[i] != "")]
+        with open(os.path.join(args.out, "metrics.csv")) as fh:
+            header = fh.readline().strip().split(",")
+        short = rows_missing_an_agent(header, rows)
         s["soak"] = {"faults": len(soak.faults), "rows": len(rows),
                      "rows_expected": s["steps"] // cfg.log_every + 1,
                      "rows_missing_an_agent": short[:20], "seconds": time.monotonic() - started}

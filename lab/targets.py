@@ -56,10 +56,12 @@ def times_to_target(run_dir: str, levels=LEVELS, tol: float = TOL) -> dict:
     return out
 
 
-def _per_agent(cols: dict, prefix: str, k: int, K: int) -> np.ndarray:
+def _per_agent(cols: dict, prefix: str, k: int) -> np.ndarray:
     """(agents, rows) of ``prefix``<n> (K = 1) or ``prefix``<n>_<k>, every agent id logged."""
-    names = [c for c in cols if c.startswith(prefix) and c[len(prefix):].replace("_", "").isdigit()
-             and (K == 1 or c.endswith(f"_{k}"))]
+    from recorder.metrics import multiplier_columns
+
+    found = multiplier_columns(cols, effective=prefix == "eff_lambda_")
+    names = [name for (_n, kk), name in sorted(found.items()) if kk == k]
     return np.stack([cols[c] for c in names]) if names else np.empty((0, len(cols["round"])))
 
 
@@ -82,8 +84,8 @@ def multipliers(run_dir: str, ref=None, within: float = 0.10, tail: float = 0.10
     rounds = cols["round"].astype(int)
     out = []
     for k in range(K):
-        lam = _per_agent(cols, "lambda_", k, K)
-        eff = _per_agent(cols, "eff_lambda_", k, K)
+        lam = _per_agent(cols, "lambda_", k)
+        eff = _per_agent(cols, "eff_lambda_", k)
         live = ~np.isnan(lam)
         last = lam[live[:, -1], -1]
         row = {"mean": float(last.mean()), "spread": float(np.ptp(last)), "reference": None,

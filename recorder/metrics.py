@@ -10,8 +10,11 @@ crash leaves whole rows.
 from __future__ import annotations
 
 import os
+import re
 
 import numpy as np
+
+_MULTIPLIER = re.compile(r"lambda_(\d+)(?:_(\d+))?", re.ASCII)
 
 
 def critic_disagreement(critics: np.ndarray) -> float:
@@ -28,6 +31,28 @@ def multiplier_spread(multipliers: np.ndarray) -> float:
 
 def fmt(x) -> str:
     return "" if x is None else repr(float(x))
+
+
+def multiplier_columns(names, effective: bool = False) -> dict[tuple[int, int], str]:
+    """The per-agent multiplier columns among ``names`` (a header, or the keys of columns read
+    back), as {(agent n, constraint k): name}: ``lambda_<n>`` (one constraint, k = 0) or
+    ``lambda_<n>_<k>``; with ``effective``, the ``eff_`` columns of the same form instead."""
+    prefix = "eff_" if effective else ""
+    out = {}
+    for name in names:
+        if not name.startswith(prefix):
+            continue
+        m = _MULTIPLIER.fullmatch(name[len(prefix):])
+        if m is not None:
+            out[(int(m.group(1)), int(m.group(2) or 0))] = name
+    return out
+
+
+def agents_listed(header: list[str], row: list[str]) -> set[int]:
+    """The agents with a multiplier in one row of metrics.csv (``header``'s columns)."""
+    at = {name: i for i, name in enumerate(header)}
+    return {n for (n, _k), name in multiplier_columns(header).items()
+            if at[name] < len(row) and row[at[name]] != ""}
 
 
 class MetricsFile:

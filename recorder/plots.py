@@ -9,6 +9,8 @@ import os
 
 import numpy as np
 
+from .metrics import multiplier_columns
+
 
 def read_metrics(path: str) -> dict[str, np.ndarray]:
     with open(path, newline="") as fh:
@@ -39,18 +41,17 @@ def draw_figures(run_dir: str) -> list[str]:
     t = cols["round"]
     written = []
 
-    lam_cols = [c for c in cols if c.startswith("lambda_") and c[7:].replace("_", "").isdigit()]
     # lambda_<n> with one constraint, lambda_<n>_<k> with several: a panel per constraint
-    K = max([int(c.split("_")[2]) + 1 for c in lam_cols if c.count("_") == 2], default=1)
+    lam_cols = multiplier_columns(cols)
+    K = max([k + 1 for _n, k in lam_cols], default=1)
     lam_star = (lp or {}).get("lambda_star")
     fig, axes = plt.subplots(K + 1, 1, figsize=(7, 3 + 3 * K), sharex=True,
                              gridspec_kw={"height_ratios": [3] * K + [2]})
     for k, ax in enumerate(axes[:K]):
-        for c in lam_cols:
-            parts = c.split("_")
-            if (K > 1 and (len(parts) != 3 or int(parts[2]) != k)) or np.all(np.isnan(cols[c])):
+        for (n, kk), c in sorted(lam_cols.items()):
+            if kk != k or np.all(np.isnan(cols[c])):
                 continue
-            line, = ax.plot(t, cols[c], lw=1.0, label=f"agent {parts[1]}")
+            line, = ax.plot(t, cols[c], lw=1.0, label=f"agent {n}")
             eff = cols.get("eff_" + c)
             if eff is not None and not np.all(np.isnan(eff)):  # what step 1 uses (PID)
                 ax.plot(t, eff, lw=0.6, ls=":", color=line.get_color())
@@ -60,7 +61,7 @@ def draw_figures(run_dir: str) -> list[str]:
                        label=rf"LP $\lambda^*$ = {lam_star[k]:.4g}")
         ax.set_ylabel(r"local multiplier $\lambda_n^t$" + (f" (constraint {k + 1})" if K > 1
                                                           else ""))
-        if any("eff_" + c in cols for c in lam_cols):
+        if any("eff_" + c in cols for c in lam_cols.values()):
             ax.set_title("solid: gossiped; dotted: effective (what step 1 uses)", fontsize=8)
         ax.legend(fontsize=8, ncol=3)
         ax.grid(alpha=0.3)

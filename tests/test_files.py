@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import stat
+import tempfile
 
 import pytest
 
@@ -155,3 +156,31 @@ def test_a_recorder_checkpoint_of_an_earlier_cmarl_keeps_its_events(tmp_path):
     rec.close()
     again = recorder()
     assert again.events == events and again.restarts == restarts  # once each, from the log
+
+
+def test_multiplier_columns_are_read_for_one_and_for_several_constraints():
+    """recorder/metrics.multiplier_columns and agents_listed, which the figures, lab.targets
+    and the netlab soak's count of short rows read metrics.csv with: lambda_<n> for K = 1,
+    lambda_<n>_<k> for K > 1, the effective ones apart, and the summary columns never."""
+    from cmarl.netlab import rows_missing_an_agent
+    from recorder.metrics import MetricsFile, agents_listed, multiplier_columns
+
+    for K in (1, 2):
+        with tempfile.TemporaryDirectory() as d:
+            m = MetricsFile(d, max_agents=12, n_constraints=K, effective=True)
+            header = m.header
+            m.close()
+        cols = multiplier_columns(header)
+        assert sorted(cols) == [(n, k) for n in range(12) for k in range(K)]
+        eff = multiplier_columns(header, effective=True)
+        assert sorted(eff) == sorted(cols) and all(v.startswith("eff_") for v in eff.values())
+        assert not {"lambda_mean", "lambda_spread"} & set(cols.values())
+        row = [""] * len(header)
+        row[0], row[1] = "10", "2"
+        for n in (3, 11):  # agents 3 and 11 listed, every constraint
+            for k in range(K):
+                row[header.index(cols[(n, k)])] = "1.5"
+        assert agents_listed(header, row) == {3, 11}
+        short = list(row)
+        short[0], short[1] = "20", "3"  # counts 3 live, lists 2: a row that lost an agent
+        assert rows_missing_an_agent(header, [row, short]) == ["20"]
