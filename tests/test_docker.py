@@ -47,13 +47,28 @@ class Compose:
     def ids(self, service: str) -> list[str]:
         return self("ps", "-q", service).stdout.split()
 
+    def state(self, service: str) -> str:
+        """What a failure message needs of ``service``'s container: its state, exit code,
+        restart count, start and end times, and its last log lines with their times."""
+        cids = self("ps", "-a", "-q", service, check=False).stdout.split()
+        if not cids:
+            return f"{service}: no container"
+        st = subprocess.run(["docker", "inspect", "-f", "{{.State.Status}} "
+                             "exit={{.State.ExitCode}} restarts={{.RestartCount}} "
+                             "started={{.State.StartedAt}} finished={{.State.FinishedAt}}",
+                             cids[0]], capture_output=True, text=True, timeout=60)
+        logs = subprocess.run(["docker", "logs", "-t", "--tail", "20", cids[0]],
+                              capture_output=True, text=True, timeout=60)
+        return f"{service}: {st.stdout.strip()}\n{(logs.stdout + logs.stderr)[-2000:]}"
+
     def recorder_done(self, timeout: float = 300.0) -> dict:
-        """Wait for the recorder container to exit 0 (its logs say why not) and return the
-        run's summary.json."""
+        """Wait for the recorder container to exit 0 (its logs, and the router's state, say
+        why not) and return the run's summary.json."""
         (recorder,) = self.ids("recorder")
         r = subprocess.run(["docker", "wait", recorder], capture_output=True, text=True,
                            timeout=timeout)
-        assert r.stdout.strip() == "0", self("logs", "recorder", check=False).stdout[-3000:]
+        assert r.stdout.strip() == "0", (self("logs", "-t", "recorder", check=False).stdout[-3000:]
+                                         + "\n" + self.state("router"))
         with open(os.path.join(self.runs, self.run_id, "summary.json")) as fh:
             return json.load(fh)
 
@@ -294,7 +309,10 @@ def test_killed_router_env_topology_and_recorder_restart_and_the_run_is_unchange
         keys = Keys(c.run_id)
         kills = (("router", 300), ("env", 600), ("topology", 900), ("recorder", 1200))
         for service, at in kills:
-            w = _client(f"tcp/127.0.0.1:{c.port}")
+            try:
+                w = _client(f"tcp/127.0.0.1:{c.port}")
+            except Exception as exc:  # the router unreachable: say in what state it is
+                raise AssertionError(f"{exc}\n{c.state('router')}") from None
             _until_round(w, keys, at)
             w.close()
             _kill_until_restarted(c, service)
