@@ -20,7 +20,7 @@ import uuid
 from environment import game_from_config
 from environment.evaluation import Bound, run_bound
 from recorder.recorder import Recorder
-from recorder.summary import finish_recorded_run
+from recorder.summary import finish_interrupted_run, finish_recorded_run
 from runtime.config import Config, ConfigError, max_agents
 from runtime.files import atomic_write, write_json
 from runtime.keys import Keys
@@ -246,6 +246,26 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
     children = Children(out_dir, env={"CMARL_ZENOH_MODE": zenoh_mode(cfg)})
     transport = None
     recorder = None
+    started = None
+
+    def shut_down() -> None:
+        """Stop every role (the Stop message, then signals) and close our session."""
+        nonlocal transport
+        if transport is not None:
+            try:
+                transport.put(keys.stop, Stop("launcher stopping").encode())
+            except Exception:
+                pass
+            if recorder is not None:
+                recorder.close()
+            transport.close()
+            transport = None
+        children.stop_all(grace=3.0)
+
+    def summary_extra(recorder) -> dict:
+        return {"run_id": run_id, "endpoint": endpoint, **({"secure": True} if secure else {}),
+                **({"restarts": recorder.restarts} if recorder.restarts else {})}
+
     try:
         # Every child first, our own session after: no process is forked once a session
         # exists here. The environment starts the game only when the recorder's token is up.
@@ -275,7 +295,6 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         log = (lambda text: None) if quiet else None
         recorder = Recorder.from_config(cfg, game, transport, keys, out_dir, log=log)
         recorder.start()
-        started = None
         ready = False
         seen_roles: set[str] = set()  # every role whose token has been up, if only once
 
@@ -293,7 +312,6 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         supervised = {role: children.role(role)[0]
                       for role in (*router_names, "topology", "env")[
                           :len(router_names) + (2 if role_checkpoints else 0)]}
-        restarts = recorder.restarts  # status shows them; summary.json lists them
         count = {role: 0 for role in supervised}
         mine = children.role("agent")
         stall_limit = max(60.0, 3 * cfg.round_deadline)
@@ -374,19 +392,25 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         transport = None
         children.stop_all()
         return finish_recorded_run(cfg, out_dir, game, bound, recorder, wall,
-                                   extra={"run_id": run_id, "endpoint": endpoint,
-                                          **({"secure": True} if secure else {}),
-                                          **({"restarts": restarts} if restarts else {})},
-                                   figures=figures)
-    finally:
-        if transport is not None:
+                                   extra=summary_extra(recorder), figures=figures)
+    except KeyboardInterrupt as exc:
+        # a signal: the roles stop first, then what the rows so far say is written
+        why = str(exc) or "SIGINT"
+        shut_down()
+        if recorder is not None and recorder.final is not None:
+            wall = time.perf_counter() - (started or time.perf_counter())
             try:
-                transport.put(keys.stop, Stop("launcher stopping").encode())
-            except Exception:
-                pass
-            if recorder is not None:
-                recorder.close()
-            transport.close()
-        children.stop_all(grace=3.0)
+                s = finish_interrupted_run(cfg, out_dir, game, bound, recorder, wall, why,
+                                           figures=figures, extra=summary_extra(recorder))
+                print(f"cmarl: stopped by {why} at round {s['round_reached']} of {cfg.steps}; "
+                      f"{out_dir}/summary.json says so (\"completed\": false)"
+                      + ("" if s["evaluated_at"] is None else
+                         f", with the exact evaluation of round {s['evaluated_at']}"),
+                      file=sys.stderr, flush=True)
+            except Exception as err:  # the interrupt is the news; this is said beside it
+                print(f"cmarl: no summary of the stopped run: {err}", file=sys.stderr)
+        raise
+    finally:
+        shut_down()
         for s, h in old.items():
             signal.signal(s, h)

@@ -39,7 +39,8 @@ def read(path, mode="rb"):
 
 # Keys the summary gained after the first files were recorded: checked by value, then left out of
 # the comparison with the recording (the files recorded later hold them)
-ADDED = {"game": "cournot", "evaluation": "exact", "lp_market": [0, 1, 2, 3, 4]}
+ADDED = {"game": "cournot", "evaluation": "exact", "lp_market": [0, 1, 2, 3, 4],
+         "completed": True}
 
 
 def summary_of(path):

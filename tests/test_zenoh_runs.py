@@ -242,10 +242,22 @@ def test_launcher_stops_every_child_on_a_signal(tmp_path, sig):
     run.proc.send_signal(sig)
     code = run.proc.wait(timeout=60)
     assert code == 130, code
+    err = run.proc.stderr.read().decode(errors="replace")
     # no orphans: every child of the run is gone (reaped by the launcher, so no zombie either)
     alive = [pid for pid in pids if run.owns(pid)]
     assert alive == []
     run.stop()
+    # what the rows so far say, marked as not the run's end
+    s = run.summary()
+    body = rows(run.out_dir)
+    assert s["completed"] is False and s["interrupted"] == sig.name
+    assert s["round_reached"] == int(body[-1]["round"]) >= 100
+    assert s["metrics_rows"] == len(body) == s["round_reached"] // 10 + 1
+    evaluated = [int(r["round"]) for r in body if r["J"] != ""]
+    assert s["evaluated_at"] == evaluated[-1] and s["J"] == float(
+        next(r["J"] for r in body if int(r["round"]) == evaluated[-1]))
+    assert s["steps"] == 1000000 and s["live_agents"] == [0, 1, 2, 3, 4]
+    assert f"stopped by {sig.name} at round {s['round_reached']}" in err, err
 
 
 def test_a_frozen_agent_is_dropped_after_its_lease_and_ends_when_resumed(tmp_path):
