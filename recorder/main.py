@@ -15,7 +15,7 @@ from runtime.messages import Stop
 from runtime.shell import checkpoint_of, restart_reason, serve, session_for, setup
 
 from .recorder import Recorder
-from .summary import finish_recorded_run
+from .summary import finish_interrupted_run, finish_recorded_run
 
 
 def main(args) -> int:
@@ -49,6 +49,17 @@ def main(args) -> int:
             # the run cannot complete without us: end every role (and a compose stack's
             # router) rather than leave them waiting
             t.put(keys.stop, Stop(f"the recorder ended: {why}").encode())
+            if why in ("SIGTERM", "SIGINT") and role.final is not None:
+                # `docker compose down` mid-run: the rows so far, marked as not the run's end
+                wall = time.perf_counter() - clock.get("start", time.perf_counter())
+                try:
+                    s = finish_interrupted_run(cfg, args.out, game, bound, role, wall, why,
+                                               extra={"run_id": args.run,
+                                                      **({"restarts": role.restarts}
+                                                         if role.restarts else {})})
+                    role.log(f"summary.json of the rows so far (round {s['round_reached']})")
+                except Exception as exc:  # the signal is the news; this is said beside it
+                    role.log(f"no summary of the stopped run: {exc}")
             return 1
         wall = time.perf_counter() - clock["start"]
         t.put(keys.stop, Stop("run complete").encode())

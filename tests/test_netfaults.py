@@ -159,3 +159,23 @@ def test_the_lab_ends_its_processes_with_term_then_kill(tmp_path):
     assert not (tmp_path / "exit-2").exists()
     assert [p.returncode for p in procs] == [0, 0, -signal.SIGKILL]
     assert time.monotonic() - started < 30.0
+
+
+def test_a_recorder_stopped_by_sigterm_writes_a_summary_of_the_rows_so_far(tmp_path):
+    """`docker compose down` mid-run, as a standalone recorder sees it: SIGTERM. It stops every
+    role and writes summary.json from its last whole row, marked as not the run's end."""
+    out = str(tmp_path / "run")
+    cfg = load_config("paper", None, {"steps": 100000, "eval_every": 200, "log_every": 10})
+    with NetLab() as lab:
+        run = NetRun(lab, cfg, out).start()
+        wait_for(run, lambda: run.last_round() >= 300, 180, "round 300")
+        rec = run.roles["recorder"]
+        rec.terminate()
+        assert rec.wait(timeout=60) == 1  # the run did not complete
+    s = summary(out)
+    rows = run.rows()
+    assert s["completed"] is False and s["interrupted"] == "SIGTERM"
+    assert s["round_reached"] == int(rows[-1][0]) >= 300
+    assert s["metrics_rows"] == len(rows) and s["steps"] == 100000
+    assert s["evaluated_at"] == max(int(r[0]) for r in rows if int(r[0]) % 200 == 0)
+    assert s["live_agents"] == [0, 1, 2, 3, 4] and s["J"] is not None
