@@ -36,6 +36,11 @@ from .rule import State
 
 RECORDER = "recorder"  # in our TokenGrace's schedule beside the neighbours' ids
 GOSSIP_WINDOW = 64  # rounds ahead a neighbour's gossip is buffered; further ahead is refused
+# Of the round deadline, the share an agent waits for a live neighbour's gossip. The environment
+# waits the whole deadline for our next action, which waits on this mixing: with the same wait,
+# the two deadlines expire together, and the environment dropped the agents that waited for a
+# silent neighbour rather than the silent one (every agent but it, one by one).
+GOSSIP_SHARE = 0.5
 # Reports kept to send again to a recorder that comes back. The environment starts no step while
 # the recorder is away, so only those of the steps in flight when it went are missed: a lease's
 # worth at most (a frozen or cut-off recorder). Kept: two leases at 1000 rounds/s, at least 256,
@@ -440,11 +445,12 @@ class AgentRole(Role):
         m = self.mixing
         if m is None or m.row is None or not m.expected:
             return
-        if now - m.started > self.cfg.round_deadline:
+        wait = GOSSIP_SHARE * self.cfg.round_deadline
+        if now - m.started > wait:
             box = self.inbox.get(m.round, {})
             late = sorted(m.expected - box.keys())
-            self.log(f"round {m.round}: no gossip from {late} within "
-                     f"{self.cfg.round_deadline} s; mixing without them")
+            self.log(f"round {m.round}: no gossip from {late} within {wait:g} s; mixing "
+                     f"without them")
             m.expected -= set(late)
             self._try_finish_mixing()
 

@@ -102,7 +102,8 @@ class Config:
     degree: int = _f(3, "matchings: random perfect matchings a round (neighbours at most)")
     weights_ahead: int = _f(32, "rounds of weights the topology service keeps sent ahead")
     # -- distributed runtime
-    round_deadline: float = _f(10.0, "seconds a role waits for a live agent before dropping it")
+    round_deadline: float = _f(10.0, "seconds a role waits for a live agent before dropping it "
+                               "(an agent waits half of it for a neighbour's gossip)")
     lease_ms: int = _f(2000, "Zenoh transport lease on every process (failure detection)")
     token_grace: float = _f(5.0, "client mode: seconds a lost liveliness token has to come back "
                             "(a router restarted or failed over) before its role counts as gone")

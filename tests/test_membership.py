@@ -539,3 +539,28 @@ def test_the_pipeline_completes_round_k_minus_2_with_observation_k():
     assert p.done
     p.take(Observation(40, 3, None, None, 2, None, None))  # readmitted: a fresh start
     assert (p.round, p.done, p.before) == (40, False, None)
+
+
+def test_a_neighbour_that_acts_but_never_gossips_costs_time_but_nobody_is_dropped(tmp_path):
+    """agent/role.GOSSIP_SHARE: agents wait half the round deadline for a neighbour's gossip,
+    the environment the whole of it for their actions, which wait on that mixing. With equal
+    waits the two expired together, and the environment dropped every agent that waited for
+    the silent one (0, 2, 3 and 4, one by one) and kept it."""
+    steps = 700
+    run, now = make(tmp_path, "s", steps=steps, round_deadline=5.0)
+    run.advance(until=600)
+    silent = next(a for a in run.agents if a.id == 1)
+    put = silent.transport.put
+    silent.transport.put = lambda key, payload: None if "/gossip/" in key else put(key, payload)
+    for _ in range(4 * steps):  # each wait is bounded: the run ends
+        if run.env.finished and all(a.finished for a in run.agents):
+            break
+        now[0] += 3.0  # past an agent's wait (2.5 s), within the environment's (5 s)
+        for role in (run.env, *run.agents):
+            if not role.finished:
+                role.poll(now[0])
+        run.advance()
+    s = run.finish(figures=False)
+    assert s["events"] == [] and s["live_agents"] == [0, 1, 2, 3, 4]
+    body = rows(tmp_path / "s")
+    assert int(body[-1]["round"]) == steps and all(r["live"] == "5" for r in body)
