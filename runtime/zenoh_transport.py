@@ -117,9 +117,6 @@ def unlinger_zenoh_sockets(every: float = UNLINGER_EVERY) -> None:
     threading.Thread(target=run, daemon=True, name="cmarl-unlinger").start()
 
 
-CONNECT_ATTEMPT_MS = 5000  # how long one attempt to reach a router may take
-
-
 def make_config(mode: str = "peer", connect: list[str] | None = None,
                 listen: list[str] | None = None, lease_ms: int = 2000,
                 config_file: str | None = None) -> zenoh.Config:
@@ -141,13 +138,7 @@ def make_config(mode: str = "peer", connect: list[str] | None = None,
             # back-off); a router meshed with others starts while they may be down, and keeps
             # trying to reach them
             conf.insert_json5("connect/exit_on_failure", json.dumps({mode: mode != "router"}))
-            # An attempt that is refused (no router on the port) fails at once whatever this
-            # is; one that is answered slowly must not be given up too early. With 1 s, a
-            # router just restarted under load, with every role reconnecting at once, answered
-            # no one: each attempt timed out (18 in 31.6 s) and was made again, adding to the
-            # handshakes it was still working through.
-            conf.insert_json5("connect/timeout_ms", json.dumps({mode: CONNECT_ATTEMPT_MS
-                                                                if mode != "router" else 1000}))
+            conf.insert_json5("connect/timeout_ms", json.dumps({mode: 1000}))
             if mode == "router":
                 conf.insert_json5("connect/retry", json.dumps(
                     {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
