@@ -43,6 +43,9 @@ def main(args) -> int:
             return role.complete
 
         why = serve(role, t, flag, watch_parent=False, until=complete)
+        extra = {"run_id": args.run}
+        if role.restarts:
+            extra["restarts"] = role.restarts
         if why != "finished":
             role.flush_all()
             role.log(f"exits: {why} at round {role.last_row}")
@@ -54,18 +57,13 @@ def main(args) -> int:
                 wall = time.perf_counter() - clock.get("start", time.perf_counter())
                 try:
                     s = finish_interrupted_run(cfg, args.out, game, bound, role, wall, why,
-                                               extra={"run_id": args.run,
-                                                      **({"restarts": role.restarts}
-                                                         if role.restarts else {})})
+                                               extra=extra)
                     role.log(f"summary.json of the rows so far (round {s['round_reached']})")
                 except Exception as exc:  # the signal is the news; this is said beside it
                     role.log(f"no summary of the stopped run: {exc}")
             return 1
         wall = time.perf_counter() - clock["start"]
         t.put(keys.stop, Stop("run complete").encode())
-        extra = {"run_id": args.run}
-        if role.restarts:
-            extra["restarts"] = role.restarts
         if role.resumed:
             extra["steps_per_s"] = (cfg.steps - max(role.first_row, 0)) / wall \
                 if wall > 0 else None

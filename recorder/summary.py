@@ -114,32 +114,32 @@ def finish_recorded_run(cfg: Config, out_dir: str, game, bound: Bound, recorder,
 
 def finish_interrupted_run(cfg: Config, out_dir: str, game, bound: Bound, recorder,
                            wall: float, why: str, extra: dict | None = None,
-                           figures: bool = True) -> dict | None:
-    """summary.json (and the figures) of a run stopped before its last round, marked
-    ``"completed": false``: the round its last whole row reached, and the exact J and G of
-    its last evaluation with the round they are of. None if no row was written yet."""
-    final = recorder.final
-    if final is None:
-        return None
+                           figures: bool = True) -> dict:
+    """summary.json (and the figures) of a run stopped before its last round, from a recorder
+    that has written a row, marked ``"completed": false``: the round its last whole row
+    reached, and the exact J and G of its last evaluation with the round they are of."""
     last = recorder.last_eval  # (round, J, G) or None
-    view = _Rows({**final, "J": last[1] if last else None,
-                  "G": None if last is None else np.asarray(last[2], dtype=float),
-                  "policy": None}, recorder.rows_written)
+    final = {**recorder.final, "J": last[1] if last else None,
+             "G": None if last is None else np.asarray(last[2], dtype=float), "policy": None}
     reached = recorder.last_row
-    events = [(e["round"], e["agent"], e["event"], e["reason"]) for e in recorder.events]
-    return finish_run(cfg, out_dir, game, bound, view, wall, transport="zenoh",
-                      live=final["ids"], events=events,
-                      dropped=sum(recorder.dropped.values()), figures=figures, extra={
-                          **(extra or {}), "completed": False, "interrupted": why,
-                          "round_reached": reached, "evaluated_at": last[0] if last else None,
-                          "steps_per_s": reached / wall if wall > 0 else None})
+    return finish_recorded_run(cfg, out_dir, game, bound, _WithFinal(recorder, final), wall,
+                               figures=figures, extra={
+                                   **(extra or {}), "completed": False, "interrupted": why,
+                                   "round_reached": reached,
+                                   "evaluated_at": last[0] if last else None,
+                                   # over the rounds this recorder saw (one resumed saw fewer)
+                                   "steps_per_s": (reached - max(recorder.first_row, 0)) / wall
+                                   if wall > 0 else None})
 
 
-class _Rows:
-    """What finish_run reads of a metrics file: a given ``final`` and row count."""
+class _WithFinal:
+    """A recorder as finish_recorded_run reads it, with another ``final`` row."""
 
-    def __init__(self, final: dict, rows_written: int):
-        self.final, self.rows_written = final, rows_written
+    def __init__(self, recorder, final: dict):
+        self._recorder, self.final = recorder, final
+
+    def __getattr__(self, name):
+        return getattr(self._recorder, name)
 
 
 def _market_note(s: dict) -> str:
