@@ -313,7 +313,7 @@ class NetRun:
             return set()
         from recorder.metrics import agents_listed
 
-        return agents_listed(lines[0].split(","), lines[-1].split(","))
+        return agents_listed(lines[0].split(","), [lines[-1].split(",")])[0]
 
     def failed(self) -> str | None:
         """Why the run cannot go on: a core role that exited early."""
@@ -439,7 +439,8 @@ def rows_missing_an_agent(header: list[str], rows: list[list[str]]) -> list[str]
     data lost without a word."""
     from recorder.metrics import agents_listed
 
-    return [r[0] for r in rows if int(r[1]) != len(agents_listed(header, r))]
+    return [r[0] for r, listed in zip(rows, agents_listed(header, rows))
+            if int(r[1]) != len(listed)]
 
 
 def main(argv=None) -> int:

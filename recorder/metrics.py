@@ -48,11 +48,11 @@ def multiplier_columns(names, effective: bool = False) -> dict[tuple[int, int], 
     return out
 
 
-def agents_listed(header: list[str], row: list[str]) -> set[int]:
-    """The agents with a multiplier in one row of metrics.csv (``header``'s columns)."""
+def agents_listed(header: list[str], rows: list[list[str]]) -> list[set[int]]:
+    """For each row of metrics.csv (``header``'s columns), the agents with a multiplier in it."""
     at = {name: i for i, name in enumerate(header)}
-    return {n for (n, _k), name in multiplier_columns(header).items()
-            if at[name] < len(row) and row[at[name]] != ""}
+    cells = [(n, at[name]) for (n, _k), name in multiplier_columns(header).items()]
+    return [{n for n, i in cells if i < len(row) and row[i] != ""} for row in rows]
 
 
 class MetricsFile:

@@ -180,7 +180,7 @@ def test_multiplier_columns_are_read_for_one_and_for_several_constraints():
         for n in (3, 11):  # agents 3 and 11 listed, every constraint
             for k in range(K):
                 row[header.index(cols[(n, k)])] = "1.5"
-        assert agents_listed(header, row) == {3, 11}
+        assert agents_listed(header, [row]) == [{3, 11}]
         short = list(row)
         short[0], short[1] = "20", "3"  # counts 3 live, lists 2: a row that lost an agent
         assert rows_missing_an_agent(header, [row, short]) == ["20"]
