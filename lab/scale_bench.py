@@ -21,6 +21,8 @@ import sys
 import tempfile
 import time
 
+from runtime.config import ConfigError, parse_override
+
 from .bench import bench_config, cpu_times, share
 
 TICK = os.sysconf("SC_CLK_TCK")
@@ -127,7 +129,7 @@ def measure(n: int, seconds: float = 40.0, mode: str = "auto", extra: dict | Non
             r0 = r1 = None
             machine = [None, None]
             while proc.poll() is None:
-                rows = rows_written(metrics) * 10
+                rows = rows_written(metrics) * cfg.log_every
                 if r0 is None and rows >= steps // 4:
                     win.mark()
                     r0, machine[0] = rows, cpu_times()
@@ -146,7 +148,11 @@ def measure(n: int, seconds: float = 40.0, mode: str = "auto", extra: dict | Non
                                    f"{proc.stderr.read().decode().strip()[-400:]}")
         finally:
             if joiner is not None and joiner.poll() is None:
-                joiner.wait(timeout=60)  # it ends with the run's Stop
+                try:
+                    joiner.wait(timeout=60)  # it ends with the run's Stop
+                except subprocess.TimeoutExpired:
+                    joiner.kill()
+                    joiner.wait()
             if proc.poll() is None:
                 os.killpg(proc.pid, 15)
                 try:
@@ -164,7 +170,6 @@ def measure(n: int, seconds: float = 40.0, mode: str = "auto", extra: dict | Non
         "rounds_per_s": rounds / secs, "agent_rounds_per_s": agent_rounds / secs,
         "cpu_ms_per_agent_round": 1e3 * sum(cpu.values()) / agent_rounds,
         "cpu_ms_per_agent_round_by_role": {r: 1e3 * c / agent_rounds for r, c in cpu.items()},
-        "cpu_ms_per_round_per_agent_process": 1e3 * cpu.get("agent", 0.0) / agent_rounds,
         "peak_mb_by_role": mem,
         "steal_share": share(*machine, "steal"),
         "idle_share": share(*machine, "idle"),
@@ -248,11 +253,8 @@ def main(argv=None) -> int:
         sizes = [int(s) for s in args.sizes.split(",")]
         if not sizes or min(sizes) < 2:
             raise ValueError("sizes must be integers >= 2")
-        extra = {}
-        for kv in args.set:
-            k, _, v = kv.partition("=")
-            extra[k] = json.loads(v) if v[:1] in "0123456789-[{\"tf" else v
-    except ValueError as exc:
+        extra = dict(parse_override(kv) for kv in args.set)
+    except (ValueError, ConfigError) as exc:
         print(f"lab.scale_bench: {exc}", file=sys.stderr)
         return 2
     print("| N | mode | rounds/s | agent-rounds/s | CPU ms / agent-round (all) | agent | env | "
@@ -263,6 +265,9 @@ def main(argv=None) -> int:
     for n in sizes:
         try:
             r = measure(n, args.seconds, args.mode, extra, faults=args.faults)
+        except ConfigError as exc:
+            print(f"lab.scale_bench: {exc}", file=sys.stderr)
+            return 2
         except RuntimeError as exc:
             print(f"lab.scale_bench: {exc}", file=sys.stderr)
             return 1

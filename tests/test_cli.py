@@ -301,6 +301,8 @@ def test_scale_bench_refuses_bad_sizes_and_draws_its_figure(tmp_path):
                          capture_output=True, text=True, cwd=REPO)
     assert bad.returncode == 2 and "lab.scale_bench:" in bad.stderr
     assert "Traceback" not in bad.stderr
+    # a key no config has: refused before any process starts
+    assert scale_bench.main(["--sizes", "5", "--set", "no_such_key=1"]) == 2
     one = {"agents": 5, "agent_rounds_per_s": 700.0, "cpu_ms_per_agent_round": 2.0,
            "cpu_ms_per_agent_round_by_role": {"agent": 1.5}}
     src = tmp_path / "r.json"
