@@ -14,7 +14,8 @@ import os
 
 import numpy as np
 
-from runtime.files import atomic_write
+from runtime import snapshots
+from runtime.files import _jsonable, atomic_write
 from runtime.seeds import generator_at
 
 
@@ -60,17 +61,33 @@ def checkpoint_path(directory: str, agent_id: int) -> str:
 
 
 def save(directory: str, agent_id: int, arrays: dict, rng: np.random.Generator,
-         round_done: int, run_id: str = "", cfg=None) -> str:
+         round_done: int, run_id: str = "", cfg=None, resume: dict | None = None) -> str:
     """Write ``arrays`` (a learner's ``state_arrays``), the generator, the round, and whose it
-    is: the run id and the learner keys of ``cfg``."""
+    is: the run id and the learner keys of ``cfg``. With ``resume`` (the role's
+    ``resume_fields`` at a resume point), the same file is also the agent's snapshot of that
+    point, under resume/ (runtime/snapshots.py), and its older ones beyond the last few go."""
     learner = "" if cfg is None else json.dumps(learner_config(cfg), sort_keys=True)
+    extra = {} if resume is None else \
+        {"resume": np.array(json.dumps(resume, default=_jsonable))}
     buf = io.BytesIO()
     np.savez(buf, **arrays, rng_state=np.array(json.dumps(rng.bit_generator.state)),
              round=np.array(round_done), agent=np.array(agent_id), run_id=np.array(run_id),
              learner_config=np.array(learner),
-             fingerprint=np.array("" if cfg is None else fingerprint(cfg)))
+             fingerprint=np.array("" if cfg is None else fingerprint(cfg)), **extra)
     path = checkpoint_path(directory, agent_id)
-    atomic_write(path, buf.getvalue())
+    if resume is None:
+        atomic_write(path, buf.getvalue())
+        return path
+    folder = snapshots.folder(directory)
+    point = snapshots.agent_path(folder, agent_id, round_done)
+    atomic_write(point, buf.getvalue())
+    # the same bytes as the agent's own checkpoint: a second name, renamed over the old one
+    tmp = os.path.join(directory, f".link-{agent_id}-{os.getpid()}")
+    if os.path.lexists(tmp):
+        os.unlink(tmp)
+    os.link(point, tmp)
+    os.replace(tmp, path)
+    snapshots.prune(folder, f"agent-{agent_id}", snapshots.KEEP_AGENT)
     return path
 
 
@@ -83,6 +100,51 @@ def load(directory: str, agent_id: int, learner, run_id: str | None = None, cfg=
     path = checkpoint_path(directory, agent_id)
     if not os.path.exists(path):
         return None
+    state, rng, round_done, _ = _read(path, agent_id, learner, run_id, cfg, warm_start)
+    return state, rng, round_done
+
+
+def load_point(directory: str, agent_id: int, point: int, learner, run_id: str, cfg):
+    """-> (state, rng, resume fields) of agent ``agent_id``'s snapshot of resume point
+    ``point`` (runtime/snapshots.py); CheckpointError if it is missing, damaged, of another
+    run or config, or not of that round."""
+    path = snapshots.agent_path(snapshots.folder(directory), agent_id, point)
+    if not os.path.exists(path):
+        raise CheckpointError(f"{path} does not exist: agent {agent_id} has no snapshot of "
+                              f"round {point}")
+    state, rng, round_done, fields = _read(path, agent_id, learner, run_id, cfg, False)
+    try:
+        if fields is None:
+            raise ValueError("it holds no resume fields")
+        check_fields(fields, point, cfg, learner)
+    except (ValueError, KeyError, TypeError, IndexError) as exc:
+        raise CheckpointError(f"{path} is damaged: {exc}") from None
+    if round_done != point:
+        raise CheckpointError(f"{path} is of round {round_done}, not {point}")
+    return state, rng, fields
+
+
+def check_fields(f: dict, point: int, cfg, learner) -> None:
+    """ValueError unless ``f`` is what AgentRole.resume_fields writes for round ``point``."""
+    if f["round"] != point:
+        raise ValueError(f"its fields are of round {f['round']}")
+    k, a = f["last_action"]
+    if not (isinstance(k, int) and isinstance(a, int) and k == point + 1 and 0 <= a):
+        raise ValueError("its last action is not of the step after the resume point")
+    obs = f["acted_on"]
+    if obs is None or obs["round"] != point + 1 or obs["members"] is None or \
+            len(obs["members"]) != len(obs["actions"]) or not isinstance(obs["state"], int):
+        raise ValueError("its last observation is not a whole one of the step after it")
+    p = f["pipeline"]
+    if p["round"] != point or p["before"] is None or p["after"] is None or \
+            len(p["before"][1]) != len(p["before"][2]) or \
+            len(p["after"][2]) != learner.b.size:
+        raise ValueError("its pipeline is not that of the resume point")
+    if not isinstance(f["first_gossip_round"], int):
+        raise ValueError("its first gossip round is not a round")
+
+
+def _read(path: str, agent_id: int, learner, run_id, cfg, warm_start: bool):
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
@@ -96,13 +158,14 @@ def load(directory: str, agent_id: int, learner, run_id: str | None = None, cfg=
         state = learner.restore(data)
         rng = generator_at(json.loads(str(data["rng_state"])))
         round_done = int(data["round"])
+        fields = json.loads(str(data["resume"])) if "resume" in data else None
     except CheckpointError:
         raise
     except ValueError as exc:
         raise CheckpointError(f"{path}: {exc}") from None
     except Exception as exc:
         raise CheckpointError(f"{path} is missing or has bad fields: {exc}") from None
-    return state, rng, round_done
+    return state, rng, round_done, fields
 
 
 def _check_owner(path: str, data: dict, run_id: str, cfg) -> None:

@@ -108,7 +108,13 @@ def open_and_join(args, keys: Keys, wanted, resume: bool = True):
             print(f"[agent {wanted}] no --checkpoint-dir: starts afresh (to resume a run's agent, "
                   f"pass --checkpoint-dir DIR/checkpoints of its run directory)",
                   file=sys.stderr, flush=True)
-        if wanted is not None and args.checkpoint_dir and resume:
+        point = getattr(args, "resume_point", None)
+        if point is not None:
+            if wanted is None or not args.checkpoint_dir:
+                raise TransportError("--resume-point needs --id and --checkpoint-dir")
+            saved = ckpt.load_point(args.checkpoint_dir, wanted, point,
+                                    learner_from_config(wanted, cfg, game), keys.run_id, cfg)
+        elif wanted is not None and args.checkpoint_dir and resume:
             saved = ckpt.load(args.checkpoint_dir, wanted, learner_from_config(wanted, cfg, game),
                               keys.run_id, cfg, getattr(args, "warm_start", False))
         reply = ask_to_join(t, keys, wanted, args.connect_timeout)
@@ -150,23 +156,29 @@ def main(args) -> int:
         if args.id_file:
             atomic_write(args.id_file, f"{n}\n".encode())
         t.use_inbox(keys.agent_inbox(n))
-        state = rng = None
+        state = rng = fields = None
         if saved is not None:
             state, rng, done = saved
-            print(f"[agent {n}] resumes from its checkpoint of round {done} (lambda = "
+            if isinstance(done, dict):  # a resume point's snapshot: its fields
+                fields, done = done, done["round"]
+            print(f"[agent {n}] resumes from its {'snapshot' if fields else 'checkpoint'} of "
+                  f"round {done} (lambda = "
                   + ", ".join(repr(float(x)) for x in state.multiplier) + ")",
                   file=sys.stderr, flush=True)
 
-        def save_checkpoint(agent):
+        def save_checkpoint(agent, resume=None):
             state, done = agent.committed
             ckpt.save(args.checkpoint_dir, agent.id, agent.learner.state_arrays(state), agent.rng,
-                      done, keys.run_id, cfg)
+                      done, keys.run_id, cfg, resume=resume)
 
         checkpoint = save_checkpoint if args.checkpoint_dir else None
 
         role = AgentRole.from_config(cfg, game, t, keys, n, state=state, rng=rng,
                                      first_gossip_round=reply.round, checkpoint=checkpoint,
                                      env_timeout=args.connect_timeout)
+        if fields is not None:
+            role.first_gossip_round = fields["first_gossip_round"]
+            role.resume_at(fields)
         if wanted is None:
             role.log(f"joined with id {n}; in the consensus weights from round {reply.round}")
         linger = {}

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from runtime import snapshots
 from runtime.config import Config, max_agents
 from runtime.keys import Keys
 from runtime.messages import Action, Gossip, Observation, Report, Weights
@@ -58,6 +59,20 @@ class _Mixing:
     row: tuple | None = None  # (ids, weights) after folding; None until the weights arrive
     expected: set = field(default_factory=set)
     started: float = 0.0
+
+
+def observation_fields(obs: Observation) -> dict:
+    """An observation's fields as JSON keeps them exactly (floats by their repr)."""
+    return {"round": obs.round, "members": None if obs.members is None else list(obs.members),
+            "actions": None if obs.actions is None else list(obs.actions), "state": obs.state,
+            "cost": obs.cost, "g": None if obs.constraint_costs is None else
+            [float(x) for x in obs.constraint_costs]}
+
+
+def observation_from(agent: int, f: dict) -> Observation:
+    return Observation(f["round"], agent, None if f["members"] is None else tuple(f["members"]),
+                       None if f["actions"] is None else tuple(f["actions"]), f["state"],
+                       f["cost"], None if f["g"] is None else np.asarray(f["g"], dtype=float))
 
 
 def fold_row(me: int, ids, weights, present) -> tuple[list, list, int]:
@@ -110,6 +125,7 @@ class AgentRole(Role):
         self.last_action = None
         self.acted_on: Observation | None = None  # the observation last_action answered
         self.rounds_done = 0
+        self.resumed_round: int | None = None  # set by resume_at
         # the state after the last completed round: what a checkpoint saves (mid-round, the
         # live state holds an unmixed critic and a multiplier not yet stepped)
         self.committed = (self.learner.state, first_gossip_round)
@@ -155,6 +171,8 @@ class AgentRole(Role):
                 return
         # our token lets the game start with us: last, once what we send can arrive
         self._handles.append(t.declare_token(self.keys.alive_agent(self.id)))
+        if self.resumed_round is not None:
+            self._report(self.resumed_round)
 
     def _await_reach(self) -> bool:
         """A put that no known subscriber matches is lost: before our token says we are here,
@@ -415,7 +433,9 @@ class AgentRole(Role):
             self._report(done)
         if self.checkpoint is not None and self.cfg.checkpoint_every and \
                 done % self.cfg.checkpoint_every == 0:
-            self.checkpoint(self)
+            # at a resume point, what restarts this agent exactly here with the whole run
+            self.checkpoint(self, self.resume_fields() if snapshots.is_point(self.cfg, done)
+                            else None)
         if self.pipeline.done and not self.waiting:
             self._finish()
             return
@@ -453,6 +473,41 @@ class AgentRole(Role):
                      f"without them")
             m.expected -= set(late)
             self._try_finish_mixing()
+
+    # -- resume points (runtime/snapshots.py) ------------------------------------------------------
+
+    def resume_fields(self) -> dict:
+        """Right after the commit of round R - 1: besides the learner's state and the
+        generator, what this agent holds of the game. Observation R + 1 (the one it acted on
+        last), its action, and its pipeline. A run resumed at R sends observation R + 1 again,
+        and the agent answers it as now."""
+        obs, p = self.acted_on, self.pipeline
+        return {
+            "round": self.committed[1], "first_gossip_round": self.first_gossip_round,
+            "last_action": list(self.last_action),
+            "acted_on": None if obs is None else observation_fields(obs),
+            "pipeline": {"round": p.round,
+                         "before": None if p.before is None else
+                         [p.before[0], list(p.before[1]), list(p.before[2])],
+                         "after": None if p.after is None else
+                         [p.after[0], p.after[1],
+                          None if p.after[2] is None else [float(x) for x in p.after[2]]]}}
+
+    def resume_at(self, fields: dict) -> None:
+        """Take up what ``resume_fields`` saved (checked by agent/checkpoint.py): round R
+        committed, observation R + 1 answered. The report of round R goes again once we start
+        (the recorder writes that row anew)."""
+        p = fields["pipeline"]
+        self.pipeline.round = p["round"]
+        b, a = p["before"], p["after"]
+        self.pipeline.before = None if b is None else (b[0], tuple(b[1]), tuple(b[2]))
+        self.pipeline.after = None if a is None else (
+            a[0], a[1], None if a[2] is None else np.asarray(a[2], dtype=float))
+        self.last_action = tuple(fields["last_action"])
+        self.acted_on = None if fields["acted_on"] is None else \
+            observation_from(self.id, fields["acted_on"])
+        self.committed = (self.learner.state, fields["round"])
+        self.resumed_round = fields["round"]
 
     # -- reporting --------------------------------------------------------------------------------
 

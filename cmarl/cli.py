@@ -107,6 +107,10 @@ def build_parser(lab: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--routers", type=_number_in(1, 8, int), default=1, metavar="R",
                    help="R Zenoh routers meshed with each other, every role connected to all "
                         "(default 1; docs/restarts.md)")
+    p.add_argument("--resume", metavar="DIR",
+                   help="continue the interrupted run of DIR from its last resume point, "
+                        "with its config (--set may change only round_deadline, lease_ms, "
+                        "token_grace; docs/restarts.md)")
 
     p = sub.add_parser("secure", help="write the credentials of a secure run started by hand "
                                       "or by compose")
@@ -187,6 +191,9 @@ def build_parser(lab: bool = True) -> argparse.ArgumentParser:
             p.add_argument("--warm-start", action="store_true",
                            help="resume from a checkpoint of another run or learner config "
                                 "(refused otherwise)")
+            p.add_argument("--resume-point", type=_number_in(1, 2**31 - 1, int), metavar="R",
+                           help="start from the snapshot of resume point R in --checkpoint-dir "
+                                "(cmarl run --resume: every role of the run resumes at R)")
             p.add_argument("--detached", action="store_true",
                            help="keep running when the process that started it exits")
             p.add_argument("--id-file", metavar="FILE",
@@ -297,7 +304,20 @@ def cmd_run(args) -> int:
 
     from .progress import Progress
 
-    cfg = _load(args)
+    plan = None
+    if args.resume:
+        from . import resume
+
+        given = [f"--{k.replace('_', '-')}" for k in ("preset", "config", "agents", "steps", "seed",
+                                                       "transport", "eval_every", "out")
+                 if getattr(args, k, None) is not None] + (["--secure"] if args.secure else [])
+        if given:
+            raise UsageError(f"--resume continues DIR with its own config and directory; "
+                             f"{', '.join(given)} cannot be given with it")
+        plan = resume.plan(args.resume, dict(parse_override(kv) for kv in args.set))
+        cfg, args.out = plan.cfg, args.resume
+    else:
+        cfg = _load(args)
     if args.routers > 1 and (args.secure or cfg.transport != "zenoh"):
         raise UsageError("--routers meshes the routers of an open Zenoh run; a secure run has "
                          "one router (restarted, and the roles reconnect: docs/restarts.md)")
@@ -325,7 +345,12 @@ def cmd_run(args) -> int:
     if args.secure and cfg.transport != "zenoh":
         raise UsageError("--secure guards the Zenoh transport; the loopback one never leaves "
                          "this process")
-    bar = Progress(cfg.steps, quiet=args.quiet)
+    if plan is not None:
+        resume.prepare(plan)
+        if not args.quiet:
+            print(f"cmarl run: resumes run {plan.run_id} at round {plan.point}, agents "
+                  f"{', '.join(map(str, plan.market))}")
+    bar = Progress(cfg.steps, quiet=args.quiet, initial=0 if plan is None else plan.point)
     try:
         if cfg.transport == "loopback":
             from .loopback_run import run_loopback
@@ -338,7 +363,7 @@ def cmd_run(args) -> int:
             summary = run_zenoh(cfg, out, progress=bar, quiet=args.quiet, bound=bound,
                                 secure=args.secure, routers=args.routers,
                                 figures=not args.no_figures,
-                                ready_line=args.print_ready or not args.quiet)
+                                ready_line=args.print_ready or not args.quiet, resume=plan)
     finally:
         bar.close()
     summary["rho"] = rho

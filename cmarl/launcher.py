@@ -187,7 +187,7 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
               run_id: str | None = None, endpoint: str | None = None,
               bound: Bound | None = None, secure: bool = False,
               role_checkpoints: bool = True, routers: int = 1, figures: bool = True,
-              ready_line: bool | None = None) -> dict:
+              ready_line: bool | None = None, resume=None) -> dict:
     """With ``secure``, DIR/secure/ gets the run's credentials (cmarl/secure.py), the router
     enforces its access control, and every role, this process included, is a client of it over
     mutual TLS with its own identity. ``role_checkpoints=False`` (for lab/supervision_bench.py):
@@ -195,16 +195,22 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
     ``routers`` > 1: that many routers meshed with each other (open runs), each role connected
     to all of them, each child listing them from a different one first (a client attaches to
     the first it reaches). ``ready_line``: print "cmarl: ready endpoint=E run=R dir=D" on
-    stdout once every role is up (default: unless ``quiet``)."""
+    stdout once every role is up (default: unless ``quiet``). ``resume``: a prepared
+    cmarl/resume.Plan of ``out_dir``: every role starts from its snapshot of that point."""
     if routers > 1 and secure:
         raise ConfigError("meshed routers are for open runs; a secure run has one router")
     game = game_from_config(cfg)
     bound = run_bound(cfg, game) if bound is None else bound
+    if resume is not None:
+        if secure:
+            raise ConfigError("a secure run cannot be resumed yet: its credentials name the "
+                              "router's first endpoint")
+        run_id = resume.run_id
     run_id = run_id or f"run-{uuid.uuid4().hex[:8]}"
     endpoint = endpoint or f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}"
     keys = Keys(run_id)
     ckpt_dir = os.path.join(out_dir, "checkpoints")
-    if os.path.isdir(ckpt_dir) and os.listdir(ckpt_dir):
+    if resume is None and os.path.isdir(ckpt_dir) and os.listdir(ckpt_dir):
         # the agents would resume from them: a new run must not warm-start silently
         raise ConfigError(f"{out_dir} holds the checkpoints of an earlier run; choose another "
                           f"--out (or remove {ckpt_dir})")
@@ -269,20 +275,24 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
     try:
         # Every child first, our own session after: no process is forked once a session
         # exists here. The environment starts the game only when the recorder's token is up.
-        resume = ["--checkpoint-dir", ckpt_dir] if role_checkpoints else []
+        saving = ["--checkpoint-dir", ckpt_dir] if role_checkpoints else []
         argvs = {
             **router_argvs,
-            "topology": ["topology", *common(1), "--config", config_path, *resume,
+            "topology": ["topology", *common(1), "--config", config_path, *saving,
                          *identity("topology")],
-            "env": ["env", *common(0), "--config", config_path, *resume, *identity("env")],
+            "env": ["env", *common(0), "--config", config_path, *saving, *identity("env")],
         }
         for name in router_names:
             children.start(name, argvs[name])
-        children.start("topology", argvs["topology"])
-        children.start("env", argvs["env"])
-        for n in range(cfg.agents):
+        why = {} if resume is None else \
+            {"CMARL_RESTART_REASON": f"cmarl run --resume at round {resume.point}"}
+        children.start("topology", argvs["topology"], env=why)
+        children.start("env", argvs["env"], env=why)
+        agents = list(range(cfg.agents)) if resume is None else resume.market
+        point = [] if resume is None else ["--resume-point", str(resume.point)]
+        for n in agents:
             children.start("agent", ["agent", *common(n), "--config", config_path, "--id",
-                                     str(n), "--checkpoint-dir", ckpt_dir,
+                                     str(n), "--checkpoint-dir", ckpt_dir, *point,
                                      *identity(f"agent-{n}")], agent=n)
         # this process is a role too (the recorder): the same mode as the others
         mode = "client" if zenoh_mode(cfg) == "client" else "peer"
@@ -293,7 +303,14 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         transport = ZenohTransport.open(conf, retry_for=30.0, inbox=keys.metrics_inbox,
                                         endpoint=endpoint if secure else None)
         log = (lambda text: None) if quiet else None
-        recorder = Recorder.from_config(cfg, game, transport, keys, out_dir, log=log)
+        # with the roles' checkpoints, ours too: a resume continues from it
+        recorder = Recorder.from_config(
+            cfg, game, transport, keys, out_dir, log=log,
+            checkpoint=os.path.join(ckpt_dir, "recorder.jsonl") if role_checkpoints else None)
+        if resume is not None:
+            from .resume import mark
+
+            mark(recorder, resume)
         recorder.start()
         ready = False
         seen_roles: set[str] = set()  # every role whose token has been up, if only once
@@ -303,7 +320,7 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
                 seen_roles.add(key.rsplit("/alive/", 1)[-1])
 
         transport.watch_liveliness(f"{keys.prefix}/alive/**", on_alive)
-        wanted = {"env", "topology", *(f"agent/{n}" for n in range(cfg.agents))}
+        wanted = {"env", "topology", *(f"agent/{n}" for n in agents)}
         # The supervised roles. The router: the roles are peers that reach each other directly
         # once introduced, so a run goes on without it (measured byte-identical); it is started
         # again on its endpoint, where the roles reconnect and joiners find the run. The
@@ -405,7 +422,9 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
                 print(f"cmarl: stopped by {why} at round {s['round_reached']} of {cfg.steps}; "
                       f"{out_dir}/summary.json says so (\"completed\": false)"
                       + ("" if s["evaluated_at"] is None else
-                         f", with the exact evaluation of round {s['evaluated_at']}"),
+                         f", with the exact evaluation of round {s['evaluated_at']}")
+                      + (f"; continue it with: cmarl run --resume {out_dir}"
+                         if role_checkpoints and not secure else ""),
                       file=sys.stderr, flush=True)
             except Exception as err:  # the interrupt is the news; this is said beside it
                 print(f"cmarl: no summary of the stopped run: {err}", file=sys.stderr)

@@ -9,6 +9,8 @@ from __future__ import annotations
 import os
 import time
 
+from agent import checkpoint as ckpt
+from agent.learner import learner_from_config
 from agent.role import AgentRole
 from environment import game_from_config
 from environment.evaluation import Bound, run_bound
@@ -30,7 +32,7 @@ class LoopbackRun:
 
     def __init__(self, cfg: Config, out_dir: str, quiet: bool = False, clock=None,
                  bound: Bound | None = None, checkpoints: str | None = None,
-                 tokens_follow_links: bool = False):
+                 tokens_follow_links: bool = False, resume=None):
         self.cfg = cfg
         self.out_dir = out_dir
         self.log = (lambda text: None) if quiet else None
@@ -43,9 +45,13 @@ class LoopbackRun:
         # (``LoopbackTransport.link``), and the roles give a lost token the config's grace
         self.tokens_follow_links = tokens_follow_links
         self.recorder = self._recorder()
-        self.agents = [AgentRole.from_config(cfg, self.game, self._transport(), self.keys, n,
-                                             log=self.log)
-                       for n in range(cfg.agents)]
+        if resume is not None:
+            from .resume import mark
+
+            mark(self.recorder, resume)
+        # ``resume`` (a cmarl/resume.Plan, prepared): every role from its snapshot of the point
+        self.agents = [self._agent(n, resume) for n in
+                       (range(cfg.agents) if resume is None else resume.market)]
         # with ``checkpoints`` (a folder), the environment, the topology and the recorder save
         # where they stand there, and ``restart`` can replace one by one resumed from its file
         self.topology = self._topology()
@@ -59,6 +65,27 @@ class LoopbackRun:
         t = LoopbackTransport(self.bus)
         t.tokens_follow_links = self.tokens_follow_links
         return t
+
+    def _agent(self, n: int, resume=None) -> AgentRole:
+        """Agent n; with ``checkpoints``, saving its checkpoints and resume points there as a
+        process does; with ``resume``, from its snapshot of that point."""
+        state = rng = fields = None
+        if resume is not None:
+            state, rng, fields = ckpt.load_point(
+                self.checkpoints, n, resume.point,
+                learner_from_config(n, self.cfg, self.game), self.keys.run_id, self.cfg)
+        agent = AgentRole.from_config(self.cfg, self.game, self._transport(), self.keys, n,
+                                      state=state, rng=rng, log=self.log,
+                                      checkpoint=self._save_agent if self.checkpoints else None)
+        if fields is not None:
+            agent.first_gossip_round = fields["first_gossip_round"]
+            agent.resume_at(fields)
+        return agent
+
+    def _save_agent(self, agent: AgentRole, resume=None) -> None:
+        state, done = agent.committed
+        ckpt.save(self.checkpoints, agent.id, agent.learner.state_arrays(state), agent.rng, done,
+                  self.keys.run_id, self.cfg, resume=resume)
 
     def _path(self, name: str) -> str | None:
         return None if self.checkpoints is None else os.path.join(self.checkpoints, name)
@@ -111,7 +138,8 @@ class LoopbackRun:
             raise RuntimeError(reply.reason)
         agent = AgentRole.from_config(self.cfg, self.game, t, self.keys, reply.agent,
                                       state=state, rng=rng, log=self.log,
-                                      first_gossip_round=reply.round)
+                                      first_gossip_round=reply.round,
+                                      checkpoint=self._save_agent if self.checkpoints else None)
         agent.clock = self.env.clock
         self.agents.append(agent)
         agent.start()
@@ -144,7 +172,9 @@ class LoopbackRun:
         events = [(e["round"], e["agent"], e["event"], e["reason"]) for e in self.recorder.events]
         return finish_run(self.cfg, self.out_dir, self.game, self.bound, self.recorder, self.wall,
                           transport="loopback", live=self.recorder.final["ids"],
-                          events=events, dropped=dropped, figures=figures)
+                          events=events, dropped=dropped, figures=figures,
+                          extra={"restarts": self.recorder.restarts}
+                          if self.recorder.restarts else None)
 
 
 def run_loopback(cfg: Config, out_dir: str, progress=None, quiet: bool = False,

@@ -12,10 +12,11 @@ class Progress:
     """Call it with the rounds done so far (a total that only grows); ``note`` adds a word at
     the bar's end (a sweep's runs done)."""
 
-    def __init__(self, total: int, what: str = "rounds", quiet: bool = False, stream=sys.stderr):
+    def __init__(self, total: int, what: str = "rounds", quiet: bool = False, stream=sys.stderr,
+                 initial: int = 0):
         tty = stream.isatty()
-        self.done = 0
-        self.bar = tqdm(total=total, unit=" " + what, unit_scale=True, file=stream,
+        self.done = initial  # a resumed run's bar starts where it stands
+        self.bar = tqdm(total=total, initial=initial, unit=" " + what, unit_scale=True, file=stream,
                         disable=quiet, mininterval=0.1 if tty else 5.0, dynamic_ncols=tty,
                         ascii=not tty, smoothing=0.0)
 

@@ -14,11 +14,13 @@ goes on exactly as if nothing had happened.
 
 from __future__ import annotations
 
+import os
 import time
 from collections import deque
 
 import numpy as np
 
+from runtime import snapshots
 from runtime.config import Config
 from runtime.files import StateFileError, StateLog, fields_of
 from runtime.keys import Keys
@@ -70,6 +72,9 @@ class EnvironmentServer(Role):
         self.events: deque[tuple[int, int, str, str]] = deque(maxlen=RECENT_EVENTS)
         self.recorder_lost = None  # the step at which the recorder's token went
         self.state_log = StateLog(checkpoint, self.KIND) if checkpoint else None
+        # the resume points' folder, beside the checkpoint
+        self.snapshots = snapshots.folder(os.path.dirname(os.path.abspath(checkpoint))) \
+            if checkpoint else None
         self.last = None  # (members, actions, costs, g) of the step that led to s^k
         self.fresh: set[int] = set()  # admitted at step k with a first observation
         self.final_pending = False  # resumed after the last step: its observations to resend
@@ -83,19 +88,30 @@ class EnvironmentServer(Role):
     # -- checkpoint -------------------------------------------------------------------------------
 
     def _save(self) -> None:
-        if self.state_log is None:
-            return
+        if self.state_log is not None:
+            self.state_log.save(self._doc())
+
+    def _doc(self) -> dict:
         last = None
         if self.last is not None:
             members, actions, costs, g = self.last
             last = {"members": list(members), "actions": list(actions),
                     "costs": None if costs is None else [float(c) for c in costs],
                     "g": None if g is None else np.asarray(g, float).tolist()}
-        self.state_log.save({
+        return {
             "run": self.keys.run_id, "seed": self.cfg.seed, "steps": self.cfg.steps,
             "k": self.k, "s": self.s, "rng": self.rng.bit_generator.state,
-            "market": self.market, "last": last, "fresh": sorted(self.fresh),
-            "finished": self.finished})
+            "market": list(self.market), "last": last, "fresh": sorted(self.fresh),
+            "finished": self.finished}
+
+    def _snapshot(self) -> None:
+        """At step R + 1 of a resume point R, before anything of it is sent: where a resumed
+        run restarts the game (runtime/snapshots.py)."""
+        r = self.k - 1
+        if self.snapshots is None or not snapshots.is_point(self.cfg, r):
+            return
+        snapshots.write_doc(snapshots.env_path(self.snapshots, r), self._doc())
+        snapshots.prune(self.snapshots, "env", snapshots.KEEP_ENV)
 
     def _restore(self, doc: dict, path: str) -> None:
         with fields_of(path):
@@ -345,6 +361,7 @@ class EnvironmentServer(Role):
         self.last = (members, actions, costs, g)
         self.fresh = set()
         self._save()
+        self._snapshot()
         for i, n in enumerate(members):
             self.transport.put(
                 self.keys.obs(n),

@@ -92,6 +92,8 @@ class Recorder(Role):
         self.resumed = False
         self.first_row = -1
         self.restart_reason = ""  # why we were restarted, as our supervisor tells it
+        self.restart_role = "recorder"  # "run": the whole run resumed (cmarl run --resume)
+        self.restart_round: int | None = None  # where that resume began (default: our last row)
         self.clock = time.monotonic
         self.grace = TokenGrace(0.0)  # from_config sets the run's
 
@@ -175,7 +177,9 @@ class Recorder(Role):
             raise StateFileError(str(exc)) from None
         self.first_row = self.last_row  # a resumed recorder times the rounds it saw
         if self.resumed:
-            self._remember("restart", {"role": "recorder", "round": self.last_row,
+            self._remember("restart", {"role": self.restart_role,
+                                       "round": self.last_row if self.restart_round is None
+                                       else self.restart_round,
                                        "reason": self.restart_reason or "resumed"})
             self.log(f"resumes after row {self.last_row} of {self.out_dir}/metrics.csv")
         self._save()

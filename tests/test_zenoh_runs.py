@@ -528,3 +528,53 @@ def test_a_wireless_run_with_two_constraints_is_the_same_on_every_engine(tmp_pat
     for f, z in zip(fast, loop):
         assert f.keys() == z.keys()
         assert all(f[k] == z[k] == "" or abs(float(f[k]) - float(z[k])) <= 1e-9 for k in f)
+
+
+RESUMED = {"steps": 6000, "seed": 5}
+
+
+def _children_gone(run: Launched, pids, timeout: float = 60.0) -> None:
+    """Children whose launcher was SIGKILLed end themselves when they see another parent: wait
+    for that (they must not outlive it), bounded."""
+    deadline = time.monotonic() + timeout
+    while any(run.owns(pid) for pid in pids):
+        assert time.monotonic() < deadline, \
+            f"children {[p for p in pids if run.owns(p)]} outlived their launcher"
+        time.sleep(0.1)
+
+
+@pytest.mark.twin("paper", **RESUMED)
+def test_a_run_resumed_after_sigkill_sigint_and_the_loss_of_every_process_is_unchanged(tmp_path):
+    """`cmarl run --resume DIR`, three times in one 6000-round run: after a SIGKILL of the
+    launcher near round 1500, a SIGINT near 3000, and a SIGKILL of the launcher and every child
+    at once near 4500. Each resume goes back to the last resume point (every 1000 rounds) and
+    on; metrics.csv ends byte for byte the loopback run's, every row once."""
+    out = str(tmp_path / "run")
+    run = Launched(out, *(a for k, v in RESUMED.items() for a in (f"--{k}", str(v))))
+    for at, how in ((1500, "launcher"), (3000, "SIGINT"), (4500, "all")):
+        w = Watcher(run)
+        try:
+            w.until_round(at)
+        finally:
+            w.close()
+        children = [p["pid"] for p in run.processes()]
+        if how == "SIGINT":
+            run.proc.send_signal(signal.SIGINT)
+            assert run.proc.wait(timeout=60) == 130
+            err = run.proc.stderr.read().decode(errors="replace")
+            assert f"continue it with: cmarl run --resume {out}" in err, err
+            assert run.summary()["completed"] is False
+        else:
+            for pid in [run.proc.pid] + (children if how == "all" else []):
+                os.kill(pid, signal.SIGKILL)
+            run.proc.wait(timeout=60)
+        _children_gone(run, children)
+        run.stop()
+        run = Launched(out, resume=True)
+    assert run.wait() == 0, run.stderr_text
+    s = run.summary()
+    assert s["completed"] is True
+    resumes = [r for r in s["restarts"] if r["role"] == "run"]
+    # a SIGINT stops the agents where they are: near 3000, they may not all have committed it
+    assert [r["round"] for r in resumes] in ([1000, 2000, 4000], [1000, 3000, 4000]), resumes
+    assert metrics(out) == loopback_metrics(out, tmp_path / "loop")

@@ -41,14 +41,15 @@ class Launched:
     rounds) the paper's dual makes simple to state. No figures drawn: test_cli checks them."""
 
     def __init__(self, out_dir: str, *args: str, timeout: float = 240.0, env: dict | None = None,
-                 python: str = sys.executable, cwd=REPO):
+                 python: str = sys.executable, cwd=REPO, resume: bool = False):
         """``python``: the interpreter of the launcher, and so of every role it starts (a
-        venv's); ``cwd``: where it runs."""
+        venv's); ``cwd``: where it runs; ``resume``: `cmarl run --resume out_dir` instead."""
         self.out_dir = out_dir
-        preset = [] if "--preset" in args else ["--preset", "paper"]
+        preset = [] if "--preset" in args or resume else ["--preset", "paper"]
+        where = ["--resume", out_dir] if resume else ["--transport", "zenoh", "--out", out_dir]
         self.proc = subprocess.Popen(
-            [python, "-m", "cmarl.cli", "run", "--transport", "zenoh", "--quiet",
-             "--print-ready", "--no-figures", "--out", out_dir, *preset, *args],
+            [python, "-m", "cmarl.cli", "run", *where, "--quiet",
+             "--print-ready", "--no-figures", *preset, *args],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=cwd,
             env=dict(os.environ, **(env or {})))
         self.timeout = timeout

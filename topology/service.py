@@ -16,10 +16,12 @@ there: it sends each live agent its rows again and goes on drawing the same matr
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import numpy as np
 
+from runtime import snapshots
 from runtime.config import Config, max_agents
 from runtime.files import StateFileError, StateLog, fields_of
 from runtime.keys import Keys
@@ -72,6 +74,8 @@ class TopologyService(Role):
         self.sent: dict[int, dict[int, tuple]] = {}  # agent -> round -> (ids, weights) not stale
         self.matrices_checked = 0
         self.state_log = StateLog(checkpoint, self.KIND) if checkpoint else None
+        self.snapshots = snapshots.folder(os.path.dirname(os.path.abspath(checkpoint))) \
+            if checkpoint else None
         self.resumed_at: float | None = None  # when a resumed service started
         self.restart_reason = ""  # why we were restarted, as our supervisor tells it
         self.grace = TokenGrace.of(cfg, transport)
@@ -88,6 +92,17 @@ class TopologyService(Role):
             "rng": self.rng.bit_generator.state,
             "sent": {str(n): {str(r): [ids, np.asarray(w, float).tolist()]
                               for r, (ids, w) in rows.items()} for n, rows in self.sent.items()}})
+
+    def _snapshot(self) -> None:
+        """Before the batch of rounds from ``sent_until`` is drawn, when it holds a resume
+        point: what draws the same rows from there on (runtime/snapshots.py). The rows out
+        before it are not needed: a resumed run starts at the resume point."""
+        first = self.sent_until
+        snapshots.write_doc(snapshots.topology_path(self.snapshots, first), {
+            "run": self.keys.run_id, "seed": self.cfg.seed, "members": self.members,
+            "sent_until": first, "env_round": min(self.env_round, first),
+            "rng": self.rng.bit_generator.state, "sent": {}})
+        snapshots.prune(self.snapshots, "topology", snapshots.KEEP_TOPOLOGY)
 
     def _restore(self, doc: dict, path: str) -> None:
         with fields_of(path):
@@ -247,6 +262,9 @@ class TopologyService(Role):
         target = self.env_round + self.cfg.weights_ahead
         batches = []
         while self.sent_until < target and not self.finished:
+            if self.snapshots is not None and \
+                    snapshots.points_in(self.cfg, self.sent_until, self.sent_until + self.batch):
+                self._snapshot()
             batches.append(self._draw_batch(self.sent_until, self.batch))
             self.sent_until += self.batch
         if batches:
