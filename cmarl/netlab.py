@@ -7,6 +7,8 @@ to the machine's own namespace: traffic stays on the bridge, and deleting the na
 removes every interface and firewall rule the lab made. Faults:
 
 - cut: drop everything on a host's link (iptables DROP, both ways); heal removes it;
+- pair cut: drop what one host sends to another (and, unless one way, what it gets from it),
+  both still reaching every other host;
 - loss p: drop each packet on a host's link with probability p (iptables statistic match);
 - latency d: the host's roles reach the router through a userspace TCP relay that holds each
   chunk d ms in each direction (this kernel has no netem), as Zenoh clients;
@@ -148,6 +150,26 @@ class NetLab:
         """Drop every packet to and from ``host`` on its link (a partition of one host)."""
         self._iptables(host, "-I", "INPUT", "1", "-i", "eth0", "-j", "DROP")
         self._iptables(host, "-I", "OUTPUT", "1", "-o", "eth0", "-j", "DROP")
+
+    def _pair_rules(self, a: str, b: str, one_way: bool) -> list[tuple]:
+        """The rules on ``a`` that drop what goes to ``b`` (and, unless ``one_way``, what comes
+        from it): a lost link between two hosts that both still reach everyone else."""
+        if a == b or a not in self.hosts or b not in self.hosts:
+            raise NetLabError(f"a pair cut needs two hosts of the lab, got {a!r} and {b!r}")
+        rules = [("OUTPUT", "-o", "eth0", "-d", self.address(b), "-j", "DROP")]
+        if not one_way:
+            rules.append(("INPUT", "-i", "eth0", "-s", self.address(b), "-j", "DROP"))
+        return rules
+
+    def cut_pair(self, a: str, b: str, one_way: bool = False) -> None:
+        """Drop the traffic between hosts ``a`` and ``b`` (a firewall rule or a NAT table
+        between two hosts); with ``one_way``, only what ``a`` sends to ``b``."""
+        for chain, *rule in self._pair_rules(a, b, one_way):
+            self._iptables(a, "-I", chain, "1", *rule)
+
+    def heal_pair(self, a: str, b: str, one_way: bool = False) -> None:
+        for chain, *rule in self._pair_rules(a, b, one_way):
+            self._iptables(a, "-D", chain, *rule)
 
     def loss(self, host: str, p: float) -> None:
         """Drop each packet to and from ``host`` with probability ``p``."""
@@ -332,10 +354,14 @@ class Soak:
     lease and then restart it, and random loss on one agent's link for a while. Each fault is recorded with the time, the
     round and the agent; ``effects`` matches them to the run's join and leave events."""
 
-    def __init__(self, run: NetRun, seed: int = 0, every: float = 10.0, max_live: int = 8):
+    def __init__(self, run: NetRun, seed: int = 0, every: float = 10.0, max_live: int = 8,
+                 pair_cuts: bool = False):
         import random
 
         self.run, self.rng, self.every, self.max_live = run, random.Random(seed), every, max_live
+        # with ``pair_cuts``, also a lost link between an agent and one other host (the
+        # recorder, the environment, the topology or another agent), one way or both
+        self.pair_cuts = pair_cuts
         self.faults: list[dict] = []
         self.pending: list[tuple[float, str, int]] = []  # (when, action, agent)
         self.lossy: set[int] = set()
@@ -375,6 +401,11 @@ class Soak:
                 self.run.lab.heal(f"agent-{n}")
                 self.lossy.discard(n)
                 self._note(now, "heal loss", n)
+            elif action.startswith("heal pair "):
+                _, _, a, b, one_way = action.split()
+                self.run.lab.heal_pair(a, b, one_way == "1")
+                self.frozen.discard(n)
+                self._note(now, "heal pair cut", n, hosts=[a, b])
             elif action == "reconnect":  # healed: it was dropped, so it restarts
                 self.run.lab.heal(f"agent-{n}")
                 run.stop_agent(n)
@@ -388,7 +419,8 @@ class Soak:
         busy = {n for _, _, n in self.pending}
         running = sum(1 for p in run.agents.values() if p.poll() is None)
         choices = ["kill", "freeze", "cut", "loss"] + (["add"] if running < self.max_live
-                                                       else [])
+                                                       else []) + \
+            (["pair", "pair"] if self.pair_cuts else [])
         fault = self.rng.choice(choices)
         idle = [n for n in live if n not in busy and n not in self.lossy]
         if fault == "add":
@@ -416,6 +448,14 @@ class Soak:
             self.frozen.add(n)  # not live for the choice of the next faults
             self._note(now, "cut", n, seconds=5.0)
             self.pending.append((now + 5.0, "reconnect", n))  # past the lease: it was dropped
+        elif fault == "pair":
+            others = ["recorder", "env", "topology"] + [f"agent-{m}" for m in idle if m != n]
+            other, one_way = self.rng.choice(others), self.rng.random() < 0.5
+            a, b = (f"agent-{n}", other) if self.rng.random() < 0.5 else (other, f"agent-{n}")
+            run.lab.cut_pair(a, b, one_way)
+            self.frozen.add(n)
+            self._note(now, "pair cut", n, hosts=[a, b], one_way=one_way, seconds=6.0)
+            self.pending.append((now + 6.0, f"heal pair {a} {b} {int(one_way)}", n))
         else:
             p = round(self.rng.uniform(0.01, 0.05), 3)
             run.lab.loss(f"agent-{n}", p)
@@ -443,6 +483,25 @@ def rows_missing_an_agent(header: list[str], rows: list[list[str]]) -> list[str]
             if int(r[1]) != len(listed)]
 
 
+def silent_drops(header: list[str], rows: list[list[str]], events: list[dict],
+                 log_every: int) -> list[str]:
+    """"round:agent" for each metrics.csv row that lacks an agent the row before it listed,
+    with no leave event of that agent near it: an agent gone from the rows without a word
+    (the ``live`` count of such a row agrees with what it lists)."""
+    from recorder.metrics import agents_listed
+
+    listed = agents_listed(header, rows)
+    out = []
+    for i in range(1, len(rows)):
+        before, r = int(rows[i - 1][0]), int(rows[i][0])
+        for m in sorted(listed[i - 1] - listed[i]):
+            if not any(e["agent"] == m and e["event"] == "leave" and
+                       before - 2 * log_every <= e["round"] <= r + 2 * log_every
+                       for e in events):
+                out.append(f"{r}:{m}")
+    return out
+
+
 def main(argv=None) -> int:
     """`python3 -m cmarl.netlab`: one run across simulated hosts, with faults from the start
     (--loss AGENT:P, --latency AGENT:MS) or at a round (--cut AGENT:ROUND:SECONDS, healed and
@@ -460,6 +519,14 @@ def main(argv=None) -> int:
     p.add_argument("--loss", action="append", default=[], metavar="AGENT:P")
     p.add_argument("--latency", action="append", default=[], metavar="AGENT:MS")
     p.add_argument("--cut", action="append", default=[], metavar="AGENT:ROUND:SECONDS")
+    p.add_argument("--cut-pair", action="append", default=[], metavar="A:B:ROUND[:one]",
+                   help="from ROUND on, drop what host A sends to host B and (unless :one) "
+                        "what it gets from it; hosts: router, topology, env, recorder, agent-N")
+    p.add_argument("--mode", choices=("peer", "client"), default="peer",
+                   help="Zenoh mode of every role (peers reach each other by address; clients "
+                        "only through the router)")
+    p.add_argument("--pair-cuts", action="store_true",
+                   help="with --soak: lost links between two hosts among the faults")
     p.add_argument("--time-limit", type=float, default=600.0, metavar="S")
     p.add_argument("--soak", action="store_true",
                    help="mixed faults (kill, add, freeze, cut, loss) about every --every "
@@ -476,6 +543,18 @@ def main(argv=None) -> int:
         latency = {int(a): float(b) for a, b in (x.split(":") for x in args.latency)}
         cuts = sorted((int(r), int(a), float(s)) for a, r, s in (x.split(":")
                                                                  for x in args.cut))
+        pairs = []
+        for x in args.cut_pair:
+            parts = x.split(":")
+            if len(parts) not in (3, 4) or (len(parts) == 4 and parts[3] != "one"):
+                raise ValueError(f"--cut-pair takes A:B:ROUND or A:B:ROUND:one, got {x!r}")
+            pairs.append((int(parts[2]), parts[0], parts[1], len(parts) == 4))
+        pairs.sort()
+        hosts = {"router", "topology", "env", "recorder",
+                 *(f"agent-{n}" for n in range(args.agents))}
+        for _, a, b, _ in pairs:
+            if a not in hosts or b not in hosts or a == b:
+                raise ValueError(f"--cut-pair needs two hosts of {sorted(hosts)}, got {a}:{b}")
         cfg = load_config(args.preset, None, {"agents": args.agents, "steps": args.steps,
                                               "checkpoint_every": 200,
                                               "eval_every": min(args.steps, 5000)})
@@ -490,22 +569,24 @@ def main(argv=None) -> int:
         return 2
     started = time.monotonic()
     try:
-        return _netrun(args, cfg, loss, latency, cuts, started)
+        return _netrun(args, cfg, loss, latency, cuts, started, pairs)
     except NetLabError as exc:
         print(f"cmarl netlab: {exc}", file=sys.stderr)
         return 1
 
 
-def _netrun(args, cfg, loss, latency, cuts, started) -> int:
+def _netrun(args, cfg, loss, latency, cuts, started, pairs=()) -> int:
     import json
     import time
 
+    pairs = list(pairs)
     with NetLab() as lab:
-        run = NetRun(lab, cfg, args.out, latency=latency).start()
+        run = NetRun(lab, cfg, args.out, latency=latency, mode=args.mode).start()
         for n, q in loss.items():
             lab.loss(f"agent-{n}", q)
         healed: list[tuple[float, int]] = []
-        soak = Soak(run, args.fault_seed, args.every) if args.soak else None
+        soak = Soak(run, args.fault_seed, args.every, pair_cuts=args.pair_cuts) \
+            if args.soak else None
         rec = run.roles["recorder"]
         while rec.poll() is None:
             now = time.monotonic()
@@ -518,6 +599,11 @@ def _netrun(args, cfg, loss, latency, cuts, started) -> int:
                 lab.cut(f"agent-{n}")
                 healed.append((now + secs, n))
                 print(f"round {run.last_round()}: cut agent {n} off for {secs:g} s", flush=True)
+            while pairs and run.last_round() >= pairs[0][0]:
+                _, a, b, one_way = pairs.pop(0)
+                lab.cut_pair(a, b, one_way)
+                print(f"round {run.last_round()}: cut what {a} sends to {b}"
+                      + ("" if one_way else " and what it gets from it"), flush=True)
             for due, n in [h for h in healed if h[0] <= now]:
                 healed.remove((due, n))
                 lab.heal(f"agent-{n}")
@@ -543,12 +629,15 @@ def _netrun(args, cfg, loss, latency, cuts, started) -> int:
         with open(os.path.join(args.out, "metrics.csv")) as fh:
             header = fh.readline().strip().split(",")
         short = rows_missing_an_agent(header, rows)
+        silent = silent_drops(header, rows, s["events"], cfg.log_every)
         s["soak"] = {"faults": len(soak.faults), "rows": len(rows),
                      "rows_expected": s["steps"] // cfg.log_every + 1,
-                     "rows_missing_an_agent": short[:20], "seconds": time.monotonic() - started}
+                     "rows_missing_an_agent": short[:20], "silent_drops": silent[:20],
+                     "seconds": time.monotonic() - started}
         write_json(os.path.join(args.out, "summary.json"), s)
         print(f"soak: {len(soak.faults)} faults, {len(rows)} rows of "
-              f"{s['soak']['rows_expected']}, {len(short)} rows missing an agent, final "
+              f"{s['soak']['rows_expected']}, {len(short)} rows missing an agent, "
+              f"{len(silent)} agents gone from the rows without an event, final "
               f"spread {s['lambda_spread']:.2e}")
     ratio = s.get("J_over_J_star")
     print(f"{s['steps']} rounds, {s['steps_per_s']:.1f} rounds/s, J/J* "

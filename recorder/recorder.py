@@ -81,6 +81,7 @@ class Recorder(Role):
         self.n_states, self.n_actions, self.critic_dim = shapes
         self.dead: set[int] = set()
         self.events: list[dict] = []
+        self.unreported: set[int] = set()  # market agents the rows are written without
         # of other roles: told by the role that resumed, or by the launcher (the router)
         self.restarts: list[dict] = []
         self.last_eval = None  # (round, J, G)
@@ -364,6 +365,20 @@ class Recorder(Role):
         return self.last_row == self.steps
 
     def _write_row(self, r: int, reports: dict[int, Report]) -> None:
+        # A row written without an agent of the market (its token lost to us at the run's end,
+        # or the run's Stop): never silently. Once per absence, an event says who and why: a
+        # dead process, or a link to us alone lost while it went on.
+        for n in sorted(n for n in self.market if self.joined_at.get(n, -1) < r
+                        and n not in reports and n not in self.unreported):
+            self.unreported.add(n)
+            why = ("its token was lost to the recorder" if n in self.dead else
+                   "the run stopped before its report came")
+            self.log(f"row {r}: written without agent {n}: {why}")
+            self._remember("event", {"round": r, "agent": n, "event": "leave",
+                                     "reason": f"no report from round {r} on reached the "
+                                               f"recorder ({why})"})
+            self._save()
+        self.unreported -= set(reports)  # back in a row: a later absence counts again
         ids = sorted(reports)
         lams = np.array([reports[n].multiplier for n in ids])
         critics = [reports[n].critic for n in ids]

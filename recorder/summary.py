@@ -178,6 +178,9 @@ def print_summary(s: dict, out: str, figures: bool = True) -> None:
         ("join/leave events", str(len(s.get("events", [])))),
         ("messages dropped", str(s.get("dropped_messages", 0))),
     ]
+    resumed = [r["round"] for r in s.get("restarts", []) if r.get("role") == "run"]
+    if resumed:  # cmarl run --resume: the rate and time are those since the last resume
+        rows.append(("resumed at round", ", ".join(map(str, resumed))))
     width = max(len(k) for k, _ in rows)
     print()
     print("-" * (width + 24))

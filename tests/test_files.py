@@ -184,3 +184,16 @@ def test_multiplier_columns_are_read_for_one_and_for_several_constraints():
         short = list(row)
         short[0], short[1] = "20", "3"  # counts 3 live, lists 2: a row that lost an agent
         assert rows_missing_an_agent(header, [row, short]) == ["20"]
+
+
+def test_silent_drops_finds_an_agent_gone_from_the_rows_without_a_leave_event():
+    from cmarl.netlab import silent_drops
+
+    cols = ["round", "live", "lambda_0", "lambda_1", "lambda_2", "lambda_mean"]
+    rows = [["0", "3", "1", "1", "1", "1"], ["10", "3", "1", "1", "1", "1"],
+            ["20", "2", "1", "", "1", "1"], ["30", "2", "1", "", "1", "1"]]
+    assert silent_drops(cols, rows, [], 10) == ["20:1"]
+    left = [{"round": 18, "agent": 1, "event": "leave", "reason": "deadline"}]
+    assert silent_drops(cols, rows, left, 10) == []
+    far = [{"round": 300, "agent": 1, "event": "leave", "reason": "later"}]
+    assert silent_drops(cols, rows, far, 10) == ["20:1"]

@@ -179,3 +179,54 @@ def test_a_recorder_stopped_by_sigterm_writes_a_summary_of_the_rows_so_far(tmp_p
     assert s["metrics_rows"] == len(rows) and s["steps"] == 100000
     assert s["evaluated_at"] == max(int(r[0]) for r in rows if int(r[0]) % 200 == 0)
     assert s["live_agents"] == [0, 1, 2, 3, 4] and s["J"] is not None
+
+
+PAIRS = {  # a lost link between an agent and one other host, each way: (host with the rules, other)
+    "both": [("agent-1", "recorder"), ("agent-2", "env"), ("agent-3", "agent-4")],
+    "from-agent": [("agent-1", "recorder"), ("agent-2", "env"), ("agent-3", "agent-4")],
+    "to-agent": [("recorder", "agent-1"), ("env", "agent-2"), ("agent-4", "agent-3")],
+}
+
+
+@pytest.mark.twin("paper", steps=1000, eval_every=500, seed=6)
+@pytest.mark.parametrize("how", list(PAIRS))
+def test_clients_of_the_router_lose_nothing_to_links_lost_between_two_hosts(tmp_path, how):
+    """From round 200 to the end, agent 1 and the recorder, agent 2 and the environment, agent 3
+    and its neighbour agent 4 lose the link between them (both ways, or one way from or to the
+    agent), every host still reaching the others. As clients, the roles reach each other only
+    through the router: the run is the loopback run's, byte for byte, with no event."""
+    out = str(tmp_path / "net")
+    cfg = load_config("paper", None, {"steps": 1000, "eval_every": 500, "seed": 6})
+    with NetLab() as lab:
+        run = NetRun(lab, cfg, out, mode="client").start()
+        wait_for(run, lambda: run.last_round() >= 200, 180, "round 200")
+        for a, b in PAIRS[how]:
+            lab.cut_pair(a, b, one_way=how != "both")
+        assert run.last_round() < 800  # cut for most of the run
+        assert run.roles["recorder"].wait(timeout=300) == 0
+    assert summary(out)["events"] == []
+    assert metrics(out) == loopback_metrics(out, tmp_path / "loop")
+
+
+def test_peers_that_lose_the_link_to_the_recorder_are_not_dropped_from_its_rows_silently(tmp_path):
+    """As peers, agent 4 and the recorder reach each other directly only: a lost link between
+    them leaves the rows without agent 4 (no other peer carries its reports). The run still
+    completes, and the rows do not lose agent 4 without a word: the recorder records why."""
+    from cmarl.netlab import silent_drops
+
+    out = str(tmp_path / "net")
+    cfg = load_config("paper", None, {"steps": 1500, "eval_every": 500})
+    with NetLab() as lab:
+        run = NetRun(lab, cfg, out, mode="peer").start()
+        wait_for(run, lambda: run.last_round() >= 200, 180, "round 200")
+        lab.cut_pair("agent-4", "recorder")
+        assert run.roles["recorder"].wait(timeout=300) == 0
+    s = summary(out)
+    with open(os.path.join(out, "metrics.csv")) as fh:
+        header = fh.readline().strip().split(",")
+    rows = run.rows()
+    assert len(rows) == 1500 // 10 + 1
+    assert [(e["agent"], e["event"]) for e in s["events"]] == [(4, "leave")]
+    assert "reached the recorder" in s["events"][0]["reason"]
+    assert silent_drops(header, rows, s["events"], 10) == []
+    assert rows[-1][1] == "4"
