@@ -47,7 +47,8 @@ def main(args) -> int:
         if role.restarts:
             extra["restarts"] = role.restarts
         if why != "finished":
-            role.flush_all()
+            # the rows still waiting for a report stay unwritten: metrics.csv holds whole rows
+            # only, the ones a resume continues after
             role.log(f"exits: {why} at round {role.last_row}")
             # the run cannot complete without us: end every role (and a compose stack's
             # router) rather than leave them waiting
