@@ -112,7 +112,8 @@ def load_point(directory: str, agent_id: int, point: int, learner, run_id: str, 
     if not os.path.exists(path):
         raise CheckpointError(f"{path} does not exist: agent {agent_id} has no snapshot of "
                               f"round {point}")
-    state, rng, round_done, fields = _read(path, agent_id, learner, run_id, cfg, False)
+    state, rng, round_done, fields = _read(path, agent_id, learner, run_id, cfg, False,
+                                           whole=True)
     try:
         if fields is None:
             raise ValueError("it holds no resume fields")
@@ -144,7 +145,8 @@ def check_fields(f: dict, point: int, cfg, learner) -> None:
         raise ValueError("its first gossip round is not a round")
 
 
-def _read(path: str, agent_id: int, learner, run_id, cfg, warm_start: bool):
+def _read(path: str, agent_id: int, learner, run_id, cfg, warm_start: bool,
+          whole: bool = False):
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
@@ -155,7 +157,7 @@ def _read(path: str, agent_id: int, learner, run_id, cfg, warm_start: bool):
             raise CheckpointError(f"{path} belongs to agent {int(data['agent'])}")
         if not warm_start and run_id is not None:
             _check_owner(path, data, run_id, cfg)
-        state = learner.restore(data)
+        state = learner.restore(data, whole=whole)
         rng = generator_at(json.loads(str(data["rng_state"])))
         round_done = int(data["round"])
         fields = json.loads(str(data["resume"])) if "resume" in data else None

@@ -169,18 +169,26 @@ class Learner:
 
     # -- saving and loading -----------------------------------------------------------------------
 
-    def state_arrays(self, state: State | None = None) -> dict[str, np.ndarray]:
-        """``state`` (default the current one) as named arrays, for a checkpoint."""
+    # besides SAVED, what a resume point keeps (runtime/snapshots.py): the run goes on exactly
+    WHOLE = ("tracker", "tracker_prev", "tracker_smooth")
+
+    def state_arrays(self, state: State | None = None, whole: bool = False
+                     ) -> dict[str, np.ndarray]:
+        """``state`` (default the current one) as named arrays, for a checkpoint; ``whole``:
+        the tracker and its filter too."""
         s = self._state if state is None else state
-        out = {name: np.asarray(getattr(s, name)) for name in self.SAVED}
+        out = {name: np.asarray(getattr(s, name)) for name in
+               self.SAVED + (self.WHOLE if whole else ())}
         out["policy"] = np.array(self.policy.name)
         return out
 
-    def restore(self, arrays: dict) -> State:
-        """The state saved by ``state_arrays``, checked against this learner's shapes; the
-        tracker and its filter restart from the agent's own estimate, y_n := z_n := G_n (the agents in the market
-        restarted theirs when it left or as it comes back, agent/dual.py, so sum y = sum G holds
-        again with it). Raises ValueError naming what does not fit."""
+    def restore(self, arrays: dict, whole: bool = False) -> State:
+        """The state saved by ``state_arrays``, checked against this learner's shapes. The
+        tracker and its filter restart from the agent's own estimate, y_n := z_n := G_n (the
+        agents in the market restarted theirs when it left or as it comes back, agent/dual.py,
+        so sum y = sum G holds again with it); with ``whole`` (a resume point, where every agent
+        goes on as it stood) they are the saved ones. Raises ValueError naming what does not
+        fit."""
         policy = str(arrays.get("policy", "linear_softmax"))
         if policy != self.policy.name:
             raise ValueError(f"its policy is {policy}, this run's is {self.policy.name}")
@@ -199,7 +207,17 @@ class Learner:
             if not np.all(np.isfinite(v)):
                 raise ValueError(f"{name} is not finite")
         L = np.float64(arrays["lagrangian_avg"])
-        return State(theta, critic, lam, g, L, g.copy(), g.copy(), g.copy())
+        if not whole:
+            return State(theta, critic, lam, g, L, g.copy(), g.copy(), g.copy())
+        trackers = []
+        for name in self.WHOLE:
+            if name not in arrays:
+                raise ValueError(f"it holds no {name}")
+            v = np.array(arrays[name], dtype=float)
+            if v.shape != lam.shape or not np.all(np.isfinite(v)):
+                raise ValueError(f"{name} is not {lam.size} finite values")
+            trackers.append(v)
+        return State(theta, critic, lam, g, L, *trackers)
 
 
 class FaultyLearner(Learner):

@@ -168,7 +168,8 @@ def main(args) -> int:
 
         def save_checkpoint(agent, resume=None):
             state, done = agent.committed
-            ckpt.save(args.checkpoint_dir, agent.id, agent.learner.state_arrays(state), agent.rng,
+            ckpt.save(args.checkpoint_dir, agent.id,
+                      agent.learner.state_arrays(state, whole=resume is not None), agent.rng,
                       done, keys.run_id, cfg, resume=resume)
 
         checkpoint = save_checkpoint if args.checkpoint_dir else None

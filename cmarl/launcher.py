@@ -29,6 +29,7 @@ from runtime.secure import load_identity
 from runtime.shell import POLL
 from runtime.zenoh_transport import ZenohTransport, make_config
 
+from .resume import has_point, mark
 from .secure import create as create_credentials
 from .secure import identity_dir
 
@@ -284,8 +285,11 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
         }
         for name in router_names:
             children.start(name, argvs[name])
+        # every agent of the market starts afresh too: the environment and the topology wait
+        # for them longer than for one agent (about 0.5 s each to start on this machine)
         why = {} if resume is None else \
-            {"CMARL_RESTART_REASON": f"cmarl run --resume at round {resume.point}"}
+            {"CMARL_RESTART_REASON": f"cmarl run --resume at round {resume.point}",
+             "CMARL_RESUME_WAIT": str(max(cfg.round_deadline, 60 + 0.5 * len(resume.market)))}
         children.start("topology", argvs["topology"], env=why)
         children.start("env", argvs["env"], env=why)
         agents = list(range(cfg.agents)) if resume is None else resume.market
@@ -308,8 +312,6 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
             cfg, game, transport, keys, out_dir, log=log,
             checkpoint=os.path.join(ckpt_dir, "recorder.jsonl") if role_checkpoints else None)
         if resume is not None:
-            from .resume import mark
-
             mark(recorder, resume)
         recorder.start()
         ready = False
@@ -424,7 +426,10 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
                       + ("" if s["evaluated_at"] is None else
                          f", with the exact evaluation of round {s['evaluated_at']}")
                       + (f"; continue it with: cmarl run --resume {out_dir}"
-                         if role_checkpoints and not secure else ""),
+                         if role_checkpoints and not secure and has_point(out_dir) else
+                         "; it stopped before its first resume point (checkpoint_every = "
+                         f"{cfg.checkpoint_every} rounds)" if role_checkpoints and not secure
+                         else ""),
                       file=sys.stderr, flush=True)
             except Exception as err:  # the interrupt is the news; this is said beside it
                 print(f"cmarl: no summary of the stopped run: {err}", file=sys.stderr)

@@ -84,7 +84,8 @@ class LoopbackRun:
 
     def _save_agent(self, agent: AgentRole, resume=None) -> None:
         state, done = agent.committed
-        ckpt.save(self.checkpoints, agent.id, agent.learner.state_arrays(state), agent.rng, done,
+        ckpt.save(self.checkpoints, agent.id,
+                  agent.learner.state_arrays(state, whole=resume is not None), agent.rng, done,
                   self.keys.run_id, self.cfg, resume=resume)
 
     def _path(self, name: str) -> str | None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 from runtime import snapshots
 from runtime.config import Config, ConfigError, load_config
@@ -44,6 +45,7 @@ class Plan:
     topology_doc: dict
     rows: bytes  # metrics.csv's header and its rows before R
     last_eval: list | None  # (round, J, G) of the last evaluation row kept
+    records: list  # the recorder's events and restarts, as its log holds them
 
     @property
     def checkpoint_dir(self) -> str:
@@ -118,6 +120,10 @@ def plan(out_dir: str, overrides: dict | None = None) -> Plan:
     summary = os.path.join(out_dir, "summary.json")
     if os.path.exists(summary) and _read_json(summary, "").get("completed", True) is not False:
         raise ResumeError(f"{out_dir} holds a completed run (summary.json): nothing to resume")
+    running = _still_running(out_dir)
+    if running:
+        raise ResumeError(f"the run of {out_dir} is still running (pid {running}); stop it "
+                          f"first")
     cfg = config_of(out_dir, dict(overrides or {}))
     run_id = _read_json(os.path.join(out_dir, "endpoint.json"),
                         "the run's id is kept there").get("run")
@@ -155,12 +161,79 @@ def plan(out_dir: str, overrides: dict | None = None) -> Plan:
         tdoc = _read_json(tpath, "")
         if tdoc.get("run") != run_id or tdoc.get("sent_until") != firsts[-1]:
             raise ResumeError(f"{tpath} is damaged: not the topology of run {run_id!r}")
+        if tdoc.get("members") != market:
+            # a join or leave between the draw of that batch and R: the batches drawn again
+            # from it would hold other members than the ones the run drew them over
+            why.append(f"round {r}: the membership changed just before it")
+            continue
+        _check_roles(cfg, run_id, path, doc, tpath, tdoc)
         _check_agents(cfg, folder, market, r, run_id)
         kept = [line for line, row in zip(lines[1:], rounds) if row < r]
+        try:
+            last_eval = _last_eval(lines[0], kept, cfg)
+        except (ValueError, IndexError):
+            raise ResumeError(f"{out_dir}/metrics.csv is damaged: a row before round {r} is "
+                              f"not whole") from None
+        events = os.path.join(out_dir, "checkpoints", "recorder.jsonl.events")
+        records = AppendLog(events).load() if os.path.exists(events) else []
         return Plan(out_dir, cfg, run_id, r, [int(n) for n in market], firsts[-1], doc, tdoc,
-                    b"".join([lines[0], *kept]), _last_eval(lines[0], kept, cfg))
+                    b"".join([lines[0], *kept]), last_eval, records)
     raise ResumeError(f"{out_dir} holds no resume point every role reached: "
                       + "; ".join(why[:3]))
+
+
+def _still_running(out_dir: str) -> int | None:
+    """A pid of processes.json still running a role of this directory's run, if any (its
+    command line names the directory's config; a recycled pid does not)."""
+    try:
+        with open(os.path.join(out_dir, "processes.json")) as fh:
+            procs = json.load(fh)
+    except (OSError, ValueError):
+        return None
+    config = os.path.realpath(os.path.join(out_dir, "config.toml"))
+    for p in procs if isinstance(procs, list) else []:
+        pid = p.get("pid") if isinstance(p, dict) else None
+        if not isinstance(pid, int):
+            continue
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as fh:
+                argv = fh.read().split(b"\0")
+        except OSError:
+            continue
+        if any(a.endswith(b"config.toml") and
+               os.path.realpath(a.decode(errors="replace")) == config for a in argv):
+            return pid
+    return None
+
+
+def has_point(out_dir: str) -> bool:
+    """Whether any role of the run of ``out_dir`` has kept a resume point yet."""
+    return bool(snapshots.listing(snapshots.folder(os.path.join(out_dir, "checkpoints")))["env"])
+
+
+def _check_roles(cfg: Config, run_id: str, env_path: str, env_doc: dict, topology_path: str,
+                 topology_doc: dict) -> None:
+    """The environment's and the topology's snapshots, read as each role reads its checkpoint
+    when it resumes: a damaged one is refused now, before anything is written."""
+    import numpy as np
+
+    from environment import game_from_config
+    from environment.server import EnvironmentServer
+    from runtime.config import max_agents
+    from runtime.keys import Keys
+    from topology.service import TopologyService
+    from topology.weights import generator_from_config
+
+    keys, rng = Keys(run_id), np.random.default_rng(0)
+    offline = SimpleNamespace(tokens_follow_links=False)  # no transport: nothing is sent
+    quiet = lambda text: None  # noqa: E731
+    try:
+        EnvironmentServer(cfg, game_from_config(cfg), offline, keys, rng, range(cfg.agents),
+                          log=quiet)._restore(env_doc, env_path)
+        TopologyService(cfg, generator_from_config(cfg), offline, keys, rng, range(cfg.agents),
+                        max_agents(cfg), log=quiet)._restore(topology_doc, topology_path)
+    except StateFileError as exc:
+        raise ResumeError(str(exc)) from None
 
 
 def _check_agents(cfg: Config, folder: str, market, r: int, run_id: str) -> None:
@@ -201,8 +274,7 @@ def prepare(p: Plan) -> None:
         "joined_at": {str(n): -1 for n in p.market}, "tick_round": p.point,
         "latest_report": p.point - p.cfg.log_every, "last_eval": p.last_eval})
     events = os.path.join(d, "recorder.jsonl.events")
-    log = AppendLog(events)
-    records = [e for e in log.load() if e.get("kind") != "event" or e.get("round", 0) <= p.point]
+    records = [e for e in p.records if e.get("kind") != "event" or e.get("round", 0) <= p.point]
     atomic_write(events, b"".join((json.dumps(e, separators=(",", ":")) + "\n").encode()
                                   for e in records))
     atomic_write(os.path.join(p.out_dir, "metrics.csv"), p.rows)
@@ -213,6 +285,13 @@ def prepare(p: Plan) -> None:
          if r > p.point]
     for path in later:
         os.unlink(path)
+    for n in p.market:  # an agent restarted alone later resumes from R, not the lost stretch
+        own = os.path.join(d, f"agent-{n}.npz")
+        tmp = own + ".resume"
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
+        os.link(snapshots.agent_path(folder, n, p.point), tmp)
+        os.replace(tmp, own)
     summary = os.path.join(p.out_dir, "summary.json")
     if os.path.exists(summary):  # the interrupted run's: the resumed one writes its own
         os.unlink(summary)

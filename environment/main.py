@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from runtime.config import load_config
-from runtime.shell import checkpoint_of, restart_reason, serve, session_for, setup
+from runtime.shell import (checkpoint_of, restart_reason, resume_wait, serve, session_for,
+                           setup)
 
 from . import game_from_config
 from .server import EnvironmentServer
@@ -18,6 +19,7 @@ def main(args) -> int:
         t.use_inbox(keys.env_inbox)
         role = EnvironmentServer.from_config(cfg, game, t, keys, checkpoint=path)
         role.restart_reason = restart_reason()
+        role.resume_wait = resume_wait(cfg.round_deadline)
         why = serve(role, t, flag)
         role.log(f"exits: {why}; dropped {dict(role.dropped) or 'nothing'}")
     done = why == "finished" and not role.stopped

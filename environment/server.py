@@ -82,6 +82,7 @@ class EnvironmentServer(Role):
         self.restart_reason = ""  # why we were restarted, as our supervisor tells it
         self.held = False  # a step was complete while the recorder was away
         self.resume_since = 0.0
+        self.resume_wait = cfg.round_deadline  # how long a resumed server waits for its market
         self.grace = TokenGrace.of(cfg, transport)
         self._actions_of = getattr(game, "actions_of", None)  # agents' own action set sizes
 
@@ -385,7 +386,7 @@ class EnvironmentServer(Role):
             self._send_again(n)
         if not self.started and self.resumed is not None and not self.finished \
                 and {"recorder", "topology"} <= self.roles_live \
-                and now - self.resume_since > self.cfg.round_deadline:
+                and now - self.resume_since > self.resume_wait:
             gone = [n for n in self.market if n not in self.live]
             self.market = [n for n in self.market if n in self.live]
             self.fresh -= set(gone)

@@ -146,6 +146,17 @@ def restart_reason() -> str:
     return os.environ.get("CMARL_RESTART_REASON", "")[:200]
 
 
+def resume_wait(default: float) -> float:
+    """How long a resumed role waits for the agents of its market before it goes on without
+    them: ``default`` (a round deadline: one role restarted while the agents run), or what
+    CMARL_RESUME_WAIT says (a whole run resumed: every agent is starting too)."""
+    try:
+        value = float(os.environ.get("CMARL_RESUME_WAIT", ""))
+    except ValueError:
+        return default
+    return value if value > 0 else default
+
+
 def identity_of(args) -> Identity | None:
     """The identity a role process was given (--identity or $CMARL_IDENTITY), checked against
     its run; None in an open run."""

@@ -95,6 +95,32 @@ def test_a_run_resumed_from_its_last_point_writes_the_bytes_of_the_undisturbed_r
                                           f"{plan.point}"}
 
 
+@pytest.mark.parametrize("preset", ["tuned", "wireless-tuned"])
+def test_the_pid_duals_tracker_resumes_as_it_stood(tmp_path, preset):
+    """The default presets' dual (a PID on the tracker y, its filter z and y^{t-1}): an agent
+    restarted alone restarts its tracker, but at a resume point every agent goes on as it
+    stood, or lambda_eff, the critic's steps and every later round would differ."""
+    cfg = load_config(preset, overrides={**KEYS, "transport": "zenoh"})
+    undisturbed(cfg, tmp_path / "a")
+    interrupted(cfg, tmp_path / "b", 333)
+    plan, _ = resumed(cfg, tmp_path / "b")
+    assert plan.point == 300
+    assert read(tmp_path / "b" / "metrics.csv") == read(tmp_path / "a" / "metrics.csv")
+
+
+def test_a_join_just_before_a_point_makes_the_resume_go_back_to_the_one_before(tmp_path):
+    """Agent 5 joins at step 185: the topology had drawn the batch holding round 200 over the
+    five before it, and drawing it again would not give the rows the run had. The resume goes
+    back to 100, before the join; from there it is the run without that join."""
+    cfg = config()
+    undisturbed(cfg, tmp_path / "a")
+    interrupted(cfg, tmp_path / "b", 260, join_at=185)
+    plan, s = resumed(cfg, tmp_path / "b")
+    assert plan.point == 100 and plan.market == [0, 1, 2, 3, 4]
+    assert s["events"] == []  # the join at 186 is of the lost stretch
+    assert read(tmp_path / "b" / "metrics.csv") == read(tmp_path / "a" / "metrics.csv")
+
+
 def test_a_run_resumed_twice_keeps_its_events_and_records_each_resume(tmp_path):
     """A join before the first point: the resumed market holds the joiner, its join event
     stays, and the bytes are those of the run with the same join that never stopped."""
@@ -223,3 +249,21 @@ def test_a_resumed_agent_answers_the_observation_it_had_answered(tmp_path, stopp
     assert fields["round"] == 300 and fields["last_action"][0] == 301
     assert fields["acted_on"]["round"] == 301 and fields["pipeline"]["round"] == 300
     assert np.all(np.isfinite(state.multiplier))
+
+
+def test_resume_refuses_a_run_whose_processes_still_run(tmp_path, capsys, stopped):
+    import subprocess
+    import sys
+
+    d = copy_of(stopped, tmp_path / "d")
+    # a stand-in for a role of the run: its command line names the run's config
+    role = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdin.read()",
+                             os.path.join(d, "config.toml")], stdin=subprocess.PIPE)
+    try:
+        write_json(os.path.join(d, "processes.json"),
+                   [{"role": "env", "agent": None, "pid": role.pid}])
+        assert f"still running (pid {role.pid})" in refused(capsys, d)
+    finally:
+        role.stdin.close()
+        role.wait(timeout=30)
+    assert resume.plan(str(d)).point == 300  # once it has ended

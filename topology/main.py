@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from runtime.config import load_config
 from runtime.messages import Document
-from runtime.shell import checkpoint_of, restart_reason, serve, session_for, setup
+from runtime.shell import (checkpoint_of, restart_reason, resume_wait, serve, session_for,
+                           setup)
 
 from .service import TopologyService
 
@@ -17,6 +18,7 @@ def main(args) -> int:
     with session_for(args, lease_ms=cfg.lease_ms) as t:
         role = TopologyService.from_config(cfg, t, keys, checkpoint=path)
         role.restart_reason = restart_reason()
+        role.resume_wait = resume_wait(cfg.round_deadline)
         text = cfg.as_toml()
         t.serve(keys.config, lambda _req: Document("config", text).encode())
         why = serve(role, t, flag)

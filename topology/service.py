@@ -77,6 +77,7 @@ class TopologyService(Role):
         self.snapshots = snapshots.folder(os.path.dirname(os.path.abspath(checkpoint))) \
             if checkpoint else None
         self.resumed_at: float | None = None  # when a resumed service started
+        self.resume_wait = cfg.round_deadline  # how long it then waits for its members
         self.restart_reason = ""  # why we were restarted, as our supervisor tells it
         self.grace = TokenGrace.of(cfg, transport)
         self.expired_at: dict[int, float] = {}  # when an agent's grace ended (client mode)
@@ -240,7 +241,7 @@ class TopologyService(Role):
             self._gone(n)
         for n in self.grace.due(now):
             self._resend(n)
-        if self.resumed_at is not None and now - self.resumed_at > self.cfg.round_deadline:
+        if self.resumed_at is not None and now - self.resumed_at > self.resume_wait:
             self.resumed_at = None
             gone = [n for n in self.members if n not in self.live and n not in self.granted]
             if gone:
