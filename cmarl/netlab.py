@@ -449,8 +449,11 @@ class Soak:
             self._note(now, "cut", n, seconds=5.0)
             self.pending.append((now + 5.0, "reconnect", n))  # past the lease: it was dropped
         elif fault == "pair":
-            others = ["recorder", "env", "topology"] + [f"agent-{m}" for m in idle if m != n]
-            other, one_way = self.rng.choice(others), self.rng.random() < 0.5
+            # each kind of partner alike, whatever the number of agents
+            other = self.rng.choice(["recorder", "env", "topology", "agent"])
+            if other == "agent":
+                other = f"agent-{self.rng.choice([m for m in idle if m != n])}"
+            one_way = self.rng.random() < 0.5
             a, b = (f"agent-{n}", other) if self.rng.random() < 0.5 else (other, f"agent-{n}")
             run.lab.cut_pair(a, b, one_way)
             self.frozen.add(n)
