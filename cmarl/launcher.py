@@ -29,7 +29,7 @@ from runtime.secure import load_identity
 from runtime.shell import POLL
 from runtime.zenoh_transport import ZenohTransport, make_config
 
-from .resume import has_point, mark
+from .resume import mark, resumable
 from .secure import create as create_credentials
 from .secure import identity_dir
 
@@ -71,6 +71,18 @@ def _last_line(path: str) -> str:
     except OSError:
         return f"(no log at {path})"
     return lines[-1] if lines else "(empty log)"
+
+
+def _how_to_resume(out_dir: str, cfg: Config, kept: bool) -> str:
+    """The end of the line a stopped run prints: the command that continues it, and from where,
+    or why none can."""
+    if not kept:
+        return ""
+    point = resumable(out_dir)
+    if point is None:
+        return (f"; it has no resume point to continue from yet (one every checkpoint_every = "
+                f"{cfg.checkpoint_every} rounds)")
+    return f"; continue it from round {point} with: cmarl run --resume {out_dir}"
 
 
 def free_port() -> int:
@@ -425,11 +437,7 @@ def run_zenoh(cfg: Config, out_dir: str, progress=None, quiet: bool = False,
                       f"{out_dir}/summary.json says so (\"completed\": false)"
                       + ("" if s["evaluated_at"] is None else
                          f", with the exact evaluation of round {s['evaluated_at']}")
-                      + (f"; continue it with: cmarl run --resume {out_dir}"
-                         if role_checkpoints and not secure and has_point(out_dir) else
-                         "; it stopped before its first resume point (checkpoint_every = "
-                         f"{cfg.checkpoint_every} rounds)" if role_checkpoints and not secure
-                         else ""),
+                      + _how_to_resume(out_dir, cfg, role_checkpoints and not secure),
                       file=sys.stderr, flush=True)
             except Exception as err:  # the interrupt is the news; this is said beside it
                 print(f"cmarl: no summary of the stopped run: {err}", file=sys.stderr)

@@ -206,9 +206,12 @@ def _still_running(out_dir: str) -> int | None:
     return None
 
 
-def has_point(out_dir: str) -> bool:
-    """Whether any role of the run of ``out_dir`` has kept a resume point yet."""
-    return bool(snapshots.listing(snapshots.folder(os.path.join(out_dir, "checkpoints")))["env"])
+def resumable(out_dir: str) -> int | None:
+    """The round a resume of ``out_dir`` would go back to, or None if it would be refused."""
+    try:
+        return plan(out_dir).point
+    except (ResumeError, ConfigError):
+        return None
 
 
 def _check_roles(cfg: Config, run_id: str, env_path: str, env_doc: dict, topology_path: str,

@@ -562,7 +562,8 @@ def test_a_run_resumed_after_sigkill_sigint_and_the_loss_of_every_process_is_unc
             run.proc.send_signal(signal.SIGINT)
             assert run.proc.wait(timeout=60) == 130
             err = run.proc.stderr.read().decode(errors="replace")
-            assert f"continue it with: cmarl run --resume {out}" in err, err
+            assert re.search(rf"continue it from round [23]000 with: cmarl run --resume {out}",
+                             err), err
             assert run.summary()["completed"] is False
         else:
             for pid in [run.proc.pid] + (children if how == "all" else []):
