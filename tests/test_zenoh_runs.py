@@ -535,12 +535,22 @@ RESUMED = {"steps": 6000, "seed": 5}
 
 def _children_gone(run: Launched, pids, timeout: float = 60.0) -> None:
     """Children whose launcher was SIGKILLed end themselves when they see another parent: wait
-    for that (they must not outlive it), bounded."""
+    for each one's exit (a pidfd becomes readable when its process ends), bounded."""
+    import select
+
     deadline = time.monotonic() + timeout
-    while any(run.owns(pid) for pid in pids):
-        assert time.monotonic() < deadline, \
-            f"children {[p for p in pids if run.owns(p)]} outlived their launcher"
-        time.sleep(0.1)
+    for pid in pids:
+        if not run.owns(pid):
+            continue
+        try:
+            fd = os.pidfd_open(pid)
+        except ProcessLookupError:
+            continue
+        try:
+            ready, _, _ = select.select([fd], [], [], max(0.0, deadline - time.monotonic()))
+        finally:
+            os.close(fd)
+        assert ready or not run.owns(pid), f"child {pid} outlived its launcher"
 
 
 @pytest.mark.twin("paper", **RESUMED)
