@@ -81,12 +81,7 @@ def save(directory: str, agent_id: int, arrays: dict, rng: np.random.Generator,
     folder = snapshots.folder(directory)
     point = snapshots.agent_path(folder, agent_id, round_done)
     atomic_write(point, buf.getvalue())
-    # the same bytes as the agent's own checkpoint: a second name, renamed over the old one
-    tmp = os.path.join(directory, f".link-{agent_id}-{os.getpid()}")
-    if os.path.lexists(tmp):
-        os.unlink(tmp)
-    os.link(point, tmp)
-    os.replace(tmp, path)
+    snapshots.link_as(point, path)
     snapshots.prune(folder, f"agent-{agent_id}", snapshots.KEEP_AGENT)
     return path
 

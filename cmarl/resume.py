@@ -22,7 +22,7 @@ from types import SimpleNamespace
 
 from runtime import snapshots
 from runtime.config import Config, ConfigError, load_config
-from runtime.files import AppendLog, StateFileError, atomic_write
+from runtime.files import AppendLog, StateFileError, StateLog, atomic_write
 
 # Config keys a resume may change: they say how the processes wait and watch, and never what
 # the run computes.
@@ -289,12 +289,8 @@ def prepare(p: Plan) -> None:
     for path in later:
         os.unlink(path)
     for n in p.market:  # an agent restarted alone later resumes from R, not the lost stretch
-        own = os.path.join(d, f"agent-{n}.npz")
-        tmp = own + ".resume"
-        if os.path.lexists(tmp):
-            os.unlink(tmp)
-        os.link(snapshots.agent_path(folder, n, p.point), tmp)
-        os.replace(tmp, own)
+        snapshots.link_as(snapshots.agent_path(folder, n, p.point),
+                          os.path.join(d, f"agent-{n}.npz"))
     summary = os.path.join(p.out_dir, "summary.json")
     if os.path.exists(summary):  # the interrupted run's: the resumed one writes its own
         os.unlink(summary)
@@ -307,5 +303,7 @@ def mark(recorder, p: Plan) -> None:
 
 
 def _state_line(path: str, kind: str, doc: dict) -> None:
-    atomic_write(path, (json.dumps({"kind": kind, "version": 1, **doc},
-                                   separators=(",", ":")) + "\n").encode())
+    """``doc`` as the one state of the StateLog at ``path``, as its role reads it back."""
+    log = StateLog(path, kind)
+    log.save(doc)  # its first save writes the file whole, renamed over the old one
+    log.close()

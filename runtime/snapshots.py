@@ -24,6 +24,7 @@ few of each kind are kept: the roles are a round or two apart, and the recorder 
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 
@@ -53,15 +54,9 @@ def points_in(cfg, first: int, stop: int) -> bool:
     every = cfg.checkpoint_every
     if not every:
         return False
-    step = every * cfg.log_every // _gcd(every, cfg.log_every)
+    step = math.lcm(every, cfg.log_every)
     r = -(-max(first, 1) // step) * step
     return r < min(stop, cfg.steps)
-
-
-def _gcd(a: int, b: int) -> int:
-    while b:
-        a, b = b, a % b
-    return a
 
 
 def agent_path(directory: str, n: int, r: int) -> str:
@@ -104,18 +99,14 @@ def write_doc(path: str, doc: dict) -> None:
                  .encode())
 
 
-def read_doc(path: str) -> dict:
-    """The JSON object at ``path``; ValueError naming the file if it is not one."""
-    try:
-        with open(path, "rb") as fh:
-            doc = json.loads(fh.read())
-    except OSError as exc:
-        raise ValueError(f"{path}: {exc.strerror}") from None
-    except (ValueError, RecursionError) as exc:
-        raise ValueError(f"{path} is damaged: {exc}") from None
-    if not isinstance(doc, dict):
-        raise ValueError(f"{path} is damaged: not a JSON object")
-    return doc
+def link_as(point: str, path: str) -> None:
+    """``path`` becomes a second name of the snapshot ``point`` (an agent's own checkpoint is
+    its latest snapshot), renamed over whatever ``path`` was: no second copy is written."""
+    tmp = f"{path}.link-{os.getpid()}"
+    if os.path.lexists(tmp):
+        os.unlink(tmp)
+    os.link(point, tmp)
+    os.replace(tmp, path)
 
 
 def prune(directory: str, kind: str, keep: int) -> None:
