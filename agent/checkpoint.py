@@ -56,6 +56,15 @@ def fingerprint(cfg) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def save_role(directory: str, agent, run_id: str, cfg, resume: dict | None = None) -> str:
+    """An AgentRole's checkpoint (its ``checkpoint`` callable): its state after the last round
+    it committed, and, with ``resume`` (its ``resume_fields`` at a resume point), that point's
+    snapshot, the whole state with it."""
+    state, done = agent.committed
+    return save(directory, agent.id, agent.learner.state_arrays(state, whole=resume is not None),
+                agent.rng, done, run_id, cfg, resume=resume)
+
+
 def checkpoint_path(directory: str, agent_id: int) -> str:
     return os.path.join(directory, f"agent-{agent_id}.npz")
 

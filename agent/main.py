@@ -167,10 +167,7 @@ def main(args) -> int:
                   file=sys.stderr, flush=True)
 
         def save_checkpoint(agent, resume=None):
-            state, done = agent.committed
-            ckpt.save(args.checkpoint_dir, agent.id,
-                      agent.learner.state_arrays(state, whole=resume is not None), agent.rng,
-                      done, keys.run_id, cfg, resume=resume)
+            ckpt.save_role(args.checkpoint_dir, agent, keys.run_id, cfg, resume)
 
         checkpoint = save_checkpoint if args.checkpoint_dir else None
 
@@ -178,7 +175,6 @@ def main(args) -> int:
                                      first_gossip_round=reply.round, checkpoint=checkpoint,
                                      env_timeout=args.connect_timeout)
         if fields is not None:
-            role.first_gossip_round = fields["first_gossip_round"]
             role.resume_at(fields)
         if wanted is None:
             role.log(f"joined with id {n}; in the consensus weights from round {reply.round}")

@@ -506,6 +506,7 @@ class AgentRole(Role):
         self.last_action = tuple(fields["last_action"])
         self.acted_on = None if fields["acted_on"] is None else \
             observation_from(self.id, fields["acted_on"])
+        self.first_gossip_round = fields["first_gossip_round"]
         self.committed = (self.learner.state, fields["round"])
         self.resumed_round = fields["round"]
 

@@ -78,15 +78,11 @@ class LoopbackRun:
                                       state=state, rng=rng, log=self.log,
                                       checkpoint=self._save_agent if self.checkpoints else None)
         if fields is not None:
-            agent.first_gossip_round = fields["first_gossip_round"]
             agent.resume_at(fields)
         return agent
 
     def _save_agent(self, agent: AgentRole, resume=None) -> None:
-        state, done = agent.committed
-        ckpt.save(self.checkpoints, agent.id,
-                  agent.learner.state_arrays(state, whole=resume is not None), agent.rng, done,
-                  self.keys.run_id, self.cfg, resume=resume)
+        ckpt.save_role(self.checkpoints, agent, self.keys.run_id, self.cfg, resume)
 
     def _path(self, name: str) -> str | None:
         return None if self.checkpoints is None else os.path.join(self.checkpoints, name)
